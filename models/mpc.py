@@ -244,6 +244,8 @@ class MPCSolution:
     room_temperature_c : shape (S,), true rollout of u_kwh, C
     slack_k : shape (S,), minimal comfort slack of that rollout, K
     cost : the objective at (u_kwh, slack_k)
+    solver_slack_k : shape (S,), the slack as the solver itself returned it (its epigraph or
+        penalty variables); the true rollout should stay inside the band widened by it
     """
 
     solver: str
@@ -256,6 +258,17 @@ class MPCSolution:
     iterations: int = 0
     certificate: Certificate | None = None
     message: str = ""
+    solver_slack_k: Array | None = None
+
+    def band_violation_k(self, problem: MPCProblem) -> float:
+        """Largest excursion of the true rollout outside the band widened by the solver's slack."""
+        if not self.has_plan:
+            return float("nan")
+        eps = self.slack_k if self.solver_slack_k is None else self.solver_slack_k
+        t = self.room_temperature_c
+        over = t - (problem.upper_c + eps)
+        under = (problem.lower_c - eps) - t if problem.settings.enforce_lower_bound else over * 0
+        return float(max(0.0, np.max(over), np.max(under)))
 
     @property
     def has_plan(self) -> bool:

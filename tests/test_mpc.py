@@ -74,6 +74,9 @@ def check_plan(problem: MPCProblem, sol: MPCSolution) -> None:
     np.testing.assert_array_equal(sol.room_temperature_c, problem.rollout(sol.u_kwh))
     np.testing.assert_array_equal(sol.slack_k, problem.minimal_slack(sol.room_temperature_c))
     assert sol.cost == problem.cost(sol.u_kwh, sol.slack_k)
+    if sol.solver in EXACT:
+        # The true rollout stays inside the band widened by the solver's own slack variables.
+        assert sol.band_violation_k(problem) <= 1e-7
 
 
 CASES = [

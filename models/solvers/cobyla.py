@@ -76,6 +76,7 @@ def solve_cobyla(
             time.perf_counter() - start,
             iterations=iterations,
             message=message,
+            solver_slack_k=np.array(x[n:], dtype=np.float64),
         )
     except Exception as exc:  # never raise into the control loop
         return no_plan(problem, "cobyla", SolveStatus.ERROR, time.perf_counter() - start, repr(exc))

@@ -28,12 +28,21 @@ point and active-set backends need on badly scaled networks.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from models.mpc import MPCProblem, MPCSolution, SolveStatus, no_plan, solution_from_plan
+from models.mpc import (
+    Certificate,
+    MPCProblem,
+    MPCSolution,
+    SolveStatus,
+    no_plan,
+    solution_from_plan,
+)
 from models.solvers.qp import QP, QPBackend, QPResult, certificate
 
 Array = NDArray[np.float64]
@@ -47,7 +56,8 @@ CCP_RELATIVE_DECREASE = 1e-9
 class EpigraphQP:
     """The relaxed QP of one MPC problem; variables x = [u (S), eps (S), z of every step].
 
-    ``qp()`` returns it scaled (see there): the u and eps entries are unscaled.
+    ``qp()`` returns it scaled and without the dead units (see there); x[u_slice] and
+    x[eps_slice] of its solution are u and eps themselves.
     """
 
     def __init__(self, problem: MPCProblem) -> None:
@@ -91,13 +101,24 @@ class EpigraphQP:
             delta[s] = stack.output_scale_k * z[0] - stack.beta_k
         return values
 
-    def _activation_bounds(self) -> tuple[Array, Array]:
+    def _activation_bounds(self) -> tuple[Array, Array, NDArray[np.bool_]]:
+        """Guarded (low, high) bounds of every auxiliary, and which variables to keep.
+
+        A unit whose activation is zero even at u = u_max is dead on the whole input box: its
+        variable is removed (it is zero), its epigraph row stays as ``pre-activation <= 0``.
+        """
         u_min, u_max = self.problem.settings.input_bounds_kwh
         n_steps = self.problem.n_steps
         low = self._activations(np.full(n_steps, u_min))
         high = self._activations(np.full(n_steps, u_max))
+        keep = np.ones(self.n, dtype=bool)
+        keep[2 * n_steps :] = high[2 * n_steps :] > 0.0
         # Rounding guard: the bounds are attained exactly by the true point at the box corners.
-        return low - 1e-9 * (1.0 + np.abs(low)), high + 1e-9 * (1.0 + np.abs(high))
+        low_g, high_g = low - 1e-9 * (1.0 + np.abs(low)), high + 1e-9 * (1.0 + np.abs(high))
+        # A box much narrower than the guard leaves an interior point no room: keep only its
+        # lower bound (still valid and exact), not the upper one.
+        high_g[high - low < 1e-6 * (1.0 + np.abs(high))] = np.inf
+        return low_g, high_g, keep
 
     def _assemble(self) -> tuple[sp.csc_matrix, Array, Array]:
         """Epigraph rows and upper comfort rows: (A, l, u)."""
@@ -155,7 +176,7 @@ class EpigraphQP:
         diag[self.u_slice] = 2.0 * st.input_weight * pb.step_periods
         diag[self.eps_slice] = 2.0 * st.slack_weight * pb.step_periods
         u_min, u_max = st.input_bounds_kwh
-        z_low, z_high = self._z_bounds
+        z_low, z_high, keep = self._z_bounds
         lb = np.maximum(z_low, 0.0)
         ub = z_high.copy()
         lb[self.u_slice], ub[self.u_slice] = u_min, u_max
@@ -167,7 +188,10 @@ class EpigraphQP:
         # one, so x[u_slice] and x[eps_slice] of the scaled problem are u and eps themselves.
         col = np.ones(self.n)
         aux = slice(2 * n_steps, self.n)
-        col[aux] = np.maximum(ub[aux] - lb[aux], 1.0)
+        width = ub[aux] - lb[aux]
+        col[aux] = np.where(np.isfinite(width), np.maximum(width, 1.0), 1.0)
+        a = sp.csc_matrix(a)[:, keep]
+        col, diag, linear, lb, ub = col[keep], diag[keep], linear[keep], lb[keep], ub[keep]
         a_cols = sp.csc_matrix(a @ sp.diags(col))
         row_norm = np.asarray(abs(a_cols).max(axis=1).todense()).ravel()
         row = 1.0 / np.where(row_norm > 0, row_norm, 1.0)
@@ -180,6 +204,20 @@ class EpigraphQP:
             lb=lb / col,
             ub=ub / col,
         )
+
+
+def snap_to_bounds(problem: MPCProblem, u: Array, relative: float = 1e-5) -> Array:
+    """Move inputs within ``relative`` of the box's width onto its bound, if that costs nothing.
+
+    An interior-point solution never reaches a bound exactly: "no heat" comes back as -5e-7 kWh.
+    The snapped plan is kept only when its true cost is not higher.
+    """
+    u_min, u_max = problem.settings.input_bounds_kwh
+    tol = relative * (u_max - u_min)
+    snapped = np.where(u - u_min < tol, u_min, np.where(u_max - u < tol, u_max, u))
+    if np.array_equal(snapped, u):
+        return u
+    return snapped if problem.evaluate(snapped)[2] <= problem.evaluate(u)[2] else u
 
 
 def _linearised_lower_rows(problem: MPCProblem, u: Array) -> tuple[Array, Array]:
@@ -207,7 +245,7 @@ def solve_exact(problem: MPCProblem, backend: QPBackend, name: str) -> MPCSoluti
             return no_plan(
                 problem, name, result.status, time.perf_counter() - start, result.message
             )
-        u = result.x[epi.u_slice]
+        u = snap_to_bounds(problem, result.x[epi.u_slice])
         temperature = problem.rollout(u)
         lower_met = np.all(temperature >= problem.lower_c - LOWER_BOUND_TOLERANCE_K)
         if not problem.settings.enforce_lower_bound or lower_met:
@@ -221,6 +259,7 @@ def solve_exact(problem: MPCProblem, backend: QPBackend, name: str) -> MPCSoluti
                 time.perf_counter() - start,
                 iterations=result.iterations,
                 certificate=certificate(qp, result),
+                solver_slack_k=result.x[epi.eps_slice].copy(),
                 message="epigraph QP",
             )
         return _convex_concave(problem, epi, run, u, start, name, remaining)
@@ -244,66 +283,95 @@ def _starts(problem: MPCProblem, u_upper: Array) -> list[Array]:
     return starts
 
 
-def _convex_concave(  # type: ignore[no-untyped-def]
-    problem: MPCProblem, epi: EpigraphQP, run, u_upper: Array, start: float, name: str, remaining
+@dataclass(frozen=True)
+class _Iterate:
+    u: Array
+    cost: float
+    certificate: Certificate | None = None
+    solver_slack_k: Array | None = None
+
+
+@dataclass
+class _RunStats:
+    runs: int = 0
+    subproblems: int = 0
+    iterations: int = 0
+    timed_out: bool = False
+
+
+Runner = Callable[[QP], QPResult]
+
+
+def _convex_concave(
+    problem: MPCProblem,
+    epi: EpigraphQP,
+    run: Runner,
+    u_upper: Array,
+    start: float,
+    name: str,
+    remaining: Callable[[], float],
 ) -> MPCSolution:
     """Best of the sequential convex runs from every start in ``_starts``."""
-    bounds = problem.settings.input_bounds_kwh
-    best_u = np.clip(u_upper, *bounds)
-    best_cost = problem.evaluate(best_u)[2]
-    best_cert, total_iterations, status = None, 0, SolveStatus.FEASIBLE
-    runs, subproblems = 0, 0
-    for u0 in _starts(problem, best_u):
-        u, cost, cert, iterations, count, run_status = _ccp_run(problem, epi, run, u0, remaining)
-        total_iterations += iterations
-        subproblems += count
-        runs += 1
-        if cost < best_cost and cert is not None:
-            best_u, best_cost, best_cert = u, cost, cert
-        if run_status == SolveStatus.TIME_LIMIT:
-            status = SolveStatus.TIME_LIMIT
+    u0 = np.clip(u_upper, *problem.settings.input_bounds_kwh)
+    best = _Iterate(u0, problem.evaluate(u0)[2])
+    stats = _RunStats()
+    for point in _starts(problem, u0):
+        found = _ccp_run(problem, epi, run, point, remaining, stats)
+        if found is not None and found.cost < best.cost:
+            best = found
+        if stats.timed_out:
             break
-    message = f"sequential convex: {runs} starts, {subproblems} subproblems"
-    if status == SolveStatus.TIME_LIMIT:
+    message = f"sequential convex: {stats.runs} starts, {stats.subproblems} subproblems"
+    if stats.timed_out:
         message += "; stopped at the time limit"
     return solution_from_plan(
         problem,
         name,
-        status,
-        best_u,
+        SolveStatus.TIME_LIMIT if stats.timed_out else SolveStatus.FEASIBLE,
+        best.u,
         time.perf_counter() - start,
-        iterations=total_iterations,
-        certificate=best_cert,
+        iterations=stats.iterations,
+        certificate=best.certificate,
         message=message,
+        solver_slack_k=best.solver_slack_k,
     )
 
 
-def _ccp_run(problem, epi, run, u0, remaining):  # type: ignore[no-untyped-def]
-    """One convex-concave run from the linearisation point ``u0``.
+def _ccp_run(
+    problem: MPCProblem,
+    epi: EpigraphQP,
+    run: Runner,
+    u0: Array,
+    remaining: Callable[[], float],
+    stats: _RunStats,
+) -> _Iterate | None:
+    """One convex-concave run from the linearisation point ``u0``; None if nothing was solved.
 
-    Returns (u, cost, certificate, backend iterations, subproblems solved, status). From the
-    second subproblem on, each iterate is feasible for the next, so the cost never increases.
+    From the second subproblem on, the previous iterate is feasible for the next subproblem, so
+    the cost never increases; the run stops when it no longer decreases.
     """
     bounds = problem.settings.input_bounds_kwh
     point = np.clip(u0, *bounds)
-    best_u, best_cost, best_cert = point, np.inf, None
-    iterations = 0
-    for count in range(1, MAX_CCP_ITERATIONS + 1):
+    best: _Iterate | None = None
+    stats.runs += 1
+    for _ in range(MAX_CCP_ITERATIONS):
         if remaining() <= 0:
-            return best_u, best_cost, best_cert, iterations, count - 1, SolveStatus.TIME_LIMIT
+            stats.timed_out = True
+            break
         qp = epi.qp(_linearised_lower_rows(problem, point))
         result = run(qp)
-        iterations += result.iterations
+        stats.subproblems += 1
+        stats.iterations += result.iterations
         if result.status not in (SolveStatus.OPTIMAL, SolveStatus.FEASIBLE):
-            status = SolveStatus.TIME_LIMIT if result.status == SolveStatus.TIME_LIMIT else None
-            return best_u, best_cost, best_cert, iterations, count, status
-        candidate = np.clip(result.x[epi.u_slice], *bounds)
-        cost = problem.evaluate(candidate)[2]
-        if cost >= best_cost:
+            stats.timed_out = stats.timed_out or result.status == SolveStatus.TIME_LIMIT
             break
-        decrease = best_cost - cost
-        best_u, best_cost, best_cert = candidate, cost, certificate(qp, result)
+        candidate = snap_to_bounds(problem, np.clip(result.x[epi.u_slice], *bounds))
+        cost = problem.evaluate(candidate)[2]
+        if best is not None and cost >= best.cost:
+            break
+        decrease = np.inf if best is None else best.cost - cost
+        best = _Iterate(candidate, cost, certificate(qp, result), result.x[epi.eps_slice].copy())
         point = candidate
         if decrease <= CCP_RELATIVE_DECREASE * max(abs(cost), 1e-12):
             break
-    return best_u, best_cost, best_cert, iterations, count, SolveStatus.FEASIBLE
+    return best

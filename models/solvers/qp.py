@@ -85,3 +85,4 @@ def certificate(qp: QP, result: QPResult) -> Certificate:
         primal_residual=primal,
         dual_residual=dual,
     )
+

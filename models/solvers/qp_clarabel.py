@@ -41,6 +41,10 @@ class ClarabelBackend:
         settings.tol_gap_abs = settings.tol_gap_rel = self.tolerance
         settings.tol_feas = self.tolerance
         settings.tol_ktratio = 1e-8
+        # The default static regularisation (1e-8) of the KKT system biases the optimum by about
+        # 1e-6 relative here, where the Hessian is zero in every auxiliary variable; 1e-12 was
+        # measured to reach the optimum (agreeing with OSQP at 1e-12) on the same problems.
+        settings.static_regularization_constant = 1e-12
         solver = clarabel.DefaultSolver(
             sp.triu(qp.P, format="csc"), qp.q, g, h, [clarabel.NonnegativeConeT(h.size)], settings
         )
