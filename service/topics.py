@@ -1,0 +1,325 @@
+"""The MQTT contract: every topic name and payload schema of icnn-mpc, in one place.
+
+Topics, below ``<base>`` (default ``icnn-mpc/<site>/<room>``):
+
+============================== ============================ =====================================
+topic                          direction                    payload
+============================== ============================ =====================================
+``sensor/<name>``              gateway -> controller        :class:`SensorReading`, or a bare
+                                                            number (stamped on arrival)
+``forecast/weather``           weather source -> controller :class:`WeatherForecastPayload`,
+                                                            retained
+``valve/command``              controller -> gateway        :class:`ValveCommandPayload`, QoS 1,
+                                                            retained, message expiry two periods
+``controller/status``          controller -> anyone         :class:`ControllerStatusPayload`,
+                                                            retained; last will ``offline``
+============================== ============================ =====================================
+
+Sensor names: ``room_temperature``, ``neighbor_temperature``, ``ambient_temperature`` (C),
+``solar_irradiance`` (W/m2, global horizontal), ``heat_energy`` (kWh metered over the last
+period, negative when cooling).
+
+Timestamps are ISO 8601 UTC with a ``Z`` (``2026-07-01T12:00:00Z``) in the simulated time base of
+the run (see :mod:`service.clock`). Forecast timestamps are interval ends, as in the measurement
+table: the value at ``ts[k]`` is the mean over the interval ending there.
+
+The ``parse_*`` functions validate (finite numbers, ranges, parseable timestamps, consistent
+lengths) and raise :class:`PayloadError` naming the topic and field; a receiver counts and logs
+rejections and carries on.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Annotated, Any, Literal, TypeVar, get_args
+
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    PlainSerializer,
+    ValidationError,
+    model_validator,
+)
+
+from models.errors import DataError
+
+SENSOR_NAMES: tuple[str, ...] = (
+    "room_temperature",
+    "neighbor_temperature",
+    "ambient_temperature",
+    "solar_irradiance",
+    "heat_energy",
+)
+
+#: plausible ranges of the sensor values (unit in the name's documentation)
+SENSOR_RANGES: dict[str, tuple[float, float]] = {
+    "room_temperature": (-40.0, 80.0),
+    "neighbor_temperature": (-40.0, 80.0),
+    "ambient_temperature": (-60.0, 60.0),
+    "solar_irradiance": (0.0, 2000.0),
+    "heat_energy": (-100.0, 100.0),
+}
+
+VALVE_COMMAND_QOS = 1
+FORECAST_QOS = 1
+STATUS_QOS = 1
+#: the controller's last will on the status topic (a bare string, not JSON)
+STATUS_OFFLINE_PAYLOAD = b"offline"
+CommandMode = Literal["mpc", "fallback", "override", "thermostat", "test"]
+COMMAND_MODES: tuple[str, ...] = get_args(CommandMode)
+
+
+class PayloadError(DataError):
+    """A message that does not follow the contract; the message names topic and field."""
+
+
+def format_ts(time_s: float) -> str:
+    """``2026-07-01T12:00:00Z`` for UTC epoch seconds (whole seconds, rounded down)."""
+    return datetime.fromtimestamp(math.floor(time_s), tz=UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def ts_seconds(stamp: datetime) -> float:
+    """UTC epoch seconds of an aware datetime."""
+    return stamp.timestamp()
+
+
+def _aware_utc(value: datetime) -> datetime:
+    if value.tzinfo is None or value.utcoffset() is None:
+        raise ValueError("timestamp needs a time zone (use Z for UTC)")
+    return value.astimezone(UTC)
+
+
+def _number(value: Any) -> Any:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError(f"expected a number, got {value!r}")
+    return value
+
+
+def _serialize_ts(value: datetime) -> str:
+    return value.astimezone(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+Timestamp = Annotated[datetime, AfterValidator(_aware_utc), PlainSerializer(_serialize_ts)]
+Number = Annotated[float, BeforeValidator(_number), Field(allow_inf_nan=False)]
+
+
+class _Payload(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class SensorReading(_Payload):
+    """``{"value": 23.4, "ts": "2026-07-01T12:00:00Z"}``"""
+
+    value: Number
+    ts: Timestamp
+
+
+class WeatherForecastPayload(_Payload):
+    """``{"ts": [...], "ambient_temperature": [...], "solar_irradiance": [...]}``, retained.
+
+    ``ts`` strictly increasing interval ends; temperature in C, irradiance in W/m2 (>= 0).
+    """
+
+    ts: list[Timestamp] = Field(min_length=1, max_length=10000)
+    ambient_temperature: list[Annotated[Number, Field(ge=-60.0, le=60.0)]]
+    solar_irradiance: list[Annotated[Number, Field(ge=0.0, le=2000.0)]]
+
+    @model_validator(mode="after")
+    def _consistent(self) -> WeatherForecastPayload:
+        n = len(self.ts)
+        for key in ("ambient_temperature", "solar_irradiance"):
+            if len(getattr(self, key)) != n:
+                raise ValueError(f"{key} has {len(getattr(self, key))} values, ts has {n}")
+        if any(b <= a for a, b in zip(self.ts, self.ts[1:], strict=False)):
+            raise ValueError("ts must be strictly increasing")
+        return self
+
+    def times_s(self) -> list[float]:
+        return [ts_seconds(t) for t in self.ts]
+
+
+class ValveCommandPayload(_Payload):
+    """``{"duty": 0.42, "period_s": 1200, "mode": "mpc", "seq": 17, "ts": .., "valid_until": ..}``
+
+    The gateway opens the valve for ``duty * period_s`` seconds at the start of each period
+    (periods aligned to multiples of ``period_s`` in UTC) until ``valid_until``.
+    """
+
+    duty: Annotated[Number, Field(ge=0.0, le=1.0)]
+    period_s: Annotated[int, Field(ge=60, le=86400, strict=True)]
+    mode: CommandMode
+    seq: Annotated[int, Field(ge=0, strict=True)]
+    ts: Timestamp
+    valid_until: Timestamp
+
+    @model_validator(mode="after")
+    def _valid_after_ts(self) -> ValveCommandPayload:
+        if self.valid_until <= self.ts:
+            raise ValueError("valid_until must be after ts")
+        return self
+
+
+class ControllerStatusPayload(BaseModel):
+    """Retained controller state; other keys (a last-cycle summary, ...) are allowed.
+
+    The last will is the bare string ``offline``; :func:`parse_controller_status` maps it to
+    ``state="offline"``.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="allow")
+
+    state: str = Field(min_length=1, max_length=64)
+    mode: str | None = None
+    reason: str | None = None
+    ts: Timestamp | None = None
+    last_cycle: dict[str, Any] | None = None
+
+
+@dataclass(frozen=True)
+class Topics:
+    """Topic names below one base, e.g. ``Topics.for_room("nest", "umar-bedroom-1")``."""
+
+    base: str
+
+    def __post_init__(self) -> None:
+        base = self.base
+        if not base or base.startswith("/") or base.endswith("/") or "//" in base:
+            raise DataError(f"MQTT base topic {base!r}: must be non-empty, without leading, "
+                            "trailing or double slashes")
+        if any(c in base for c in "+#\x00"):
+            raise DataError(f"MQTT base topic {base!r}: must not contain '+', '#' or NUL")
+
+    @classmethod
+    def for_room(cls, site: str, room: str) -> Topics:
+        """The default base ``icnn-mpc/<site>/<room>``."""
+        return cls(f"icnn-mpc/{site}/{room}")
+
+    def sensor(self, name: str) -> str:
+        if name not in SENSOR_NAMES:
+            raise DataError(f"unknown sensor {name!r}; expected one of {', '.join(SENSOR_NAMES)}")
+        return f"{self.base}/sensor/{name}"
+
+    @property
+    def sensor_wildcard(self) -> str:
+        return f"{self.base}/sensor/+"
+
+    @property
+    def forecast_weather(self) -> str:
+        return f"{self.base}/forecast/weather"
+
+    @property
+    def valve_command(self) -> str:
+        return f"{self.base}/valve/command"
+
+    @property
+    def controller_status(self) -> str:
+        return f"{self.base}/controller/status"
+
+    def sensor_name(self, topic: str) -> str | None:
+        """The sensor name of a ``<base>/sensor/<name>`` topic, or None."""
+        prefix = f"{self.base}/sensor/"
+        if topic.startswith(prefix) and topic[len(prefix):] in SENSOR_NAMES:
+            return topic[len(prefix):]
+        return None
+
+
+def command_expiry_s(period_s: float, speed: float = 1.0) -> int:
+    """MQTT 5 message expiry interval of a valve command: two periods, in wall-clock seconds."""
+    return max(1, math.ceil(2.0 * period_s / speed))
+
+
+# --------------------------------------------------------------------------------------------
+# parsing and encoding
+
+
+def _load(topic: str, payload: bytes | bytearray | str) -> Any:
+    try:
+        text = payload.decode("utf-8") if isinstance(payload, bytes | bytearray) else payload
+        return json.loads(text)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise PayloadError(f"{topic}: not JSON: {exc}") from None
+
+
+_Model = TypeVar("_Model", bound=BaseModel)
+
+
+def _validate(model: type[_Model], topic: str, data: Any) -> _Model:
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        problems = []
+        for err in exc.errors():
+            where = ".".join(str(p) for p in err["loc"]) or "payload"
+            got = "" if err["type"] == "missing" else f" (got {err.get('input')!r})"
+            problems.append(f"{where}: {err['msg']}{got}")
+        raise PayloadError(f"{topic}: " + "; ".join(problems)) from None
+
+
+def parse_sensor(name: str, payload: bytes | bytearray | str, received_s: float) -> SensorReading:
+    """A sensor message; a bare number gets ``ts`` = ``received_s`` (simulated UTC seconds)."""
+    topic = f"sensor/{name}"
+    if name not in SENSOR_RANGES:
+        raise PayloadError(f"{topic}: unknown sensor")
+    data = _load(topic, payload)
+    if isinstance(data, int | float) and not isinstance(data, bool):
+        data = {"value": data, "ts": format_ts(received_s)}
+    reading = _validate(SensorReading, topic, data)
+    lo, hi = SENSOR_RANGES[name]
+    if not lo <= reading.value <= hi:
+        raise PayloadError(f"{topic}: value: {reading.value} outside [{lo}, {hi}]")
+    return reading
+
+
+def parse_forecast(payload: bytes | bytearray | str) -> WeatherForecastPayload:
+    return _validate(WeatherForecastPayload, "forecast/weather", _load("forecast/weather", payload))
+
+
+def parse_valve_command(payload: bytes | bytearray | str) -> ValveCommandPayload:
+    return _validate(ValveCommandPayload, "valve/command", _load("valve/command", payload))
+
+
+def parse_controller_status(payload: bytes | bytearray | str) -> ControllerStatusPayload:
+    raw = payload.decode("utf-8", "replace") if isinstance(payload, bytes | bytearray) else payload
+    if raw.strip() == STATUS_OFFLINE_PAYLOAD.decode():
+        return ControllerStatusPayload(state="offline")
+    return _validate(ControllerStatusPayload, "controller/status",
+                     _load("controller/status", raw))
+
+
+def encode(payload: BaseModel) -> bytes:
+    """The JSON bytes of a payload model."""
+    return payload.model_dump_json().encode("utf-8")
+
+
+def sensor_payload(value: float, time_s: float) -> bytes:
+    return encode(SensorReading(value=value, ts=_dt(time_s)))
+
+
+def forecast_payload(
+    times_s: list[float], ambient_temperature_c: list[float], solar_irradiance_w_m2: list[float]
+) -> bytes:
+    return encode(WeatherForecastPayload(
+        ts=[_dt(t) for t in times_s],
+        ambient_temperature=ambient_temperature_c,
+        solar_irradiance=solar_irradiance_w_m2,
+    ))
+
+
+def valve_command_payload(
+    duty: float, period_s: int, mode: str, seq: int, time_s: float, valid_until_s: float
+) -> bytes:
+    command = _validate(ValveCommandPayload, "valve/command", {
+        "duty": duty, "period_s": period_s, "mode": mode, "seq": seq, "ts": _dt(time_s),
+        "valid_until": _dt(valid_until_s),
+    })
+    return encode(command)
+
+
+def _dt(time_s: float) -> datetime:
+    return datetime.fromtimestamp(math.floor(time_s), tz=UTC)

@@ -1,0 +1,395 @@
+"""The MQTT contract, the simulated clock and the simulated room as a device on a real broker."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Protocol
+
+import paho.mqtt.client as mqtt
+import pytest
+from paho.mqtt.enums import CallbackAPIVersion
+from paho.mqtt.packettypes import PacketTypes
+from paho.mqtt.properties import Properties
+
+from models.errors import ConfigError, DataError
+from models.room import RoomParameters
+from service.cli import main
+from service.clock import SimClock
+from service.simroom import SimRoomDevice, SimRoomSettings
+from service.topics import (
+    SENSOR_NAMES,
+    STATUS_OFFLINE_PAYLOAD,
+    PayloadError,
+    Topics,
+    command_expiry_s,
+    forecast_payload,
+    parse_controller_status,
+    parse_forecast,
+    parse_sensor,
+    parse_valve_command,
+    sensor_payload,
+    ts_seconds,
+    valve_command_payload,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+class Broker(Protocol):
+    """What the ``mosquitto_broker`` fixture yields."""
+
+    host: str
+    port: int
+
+
+T0 = 1782907200.0  # 2026-07-01T12:00:00Z
+
+
+# -- topics ------------------------------------------------------------------------------------
+
+
+def test_topic_names() -> None:
+    topics = Topics.for_room("nest", "umar-bedroom")
+    assert topics.base == "icnn-mpc/nest/umar-bedroom"
+    assert topics.sensor("room_temperature") == "icnn-mpc/nest/umar-bedroom/sensor/room_temperature"
+    assert topics.forecast_weather == "icnn-mpc/nest/umar-bedroom/forecast/weather"
+    assert topics.valve_command == "icnn-mpc/nest/umar-bedroom/valve/command"
+    assert topics.controller_status == "icnn-mpc/nest/umar-bedroom/controller/status"
+    assert topics.sensor_name(topics.sensor("heat_energy")) == "heat_energy"
+    assert topics.sensor_name(topics.valve_command) is None
+    for bad in ("", "/a", "a/", "a//b", "a/+/b", "a/#"):
+        with pytest.raises(DataError, match="base topic"):
+            Topics(bad)
+    with pytest.raises(DataError, match="unknown sensor 'humidity'"):
+        topics.sensor("humidity")
+    assert command_expiry_s(1200) == 2400
+    assert command_expiry_s(1200, speed=1000) == 3
+
+
+def test_sensor_payloads() -> None:
+    payload = sensor_payload(23.4, T0)
+    assert json.loads(payload) == {"value": 23.4, "ts": "2026-07-01T12:00:00Z"}
+    assert parse_sensor("room_temperature", payload, 0.0).value == 23.4
+    bare = parse_sensor("heat_energy", b"-0.012", T0 + 5)
+    assert bare.value == -0.012 and ts_seconds(bare.ts) == T0 + 5
+    for bad, message in [
+        (b'{"value": NaN, "ts": "2026-07-01T12:00:00Z"}', "finite"),
+        (b'{"value": 23, "ts": "2026-07-01T12:00:00"}', "time zone"),
+        (b'{"value": 23, "ts": "noon"}', "ts"),
+        (b'{"value": "23", "ts": "2026-07-01T12:00:00Z"}', "expected a number"),
+        (b'{"value": 23, "ts": "2026-07-01T12:00:00Z", "unit": "C"}', "unit"),
+        (b"\xff", "not JSON"),
+        (b"[]", "payload"),
+    ]:
+        with pytest.raises(PayloadError, match=message):
+            parse_sensor("room_temperature", bad, T0)
+    with pytest.raises(PayloadError, match=r"sensor/solar_irradiance: value: -5\.0 outside"):
+        parse_sensor("solar_irradiance", b"-5", T0)
+
+
+def test_forecast_and_command_payloads() -> None:
+    times = [T0 + 1200 * k for k in range(1, 4)]
+    forecast = parse_forecast(forecast_payload(times, [20.0, 21.0, 22.0], [0.0, 10.0, 20.0]))
+    assert forecast.times_s() == times
+    for bad, message in [
+        ({"ts": ["2026-07-01T12:20:00Z"], "ambient_temperature": [1, 2],
+          "solar_irradiance": [0]}, "ambient_temperature has 2 values"),
+        ({"ts": ["2026-07-01T12:20:00Z", "2026-07-01T12:00:00Z"], "ambient_temperature": [1, 2],
+          "solar_irradiance": [0, 0]}, "strictly increasing"),
+        ({"ts": ["2026-07-01T12:20:00Z"], "ambient_temperature": [1],
+          "solar_irradiance": [-3]}, "solar_irradiance.0"),
+    ]:
+        with pytest.raises(PayloadError, match=message):
+            parse_forecast(json.dumps(bad))
+    command = valve_command_payload(0.42, 1200, "mpc", 17, T0, T0 + 2400)
+    assert json.loads(command) == {"duty": 0.42, "period_s": 1200, "mode": "mpc", "seq": 17,
+                                   "ts": "2026-07-01T12:00:00Z",
+                                   "valid_until": "2026-07-01T12:40:00Z"}
+    assert parse_valve_command(command).duty == 0.42
+    for text, message in [
+        (command.replace(b"0.42", b"NaN"), "duty"),
+        (command.replace(b"0.42", b"1.01"), "duty"),
+        (command.replace(b"0.42", b"true"), "duty"),
+        (command.replace(b"1200", b"20"), "period_s"),
+        (command.replace(b"17", b"-1"), "seq"),
+        (command.replace(b"12:40", b"11:40"), "valid_until must be after ts"),
+        (b'{"duty": 0.5}', "period_s: Field required"),
+    ]:
+        with pytest.raises(PayloadError, match=message):
+            parse_valve_command(text)
+
+
+def test_controller_status_and_last_will() -> None:
+    assert parse_controller_status(STATUS_OFFLINE_PAYLOAD).state == "offline"
+    status = parse_controller_status(b'{"state": "running", "mode": "mpc", "cycles": 3}')
+    assert status.state == "running" and status.model_extra == {"cycles": 3}
+    with pytest.raises(PayloadError, match="state"):
+        parse_controller_status(b'{"mode": "mpc"}')
+
+
+# -- clock -------------------------------------------------------------------------------------
+
+
+@dataclass
+class FakeWall:
+    now: float
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_clock_anchor_rounds_down_to_the_minute_and_is_shared() -> None:
+    wall = FakeWall(1_700_000_005.0)
+    a = SimClock.create("2021-07-01T00:00:00Z", speed=60.0, wall_time=wall)
+    assert a.anchor_wall_s == 1_699_999_980.0
+    wall.now += 30.0  # a second process, started later in the same minute
+    b = SimClock.create("2021-07-01T00:00:00Z", speed=60.0, wall_time=wall)
+    assert a.now_s() == b.now_s() == 1625097600.0 + 60.0 * 55.0
+    c = SimClock.create("2021-07-01T00:00:00Z", 60.0, "2023-11-14T22:13:00Z", wall_time=wall)
+    assert c.anchor_wall_s == 1_699_999_980.0
+    real = SimClock.create(wall_time=wall)
+    assert real.now_s() == pytest.approx(wall.now)
+    assert a.wall_for(a.now_s() + 600.0) == pytest.approx(wall.now + 10.0)
+
+
+def test_clock_errors_and_sleep() -> None:
+    with pytest.raises(ConfigError, match="speed"):
+        SimClock(0.0, speed=0.0)
+    with pytest.raises(ConfigError, match="--clock-start"):
+        SimClock.create("yesterday")
+    clock = SimClock(start_s=T0, speed=1000.0, anchor_wall_s=time.time())
+    started = time.monotonic()
+    assert clock.sleep_until(clock.now_s() + 50.0)  # 50 simulated seconds: 50 ms
+    assert 0.03 < time.monotonic() - started < 1.0
+    stop = threading.Event()
+    stop.set()
+    assert not clock.sleep_until(clock.now_s() + 1e6, stop)
+
+
+# -- the device on a real broker ---------------------------------------------------------------
+
+SPEED = 1800.0
+
+
+@dataclass
+class Recorder:
+    """Subscribes to a base topic and keeps every message with its arrival."""
+
+    broker: Broker
+    base: str
+    messages: list[tuple[str, bytes, bool]] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def __post_init__(self) -> None:
+        self.client = mqtt.Client(callback_api_version=CallbackAPIVersion.VERSION2,
+                                  protocol=mqtt.MQTTv5)
+        subscribed = threading.Event()
+        self.client.on_message = self._on_message
+        self.client.on_subscribe = lambda *args: subscribed.set()
+        self.client.connect(self.broker.host, self.broker.port)
+        self.client.loop_start()
+        self.client.subscribe(f"{self.base}/#", qos=1)
+        assert subscribed.wait(5.0)
+
+    def _on_message(self, client: mqtt.Client, userdata: object, message: mqtt.MQTTMessage) -> None:
+        with self.lock:
+            self.messages.append((message.topic, bytes(message.payload), bool(message.retain)))
+
+    def sensor(self, name: str) -> list[tuple[float, float]]:
+        """(end of interval, value) of every message of one sensor so far."""
+        topic = f"{self.base}/sensor/{name}"
+        with self.lock:
+            found = [p for t, p, _ in self.messages if t == topic]
+        readings = [parse_sensor(name, p, 0.0) for p in found]
+        return [(ts_seconds(r.ts), r.value) for r in readings]
+
+    def energy_by_minute(self) -> dict[float, float]:
+        """heat_energy by the start of its minute."""
+        return {ts - 60.0: v for ts, v in self.sensor("heat_energy")}
+
+    def publish(self, payload: bytes, *, expiry_s: int | None = None, retain: bool = True) -> None:
+        properties = None
+        if expiry_s is not None:
+            properties = Properties(PacketTypes.PUBLISH)
+            properties.MessageExpiryInterval = expiry_s
+        info = self.client.publish(f"{self.base}/valve/command", payload, qos=1, retain=retain,
+                                   properties=properties)
+        info.wait_for_publish(5.0)
+
+    def close(self) -> None:
+        clear = self.client.publish(f"{self.base}/valve/command", b"", qos=1, retain=True)
+        clear.wait_for_publish(5.0)
+        self.client.loop_stop()
+        self.client.disconnect()
+
+
+def _wait(predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.02)
+
+
+@pytest.fixture
+def running_device(
+    mosquitto_broker: Broker, request: pytest.FixtureRequest
+) -> Iterator[tuple[SimRoomDevice, Recorder]]:
+    base = f"test/simroom/{request.node.name}"
+    recorder = Recorder(mosquitto_broker, base)
+    clock = SimClock(start_s=T0 - 2 * 3600, speed=SPEED, anchor_wall_s=time.time())  # 12:00 local
+    device = SimRoomDevice(
+        SimRoomSettings(host=mosquitto_broker.host, port=mosquitto_broker.port, base=base,
+                        warmup_days=0.0),
+        clock,
+        params=replace(RoomParameters(), mode="cooling", initial_temperature_c=27.0),
+    )
+    stop = threading.Event()
+    errors: list[BaseException] = []
+
+    def target() -> None:
+        try:
+            device.run(stop)
+        except BaseException as exc:  # surfaced in the test
+            errors.append(exc)
+
+    thread = threading.Thread(target=target, daemon=True)
+    thread.start()
+    try:
+        yield device, recorder
+    finally:
+        stop.set()
+        thread.join(10.0)
+        recorder.close()
+    assert not thread.is_alive()
+    assert not errors, errors
+
+
+@pytest.mark.broker
+def test_device_publishes_sensors_and_forecast(
+    running_device: tuple[SimRoomDevice, Recorder],
+) -> None:
+    device, recorder = running_device
+    _wait(lambda: all(len(recorder.sensor(n)) >= 3 for n in SENSOR_NAMES), 10.0, "sensors")
+    now = device.clock.now_s()
+    for name in SENSOR_NAMES:
+        stamps = [ts for ts, _ in recorder.sensor(name)]
+        assert all(ts % 60 == 0 for ts in stamps)
+        assert all(b - a == 60 for a, b in itertools.pairwise(stamps))
+        assert now - 600 < stamps[-1] <= now + 60  # in the simulated time base
+    forecasts = [p for t, p, _ in recorder.messages if t.endswith("/forecast/weather")]
+    assert forecasts
+    forecast = parse_forecast(forecasts[0])
+    times = forecast.times_s()
+    assert len(times) >= 72 and times[1] - times[0] == 1200 and times[0] % 1200 == 0
+    assert times[-1] - times[0] >= 24 * 3600
+    # before any command the thermostat cools the warm room at full power
+    assert all(v < 0 for v in recorder.energy_by_minute().values())
+
+
+@pytest.mark.broker
+def test_device_executes_commands_and_falls_back(
+    running_device: tuple[SimRoomDevice, Recorder],
+) -> None:
+    device, recorder = running_device
+    clock = device.clock
+    _wait(lambda: len(recorder.energy_by_minute()) >= 2, 10.0, "first minutes")
+
+    # a valid duty of 0.25: five of every twenty minutes open, exactly
+    sent = clock.now_s()
+    recorder.publish(valve_command_payload(0.25, 1200, "test", 1, sent, sent + 7200),
+                     expiry_s=command_expiry_s(1200, SPEED))
+    period = (math.floor((sent + 60) / 1200) + 1) * 1200
+    _wait(lambda: period + 1200 - 60 in recorder.energy_by_minute(), 10.0, "a full period")
+    energy = recorder.energy_by_minute()
+    minutes = [energy[period + 60 * k] for k in range(20)]
+    assert all(e < 0 for e in minutes[:5]), minutes
+    assert all(e == 0.0 for e in minutes[5:]), minutes
+
+    # expired, malformed, NaN, out-of-range and stale commands are refused; the device lives on
+    now = clock.now_s()
+    recorder.publish(valve_command_payload(1.0, 1200, "test", 2, now - 1200, now - 600),
+                     retain=False)
+    for bad in (b"not json", b'{"duty": NaN, "period_s": 1200}', b"",
+                valve_command_payload(0.5, 1200, "test", 3, now, now + 600).replace(b"0.5", b"7"),
+                valve_command_payload(0.5, 1200, "test", 4, now, now + 600)
+                .replace(b"1200", b"1200.5")):
+        recorder.publish(bad, retain=False)
+    recorder.publish(valve_command_payload(0.9, 1200, "test", 5, sent - 300, now + 600),
+                     retain=False)
+    _wait(lambda: device.counters().commands_stale >= 1, 5.0, "the stale command (sent last)")
+    counters = device.counters()
+    assert counters.commands_expired == 1
+    assert counters.commands_rejected == 5
+    assert counters.commands_stale == 1
+    assert counters.commands_accepted == 1
+
+    # a closed valve until valid_until, then the thermostat takes over (the room is warm)
+    sent = clock.now_s()
+    until = sent + 1500
+    recorder.publish(valve_command_payload(0.0, 1200, "test", 6, sent, until), expiry_s=600)
+    _wait(lambda: max(recorder.energy_by_minute()) >= until + 300, 10.0, "expiry of valid_until")
+    energy = recorder.energy_by_minute()
+    held = [e for t, e in energy.items() if sent + 120 <= t < until - 60]
+    after = [e for t, e in energy.items() if t >= until]
+    assert held and all(e == 0.0 for e in held)
+    assert after and all(e < 0 for e in after)
+
+    # MQTT message expiry (wall-clock seconds) ends a command too: 1 s = 1800 simulated s
+    sent = clock.now_s()
+    recorder.publish(valve_command_payload(0.0, 1200, "test", 7, sent, sent + 36000), expiry_s=1)
+    _wait(lambda: max(recorder.energy_by_minute()) >= sent + 1800 + 300, 10.0, "message expiry")
+    energy = recorder.energy_by_minute()
+    held = [e for t, e in energy.items() if sent + 120 <= t < sent + 1500]
+    after = [e for t, e in energy.items() if t >= sent + 1800 + 60]
+    assert held and all(e == 0.0 for e in held)
+    assert after and all(e < 0 for e in after)
+    assert device.counters().commands_accepted == 3
+
+
+@pytest.mark.broker
+def test_sim_room_command_stops_cleanly_on_sigterm(mosquitto_broker: Broker) -> None:
+    base = "test/simroom/cli"
+    recorder = Recorder(mosquitto_broker, base)
+    process = subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "sim-room", "--host", mosquitto_broker.host,
+         "--port", str(mosquitto_broker.port), "--base", base, "--speed", "600",
+         "--clock-start", "2021-07-01T10:00:00Z", "--warmup-days", "0"],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+    )
+    try:
+        _wait(lambda: len(recorder.sensor("room_temperature")) >= 1, 20.0, "a sensor message")
+        process.send_signal(signal.SIGTERM)
+        output, _ = process.communicate(timeout=10)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+        recorder.close()
+    assert process.returncode == 0, output.decode()
+    assert b"received SIGTERM" in output
+
+
+def test_sim_room_command_reports_an_unreachable_broker(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    rc = main(["sim-room", "--port", str(port), "--warmup-days", "0"])
+    assert rc == 2
+    assert f"127.0.0.1:{port}" in capsys.readouterr().err
