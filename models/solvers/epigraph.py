@@ -206,7 +206,7 @@ class EpigraphQP:
         )
 
 
-def snap_to_bounds(problem: MPCProblem, u: Array, relative: float = 1e-5) -> Array:
+def snap_to_bounds(problem: MPCProblem, u: Array, relative: float = 1e-4) -> Array:
     """Move inputs within ``relative`` of the box's width onto its bound, if that costs nothing.
 
     An interior-point solution never reaches a bound exactly: "no heat" comes back as -5e-7 kWh.

@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from models.comfort import ComfortBand
 from models.mpc import MPCSettings
 from models.rollout import Horizon
@@ -46,6 +48,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
         help="steps per model, e.g. '20:3,180:2' (default: 3 x 20 min + 2 x 180 min)",
     )
     p.add_argument("--mode", choices=["cooling", "heating"], default="cooling")
+    p.add_argument(
+        "--max-heat-kwh",
+        type=float,
+        default=None,
+        help="panel capacity per 20-minute period, kWh (default: the largest delivered in the "
+        "data in the mode's direction, so that the models are not asked to extrapolate)",
+    )
     p.add_argument("--time-limit", type=float, default=10.0, help="seconds per solve")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(handler=run)
@@ -84,7 +93,16 @@ def run(args: argparse.Namespace) -> int:
     horizon = _horizon(args.model, args.steps)
     grid = load_base_grid(args.data).grid
     comfort = ComfortBand()
-    settings = MPCSettings(mode=args.mode, time_limit_s=args.time_limit)
+    max_heat = args.max_heat_kwh
+    if max_heat is None:
+        heat = grid.heat_energy_kwh[np.isfinite(grid.heat_energy_kwh)]
+        delivered = -heat.min(initial=0.0) if args.mode == "cooling" else heat.max(initial=0.0)
+        if not delivered > 0:
+            raise CommandError(
+                f"the data holds no {args.mode} energy; give the capacity with --max-heat-kwh"
+            )
+        max_heat = float(delivered)
+    settings = MPCSettings(mode=args.mode, time_limit_s=args.time_limit, max_heat_kwh=max_heat)
     cases = select_cases(grid, horizon, comfort, settings, args.cases, args.seed)
     print(
         f"bench-solver: {len(cases)} cases ({sum(c.binding for c in cases)} where the band binds "
@@ -103,6 +121,7 @@ def run(args: argparse.Namespace) -> int:
         for s in horizon.steps
     ]
     document["mode"] = args.mode
+    document["max_heat_kwh"] = max_heat
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(document, indent=2) + "\n")
