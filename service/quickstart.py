@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         "data": str(data),
         "models": {str(k): str(v) for k, v in models.items()},
         "metrics": {
-            str(k): json.loads(v.read_text()).get("metadata", {}).get("metrics")
+            str(k): json.loads(v.read_text()).get("metrics")
             for k, v in models.items()
         },
         "bench": json.loads(bench.read_text())["solvers"],
