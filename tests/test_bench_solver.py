@@ -6,10 +6,11 @@ import json
 from pathlib import Path
 
 import numpy as np
-from mpc_cases import random_network
 
 from models.artifact import save
 from service.cli import main
+
+from mpc_cases import random_network
 
 
 def test_bench_solver_writes_the_documented_figures(tmp_path: Path) -> None:

@@ -6,12 +6,13 @@ import itertools
 
 import numpy as np
 import pytest
-from mpc_cases import T0_S, banded_problem, horizon, random_network, window
 
 from models.comfort import ComfortBand
 from models.mpc import MPCProblem, MPCSettings, MPCSolution, SolveStatus
 from models.rollout import Horizon, RolloutWindow, rollout
 from models.solvers import SOLVERS, solve
+
+from mpc_cases import T0_S, banded_problem, horizon, random_network, window
 
 COOLING = MPCSettings(mode="cooling", time_limit_s=30.0)
 HEATING = MPCSettings(mode="heating", time_limit_s=30.0)
