@@ -178,10 +178,13 @@ def interval_means(values: Array, starts: NDArray[np.int64], periods: int) -> Ar
 
     values : shape (..., n) of an interval signal; starts : shape (b,) indices; returns (..., b).
     """
-    cumulative = np.concatenate(
-        [np.zeros((*values.shape[:-1], 1)), np.cumsum(values, axis=-1)], axis=-1
-    )
-    return (cumulative[..., starts + periods] - cumulative[..., starts]) / periods
+    # NaN must not enter the running sum, or it would poison every later window
+    missing = ~np.isfinite(values)
+    zero = np.zeros((*values.shape[:-1], 1))
+    cumulative = np.concatenate([zero, np.cumsum(np.where(missing, 0.0, values), axis=-1)], -1)
+    n_missing = np.concatenate([zero, np.cumsum(missing, axis=-1)], axis=-1)
+    means = (cumulative[..., starts + periods] - cumulative[..., starts]) / periods
+    return np.where(n_missing[..., starts + periods] > n_missing[..., starts], np.nan, means)
 
 
 @dataclass(frozen=True)
