@@ -11,9 +11,12 @@ quickstart: setup
 
 lint:
 	.venv/bin/ruff check .
+	.venv/bin/mypy
 
-# Tests: install (with test tools), lint, then the whole suite. pytest starts its own mosquitto.
+# Tests: install (with test tools), lint and type-check, then the whole suite. pytest starts its
+# own mosquitto on a free port.
 test:
 	deploy/setup.sh --dev
 	.venv/bin/ruff check .
+	.venv/bin/mypy
 	.venv/bin/python -m pytest -q

@@ -71,7 +71,8 @@ class ComfortBand:
             ]
         )
         local_s = flat + offsets[inverse]
-        return (np.mod(local_s, 86400.0) / 3600.0).reshape(t.shape)
+        hours: NDArray[np.float64] = (np.mod(local_s, 86400.0) / 3600.0).reshape(t.shape)
+        return hours
 
     def bounds(self, time_s: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(lower_c, upper_c) at UTC epoch seconds ``time_s``; both arrays of its shape."""

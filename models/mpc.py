@@ -150,7 +150,8 @@ class MPCProblem:
     @cached_property
     def expressions(self) -> Array:
         """Feature expressions of every step, shape (S, 11, 1 + 2 S); see rollout."""
-        return feature_expressions(self.horizon, self.window)[0]
+        expressions: Array = feature_expressions(self.horizon, self.window)[0]
+        return expressions
 
     @cached_property
     def stacks(self) -> tuple[AffineStack, ...]:
@@ -164,7 +165,10 @@ class MPCProblem:
     def _features(self, s: int, delta: Array, u: Array) -> Array:
         e = self.expressions[s]
         n = self.n_steps
-        return e[:, 0] + e[:, 1 : 1 + n] @ delta + e[:, 1 + n :] @ (self.step_periods * u)
+        features: Array = (
+            e[:, 0] + e[:, 1 : 1 + n] @ delta + e[:, 1 + n :] @ (self.step_periods * u)
+        )
+        return features
 
     def rollout(self, u_kwh: Array) -> Array:
         """True predicted room temperature at the end of each step, shape (S,), C."""

@@ -285,7 +285,8 @@ def valid_starts(grid: BaseGrid, horizon: Horizon, stride: int = 1) -> NDArray[n
         & np.all(np.isfinite(heat), axis=1)
         & np.all(np.isfinite(temp), axis=1)
     )
-    return candidates[ok]
+    valid: NDArray[np.int64] = candidates[ok]
+    return valid
 
 
 def multi_step_mse(

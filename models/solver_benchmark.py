@@ -69,9 +69,12 @@ def _in_season(
     begin = np.maximum(starts - day, 0)
     positive = np.concatenate([[0.0], np.cumsum(np.maximum(heat, 0.0))])
     negative = np.concatenate([[0.0], np.cumsum(np.minimum(heat, 0.0))])
-    if settings.mode == "cooling":
-        return (positive[starts] - positive[begin]) <= 0.0
-    return (negative[starts] - negative[begin]) >= 0.0
+    in_season: NDArray[np.bool_] = (
+        (positive[starts] - positive[begin]) <= 0.0
+        if settings.mode == "cooling"
+        else (negative[starts] - negative[begin]) >= 0.0
+    )
+    return in_season
 
 
 def _problem(

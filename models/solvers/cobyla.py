@@ -35,7 +35,7 @@ def solve_cobyla(
     weights_u = problem.step_periods * st.input_weight
     weights_e = problem.step_periods * st.slack_weight
     linear_e = problem.step_periods * st.slack_linear_weight
-    last = {"x": None}
+    last: dict[str, Array | None] = {"x": None}
 
     def objective(x: Array) -> float:
         if time.perf_counter() > deadline:

@@ -5,9 +5,11 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import NDArray
 
 from models.comfort import ComfortBand
 from models.mpc import MPCSettings
@@ -131,7 +133,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _plot(times: dict[str, object], path: Path) -> None:
+def _plot(times: Mapping[str, NDArray[np.float64]], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
