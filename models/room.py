@@ -24,6 +24,9 @@ Heat flows into the bedroom, in W (positive into the room):
 Integration: explicit Euler with ``substeps`` per minute. Every flow is evaluated once per sub-step
 and both added to the nodes and booked in the :class:`EnergyLedger`, so the energy balance
 ``stored change = panel + solar + internal - to_outside - to_neighbor`` holds to rounding.
+Explicit Euler is only stable while no node's sub-step is longer than its time constant (its
+capacity over the sum of the conductances acting on it, with the valve fully open and the
+neighbour's conditioning unsaturated); :class:`RoomParameters` refuses fewer ``substeps``.
 
 Supply mode (``mode = "auto"``): a central change-over on the running mean of the ambient
 temperature (first-order filter, ``changeover_time_constant_h``): to cooling when the mean rises
@@ -41,7 +44,8 @@ keeps it too.
 
 Pulse-width modulation: periods are aligned to multiples of ``period_s`` in UTC epoch time (for
 1200 s: :00, :20 and :40 of every hour), and the valve is open for the first ``duty * period_s``
-seconds of every period. A new duty applies at once to the rest of the current period.
+seconds of every period. A new duty applies at once to the rest of the current period. A duty
+below 0 counts as 0 and one above 1 as 1; a NaN duty is refused (ValueError), never read as open.
 """
 
 from __future__ import annotations
@@ -142,6 +146,26 @@ class RoomParameters:
         if self.neighbor_setpoint_heating_c > self.neighbor_setpoint_cooling_c:
             raise ConfigError("room parameter 'neighbor_setpoint_heating_c' must not exceed "
                               "'neighbor_setpoint_cooling_c'")
+        self._check_substeps()
+
+    def _check_substeps(self) -> None:
+        """Refuse a sub-step longer than a node's time constant (explicit Euler would diverge)."""
+        dt_s = STEP_S / self.substeps
+        nodes = (
+            ("air", self.air_capacity_j_k, self.air_to_outside_w_k + self.air_to_mass_w_k
+             + self.air_to_neighbor_w_k + self.panel_conductance_w_k),
+            ("mass", self.mass_capacity_j_k, self.air_to_mass_w_k + self.mass_to_outside_w_k),
+            ("neighbor", self.neighbor_capacity_j_k, self.air_to_neighbor_w_k
+             + self.neighbor_to_outside_w_k + self.neighbor_conditioning_w_k),
+        )
+        for node, capacity_j_k, conductance_w_k in nodes:
+            if dt_s * conductance_w_k > capacity_j_k:
+                needed = math.ceil(STEP_S * conductance_w_k / capacity_j_k)
+                raise ConfigError(
+                    f"room parameter 'substeps' = {self.substeps}: a sub-step of {dt_s:g} s is "
+                    f"longer than the {capacity_j_k / conductance_w_k:.3g} s time constant of the "
+                    f"{node} node, so explicit Euler diverges; need substeps >= {needed}"
+                )
 
     @classmethod
     def from_mapping(cls, data: dict[str, Any], source: str = "room parameters") -> RoomParameters:
@@ -459,7 +483,6 @@ class Room:
         ledger[4] += neighbor_j
         return RoomMeasurement(time_s + STEP_S, air, nb, t_amb, ghi, panel_j / 3.6e6, mode, f)
 
-
     def _change_over(self, mode: SupplyMode, ambient_c: float) -> None:
         """Update the running mean with this step's ambient temperature; set the next mode."""
         p = self.params
@@ -600,9 +623,19 @@ def pwm_open_fraction(duty: float, period_s: int, start_s: float, end_s: float) 
 
     Periods start at multiples of ``period_s`` (UTC epoch seconds); in each the valve is open
     during [p, p + duty * period_s). Exact for any interval: duty 0.25 over a 1200 s period opens
-    the minutes :00 to :05, :20 to :25 and :40 to :45 fully and no others.
+    the minutes :00 to :05, :20 to :25 and :40 to :45 fully and no others. A duty below 0 counts
+    as 0, above 1 as 1.
+
+    Raises
+    ------
+    ValueError
+        NaN duty, a period that is not positive and finite, or an empty or non-finite interval.
     """
-    if end_s <= start_s:
+    if math.isnan(duty):
+        raise ValueError("pwm: duty is NaN")
+    if not (math.isfinite(period_s) and period_s > 0):
+        raise ValueError(f"pwm: period_s must be positive and finite, got {period_s!r}")
+    if not (math.isfinite(start_s) and math.isfinite(end_s) and end_s > start_s):
         raise ValueError(f"pwm: empty interval [{start_s}, {end_s})")
     if duty <= 0.0:
         return 0.0

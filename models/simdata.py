@@ -7,7 +7,7 @@ its columns are:
 - ``room_temperature``, ``neighbor_temperature``, ``ambient_temperature``: readings at the end of
   the interval, C (ambient: the weather's temperature at that instant, linear between minutes);
 - ``solar_irradiance``: mean over the interval, W/m2 global horizontal (ambient and irradiance as
-  :func:`models.weather.perfect_forecast` forecasts them);
+  :func:`models.forecast.perfect_forecast` forecasts them);
 - ``heat_energy``: kWh delivered by the panels in the interval, negative when cooling.
 
 Valve operation, minute by minute: the thermostat (the room's standard operation) unless an
@@ -55,12 +55,12 @@ from models.room import (
 from models.weather import (
     WeatherSeries,
     format_utc,
-    read_weather,
     resample,
-    synthetic_weather,
     temperature_at,
     weather_for_period,
 )
+from models.weather_files import read_weather
+from models.weather_synthetic import synthetic_weather
 
 log = logging.getLogger(__name__)
 
@@ -563,7 +563,7 @@ def weather_for_simulation(
 
     With a file: read it (CSV or EPW), map the period onto it by the rule of
     :func:`models.weather.weather_for_period` and resample to 1 minute. Without: synthetic
-    weather of ``seed`` (:func:`models.weather.synthetic_weather`).
+    weather of ``seed`` (:func:`models.weather_synthetic.synthetic_weather`).
     """
     if path is None:
         days = (end_s - start_s) / 86400.0

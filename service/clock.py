@@ -81,8 +81,14 @@ class SimClock:
         return self.anchor_wall_s + (sim_time_s - self.start_s) / self.speed
 
     def sleep_until(self, sim_time_s: float, stop: threading.Event | None = None) -> bool:
-        """Block until simulated time reaches ``sim_time_s``; False if ``stop`` was set first."""
+        """Block until simulated time reaches ``sim_time_s``; False if ``stop`` is set.
+
+        ``stop`` is looked at before the time, so a caller that runs behind the clock (every
+        target already past) still stops when asked.
+        """
         while True:
+            if stop is not None and stop.is_set():
+                return False
             remaining = self.wall_for(sim_time_s) - self.wall_time()
             if remaining <= 0.0:
                 return True

@@ -9,13 +9,17 @@ Once per simulated minute the device
 2. turns the command into the open share of the minute by :func:`models.room.pwm_open_fraction`
    (periods aligned to multiples of ``period_s``, open during the first ``duty * period_s``);
 3. steps the :class:`~models.room.Room` and, every ``publish_interval_s``, publishes the five
-   sensors stamped with the end of the interval (``heat_energy``: kWh over the interval);
+   sensors stamped with the end of the interval (``heat_energy``: kWh over the interval); a first
+   interval that began before the device started is incomplete and not published;
 4. every ``forecast_interval_s`` publishes the retained weather forecast (``forecast_horizon_s``,
    25 h by default, at 20-minute steps, so at least 24 h are always ahead).
 
-Malformed, non-finite or out-of-range commands, commands already expired on arrival and commands
-older than the one held are logged and counted, never executed. All timestamps are in the
-simulated time base of :mod:`service.clock`.
+Malformed, non-finite or out-of-range commands, commands already expired on arrival and stale
+commands are logged and counted, never executed. Commands are ordered by ``(ts, seq)``: one whose
+pair is not greater than the held command's is stale (an older ``ts``; the same ``ts`` and a seq
+not above the held one, which also covers a re-delivered retained command). A newer ``ts`` wins
+whatever its ``seq``, so a restarted controller that counts from 0 again is obeyed. All
+timestamps are in the simulated time base of :mod:`service.clock`.
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ from paho.mqtt.properties import Properties
 
 from models.comfort import ComfortBand
 from models.errors import ConfigError, DataError
+from models.forecast import ForecastError, perfect_forecast
 from models.room import (
     STEP_S,
     Room,
@@ -45,15 +50,9 @@ from models.room import (
     WeatherSample,
 )
 from models.simdata import DisturbanceProcess, Disturbances, SensorFaults
-from models.weather import (
-    ForecastError,
-    WeatherSeries,
-    perfect_forecast,
-    read_weather,
-    resample,
-    synthetic_weather,
-    weather_for_period,
-)
+from models.weather import WeatherSeries, resample, weather_for_period
+from models.weather_files import read_weather
+from models.weather_synthetic import synthetic_weather
 from service.clock import SimClock
 from service.topics import (
     FORECAST_QOS,
@@ -62,6 +61,7 @@ from service.topics import (
     PayloadError,
     Topics,
     forecast_payload,
+    format_ts,
     parse_valve_command,
     sensor_payload,
     ts_seconds,
@@ -283,8 +283,10 @@ class SimRoomDevice:
                             payload.ts)
                 self._counters.commands_rejected += 1
                 return
-            if self._held is not None and ts_s < self._held.ts_s:
-                log.warning("ignored valve command seq %d: older than the one held", payload.seq)
+            held = self._held
+            if held is not None and (ts_s, payload.seq) <= (held.ts_s, held.seq):
+                log.warning("ignored valve command seq %d of %s: not newer than the one held "
+                            "(seq %d)", payload.seq, payload.ts, held.seq)
                 self._counters.commands_stale += 1
                 return
             command = ValveCommand(float(payload.duty), payload.period_s, valid_until_s)
@@ -379,12 +381,16 @@ class SimRoomDevice:
                 else:
                     self._counters.minutes_fallback += 1
             if t % s.publish_interval_s == 0:
-                # ambient at the instant t, as in the measurement table and the forecast
-                ambient_c = 0.5 * (sample.ambient_temperature_c
-                                   + self.weather.sample(t).ambient_temperature_c)
-                values = (m.room_temperature_c, m.neighbor_temperature_c, ambient_c,
-                          sun_sum / minutes, energy_kwh)
-                self._publish_sensors(client, faults, t, values)
+                if minutes * STEP_S == s.publish_interval_s:
+                    # ambient at the instant t, as in the measurement table and the forecast
+                    ambient_c = 0.5 * (sample.ambient_temperature_c
+                                       + self.weather.sample(t).ambient_temperature_c)
+                    values = (m.room_temperature_c, m.neighbor_temperature_c, ambient_c,
+                              sun_sum / minutes, energy_kwh)
+                    self._publish_sensors(client, faults, t, values)
+                else:  # the device started inside this interval: its sums are partial
+                    log.info("sensor interval ending %s covers %d of its %d minutes: not "
+                             "published", format_ts(t), minutes, s.publish_interval_s // STEP_S)
                 energy_kwh = sun_sum = 0.0
                 minutes = 0
             if t % s.forecast_interval_s == 0:

@@ -89,10 +89,26 @@ def ts_seconds(stamp: datetime) -> float:
     return stamp.timestamp()
 
 
+def _iso_text(value: Any) -> Any:
+    """Only ISO 8601 text (or a datetime, from this process): no epoch numbers, whose unit
+    (seconds or milliseconds) pydantic would guess."""
+    if isinstance(value, datetime):
+        return value
+    if not isinstance(value, str):
+        raise ValueError(f"expected an ISO 8601 timestamp string, got {value!r}")
+    try:
+        return datetime.fromisoformat(value)
+    except ValueError:
+        raise ValueError(f"not an ISO 8601 timestamp: {value!r}") from None
+
+
 def _aware_utc(value: datetime) -> datetime:
     if value.tzinfo is None or value.utcoffset() is None:
         raise ValueError("timestamp needs a time zone (use Z for UTC)")
-    return value.astimezone(UTC)
+    try:
+        return value.astimezone(UTC)
+    except OverflowError:  # 0001-01-01 east of UTC, 9999-12-31 west of it
+        raise ValueError("timestamp out of range") from None
 
 
 def _number(value: Any) -> Any:
@@ -105,7 +121,9 @@ def _serialize_ts(value: datetime) -> str:
     return value.astimezone(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
 
 
-Timestamp = Annotated[datetime, AfterValidator(_aware_utc), PlainSerializer(_serialize_ts)]
+Timestamp = Annotated[
+    datetime, BeforeValidator(_iso_text), AfterValidator(_aware_utc), PlainSerializer(_serialize_ts)
+]
 Number = Annotated[float, BeforeValidator(_number), Field(allow_inf_nan=False)]
 
 
@@ -242,7 +260,9 @@ def _load(topic: str, payload: bytes | bytearray | str) -> Any:
     try:
         text = payload.decode("utf-8") if isinstance(payload, bytes | bytearray) else payload
         return json.loads(text)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+    # ValueError: besides JSONDecodeError, an integer of more than 4300 digits;
+    # RecursionError: arrays or objects nested too deep
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
         raise PayloadError(f"{topic}: not JSON: {exc}") from None
 
 

@@ -23,7 +23,9 @@ from models.room import (
     WeatherSample,
     pwm_open_fraction,
 )
-from models.weather import parse_utc, read_weather, synthetic_weather
+from models.weather import parse_utc
+from models.weather_files import read_weather
+from models.weather_synthetic import synthetic_weather
 
 REPO = Path(__file__).resolve().parents[1]
 WEATHER_DIR = REPO.parent / "shared" / "data" / "weather"
@@ -59,6 +61,22 @@ def test_energy_balance_is_exact_to_rounding(mode: str) -> None:
     assert metered_kwh * 3.6e6 == pytest.approx(ledger.panel_j, rel=1e-12)
     assert (ledger.panel_j < 0) == (mode == "cooling")
     assert ledger.solar_j > 0 and ledger.internal_j > 0
+
+
+def test_too_few_substeps_for_a_fast_node_are_refused() -> None:
+    # 1 kJ/K of air against 271 W/K (outside, mass, neighbour, open panel): a 3.7 s time
+    # constant, so four 15 s Euler steps per minute diverge
+    with pytest.raises(ConfigError, match=r"'substeps' = 4.*air node.*substeps >= 17"):
+        RoomParameters(air_capacity_j_k=1e3)
+    with pytest.raises(ConfigError, match=r"neighbor node"):
+        RoomParameters(neighbor_capacity_j_k=1e4, neighbor_conditioning_w_k=1e5)
+    with pytest.raises(ConfigError, match="room file"):
+        RoomParameters.from_mapping({"air_capacity_j_k": 1e3}, source="room file x.toml")
+    room = Room(RoomParameters(air_capacity_j_k=1e3, substeps=17, mode="cooling"))
+    t0 = parse_utc("2021-07-01T10:00:00Z")
+    temps = [room.step(1.0, WeatherSample(30.0, 500.0), t0 + 60 * k).room_temperature_c
+             for k in range(240)]
+    assert all(18.0 < x < 30.0 for x in temps)
 
 
 def test_panel_power_follows_the_design_formula() -> None:
@@ -122,6 +140,22 @@ def test_pwm_edges(duty: float) -> None:
     t0 = parse_utc("2021-07-01T10:07:00Z")
     assert all(pwm_open_fraction(duty, 1200, t0 + 60 * k, t0 + 60 * (k + 1)) == duty
                for k in range(45))
+
+
+def test_pwm_clips_duty_and_refuses_nan_and_bad_periods() -> None:
+    t0 = parse_utc("2021-07-01T10:00:00Z")
+    assert pwm_open_fraction(-0.5, 1200, t0, t0 + 60) == 0.0
+    assert pwm_open_fraction(-math.inf, 1200, t0, t0 + 60) == 0.0
+    assert pwm_open_fraction(1.5, 1200, t0 + 900, t0 + 960) == 1.0
+    # NaN must not read as "fully open"
+    with pytest.raises(ValueError, match="duty is NaN"):
+        pwm_open_fraction(math.nan, 1200, t0, t0 + 60)
+    for period in (0, -1200, math.inf, math.nan):
+        with pytest.raises(ValueError, match="period_s"):
+            pwm_open_fraction(0.5, period, t0, t0 + 60)  # type: ignore[arg-type]
+    for start, end in ((t0, t0), (t0, math.nan), (math.nan, t0)):
+        with pytest.raises(ValueError, match="interval"):
+            pwm_open_fraction(0.5, 1200, start, end)
 
 
 def test_pwm_periods_align_to_the_clock_and_fractional_minutes() -> None:
@@ -290,7 +324,8 @@ def test_bad_parameters_name_the_key(tmp_path: Path, text: str, message: str) ->
 
 def test_models_do_not_import_the_service_layer() -> None:
     code = (
-        "import sys, models.room, models.weather, models.simdata\n"
+        "import sys, models.room, models.weather, models.weather_files, models.weather_synthetic,"
+        " models.forecast, models.simdata\n"
         "bad = [m for m in ('service', 'paho', 'fastapi', 'sqlite3', 'apscheduler')"
         " if m in sys.modules]\n"
         "assert not bad, bad\n"

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from models.errors import ConfigError, DataError
+from models.forecast import perfect_forecast
 from models.room import RoomParameters
 from models.simdata import (
     CSV_HEADER,
@@ -27,13 +28,8 @@ from models.simdata import (
     weather_for_simulation,
     write_measurement_csv,
 )
-from models.weather import (
-    WeatherSeries,
-    format_utc,
-    parse_utc,
-    perfect_forecast,
-    synthetic_weather,
-)
+from models.weather import WeatherSeries, format_utc, parse_utc
+from models.weather_synthetic import synthetic_weather
 from service.cli import main
 
 WEATHER_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "weather"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import logging
 import math
 import os
 import signal
@@ -14,7 +15,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import paho.mqtt.client as mqtt
 import pytest
@@ -23,7 +24,8 @@ from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 
 from models.errors import ConfigError, DataError
-from models.room import RoomParameters
+from models.room import Room, RoomParameters
+from models.simdata import DisturbanceProcess, Disturbances, SensorFaults
 from service.cli import main
 from service.clock import SimClock
 from service.simroom import SimRoomDevice, SimRoomSettings
@@ -130,6 +132,29 @@ def test_forecast_and_command_payloads() -> None:
             parse_valve_command(text)
 
 
+def test_parsers_raise_payload_errors_on_pathological_input() -> None:
+    good = json.loads(valve_command_payload(0.42, 1200, "mpc", 17, T0, T0 + 2400))
+    text = json.dumps(good)
+    for payload, message in [
+        (text.replace('"seq": 17', '"seq": ' + "9" * 5000), "not JSON"),  # > 4300 digits
+        ("[" * 100_000 + "]" * 100_000, "not JSON"),  # nested too deep
+        (json.dumps({**good, "valid_until": "9999-12-31T23:59:59-14:00"}), "valid_until.*range"),
+        (json.dumps({**good, "ts": "0001-01-01T00:00:00+14:00"}), "ts.*range"),
+        # epoch numbers are not the contract's timestamps (seconds? milliseconds?)
+        (json.dumps({**good, "ts": T0}), "ts.*ISO 8601"),
+        (json.dumps({**good, "ts": str(int(T0))}), "ts.*ISO 8601"),
+    ]:
+        with pytest.raises(PayloadError, match=message):
+            parse_valve_command(payload)
+    with pytest.raises(PayloadError, match="not JSON"):
+        parse_sensor("room_temperature", "9" * 5000, T0)
+    with pytest.raises(PayloadError, match="ts"):
+        parse_sensor("room_temperature", json.dumps({"value": 1.0, "ts": T0 * 1000}), T0)
+    with pytest.raises(PayloadError, match="ts"):
+        parse_forecast(json.dumps({"ts": [T0 + 1200], "ambient_temperature": [1.0],
+                                   "solar_irradiance": [0.0]}))
+
+
 def test_controller_status_and_last_will() -> None:
     assert parse_controller_status(STATUS_OFFLINE_PAYLOAD).state == "offline"
     status = parse_controller_status(b'{"state": "running", "mode": "mpc", "cycles": 3}')
@@ -175,6 +200,108 @@ def test_clock_errors_and_sleep() -> None:
     stop = threading.Event()
     stop.set()
     assert not clock.sleep_until(clock.now_s() + 1e6, stop)
+
+
+def test_sleep_until_honours_stop_when_behind_the_clock() -> None:
+    # a loop that cannot keep up asks only for instants already past; it must still stop
+    clock = SimClock(start_s=T0, speed=1000.0, anchor_wall_s=time.time())
+    stop = threading.Event()
+    assert clock.sleep_until(clock.now_s() - 60.0, stop)
+    stop.set()
+    assert not clock.sleep_until(clock.now_s() - 60.0, stop)
+
+
+# -- the device without a broker ---------------------------------------------------------------
+
+
+def _device(**settings: Any) -> SimRoomDevice:
+    clock = SimClock(start_s=T0, speed=1.0, anchor_wall_s=0.0, wall_time=FakeWall(0.0))
+    return SimRoomDevice(SimRoomSettings(base="test/unit", warmup_days=0.0, **settings), clock)
+
+
+def _deliver(device: SimRoomDevice, payload: bytes) -> None:
+    message = mqtt.MQTTMessage(topic=device.topics.valve_command.encode())
+    message.payload = payload
+    device._on_message(mqtt.Client(callback_api_version=CallbackAPIVersion.VERSION2), None,
+                       message)
+
+
+def test_device_rejects_malformed_commands_counting_and_logging_each(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    device = _device()
+    good = json.loads(valve_command_payload(0.5, 1200, "test", 1, T0, T0 + 3600))
+
+    def variant(**changes: object) -> bytes:
+        return json.dumps({**good, **changes}).encode()
+
+    bad = [
+        b"not json", b"\xff\xfe", b"", b"null", b"[0.5, 1200]", b"0.5", b'"duty"', b"true",
+        b"[" * 100_000 + b"]" * 100_000,
+        variant(duty=math.nan), variant(duty=math.inf), variant(duty=-0.1), variant(duty=2),
+        variant(duty="0.5"), variant(duty=True), variant(duty=None),
+        json.dumps(good).replace('"duty": 0.5', '"duty": 1e400').encode(),
+        json.dumps(good).replace('"seq": 1', '"seq": ' + "9" * 5000).encode(),
+        variant(period_s=1200.5), variant(period_s="1200"), variant(period_s=10**30),
+        variant(seq=-1), variant(seq=1.0), variant(mode="party"), variant(extra=1),
+        variant(ts=T0), variant(ts=str(int(T0))), variant(ts="2026-07-01T12:00:00"),
+        variant(valid_until="9999-12-31T23:59:59-14:00"), variant(valid_until=T0 - 60),
+        json.dumps({k: v for k, v in good.items() if k != "valid_until"}).encode(),
+    ]
+    with caplog.at_level(logging.WARNING, logger="service.simroom"):
+        for payload in bad:
+            _deliver(device, payload)
+        _deliver(device, variant())
+    counters = device.counters()
+    assert counters.commands_rejected == len(bad)
+    assert counters.commands_accepted == 1
+    rejections = [r for r in caplog.records if r.getMessage().startswith("rejected valve command")]
+    assert len(rejections) == len(bad)
+    assert all(r.levelno == logging.WARNING for r in caplog.records)
+
+
+def test_device_orders_commands_by_ts_then_seq() -> None:
+    device = _device()
+
+    def send(seq: int, ts: float) -> None:
+        _deliver(device, valve_command_payload(0.5, 1200, "test", seq, ts, T0 + 3600))
+
+    send(5, T0 - 60)
+    send(4, T0 - 60)  # the same second, an older seq: stale
+    send(5, T0 - 60)  # a re-delivered copy (a retained command after a reconnect): stale
+    send(6, T0 - 60)
+    send(9, T0 - 120)  # an older ts: stale
+    send(0, T0)  # a restarted controller counting from 0 again, but newer
+    counters = device.counters()
+    assert (counters.commands_accepted, counters.commands_stale) == (3, 3)
+
+
+@dataclass
+class FakeClient:
+    """Records what the device publishes."""
+
+    messages: list[tuple[str, bytes]] = field(default_factory=list)
+    stop: threading.Event = field(default_factory=threading.Event)
+
+    def publish(self, topic: str, payload: bytes, qos: int = 0, retain: bool = False,
+                properties: Properties | None = None) -> None:
+        self.messages.append((topic, payload))
+        if sum(t.endswith("/heat_energy") for t, _ in self.messages) >= 2:
+            self.stop.set()
+
+
+def test_device_does_not_publish_the_incomplete_first_interval() -> None:
+    device = _device(publish_interval_s=1200)
+    # the clock is a day ahead, so the loop runs as fast as it can and must still stop
+    device.clock = SimClock(start_s=T0 + 86400, anchor_wall_s=time.time())
+    start = int(T0) + 7 * 60  # seven minutes into a 20-minute interval
+    room = Room(replace(RoomParameters(), mode="cooling"))
+    client = FakeClient()
+    device._loop(client, room, DisturbanceProcess(Disturbances(), 0),  # type: ignore[arg-type]
+                 SensorFaults(Disturbances(), 0, 1200), start, client.stop)
+    stamps = [ts_seconds(parse_sensor("heat_energy", p, 0.0).ts)
+              for t, p in client.messages if t.endswith("/heat_energy")]
+    assert stamps == [T0 + 2400, T0 + 3600]
 
 
 # -- the device on a real broker ---------------------------------------------------------------

@@ -13,9 +13,9 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from models.forecast import ForecastError
 from models.room import RoomParameters
 from models.simdata import DISTURBANCE_NAMES, Disturbances
-from models.weather import ForecastError
 from service.cli import CommandError
 from service.clock import add_clock_arguments, clock_from_args
 from service.simroom import SimRoomDevice, SimRoomSettings, WeatherSource
