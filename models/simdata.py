@@ -334,7 +334,7 @@ class SimulationConfig:
 
 
 @dataclass(frozen=True, eq=False)
-class MeasurementTable:
+class SimulatedTable:
     """The measurement table; every array of shape (n,). ``time_s``: interval ends, UTC s."""
 
     time_s: NDArray[np.int64]
@@ -368,7 +368,7 @@ def simulate(
     weather: WeatherSeries,
     config: SimulationConfig,
     params: RoomParameters | None = None,
-) -> MeasurementTable:
+) -> SimulatedTable:
     """Run the room over ``config``'s period and return the measurement table.
 
     Parameters
@@ -422,7 +422,7 @@ def simulate(
     times = config.start_s + 60 * per_row * np.arange(1, rows + 1, dtype=np.int64)
     out[:, 2] = temperature_at(w, times)
     out = _apply_sensor_faults(out, config, per_row)
-    return MeasurementTable(times, out[:, 0], out[:, 1], out[:, 2], out[:, 3], out[:, 4],
+    return SimulatedTable(times, out[:, 0], out[:, 1], out[:, 2], out[:, 3], out[:, 4],
                             60 * per_row, excited / config.minutes)
 
 
@@ -492,7 +492,7 @@ def _apply_sensor_faults(values: NDArray[np.float64], config: SimulationConfig,
 # output
 
 
-def write_measurement_csv(table: MeasurementTable, path: str | Path) -> None:
+def write_measurement_csv(table: SimulatedTable, path: str | Path) -> None:
     """Write the table as CSV (header CSV_HEADER, ISO 8601 UTC ``Z`` timestamps, NaN empty)."""
     stamps = np.datetime_as_string(table.time_s.astype("datetime64[s]"), unit="s")
     formats = ("{:.3f}", "{:.3f}", "{:.3f}", "{:.2f}", "{:.6f}")
@@ -514,7 +514,7 @@ def write_measurement_csv(table: MeasurementTable, path: str | Path) -> None:
             handle.write("\n".join(lines) + "\n")
 
 
-def summarize(table: MeasurementTable, **extra: Any) -> dict[str, Any]:
+def summarize(table: SimulatedTable, **extra: Any) -> dict[str, Any]:
     """A small JSON-serialisable summary: rows, period, temperature statistics, energies."""
 
     def stats(values: NDArray[np.float64]) -> dict[str, float | None]:

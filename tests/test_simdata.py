@@ -20,8 +20,8 @@ from models.simdata import (
     DisturbanceProcess,
     Disturbances,
     Excitation,
-    MeasurementTable,
     SensorFaults,
+    SimulatedTable,
     SimulationConfig,
     simulate,
     summarize,
@@ -44,7 +44,7 @@ def june_weather() -> WeatherSeries:
     return synthetic_weather(JUNE, 4, seed=1)
 
 
-def _table(weather: WeatherSeries, **kw: Any) -> MeasurementTable:
+def _table(weather: WeatherSeries, **kw: Any) -> SimulatedTable:
     config = SimulationConfig(start_s=JUNE, days=kw.pop("days", 3), seed=kw.pop("seed", 11), **kw)
     return simulate(weather, config)
 
