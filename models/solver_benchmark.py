@@ -130,7 +130,11 @@ def run_cases(
 def summarise(
     cases: Sequence[BenchCase], results: Sequence[Sequence[CaseResult]], baseline: str = "cobyla"
 ) -> dict[str, object]:
-    """The ``bench.json`` document (shape in the design notes)."""
+    """The ``bench.json`` document (shape in the design notes).
+
+    A gap is ``null`` where a solver returned no plan for some case (its count is ``no_plan``):
+    JSON has no infinity.
+    """
     solvers = [r.solver for r in results[0]]
     costs = np.array([[r.solution.cost for r in row] for row in results])  # (cases, solvers)
     finite = np.where(np.isfinite(costs), costs, np.inf)
@@ -150,7 +154,7 @@ def summarise(
             "median_ms": medians[name],
             "p95_ms": float(np.percentile(times_ms, 95)),
             "max_ms": float(times_ms.max()),
-            "max_objective_gap_rel": float(np.max(gap)),
+            "max_objective_gap_rel": _finite_or_none(float(np.max(gap))),
             "max_violation_k": float(np.nanmax(violations))
             if np.any(np.isfinite(violations))
             else None,
@@ -160,7 +164,7 @@ def summarise(
         if name != baseline and baseline in solvers:
             k = solvers.index(baseline)
             worse = _relative(finite[:, j], finite[:, k])
-            out[name]["max_gap_vs_cobyla_rel"] = float(np.max(worse))
+            out[name]["max_gap_vs_cobyla_rel"] = _finite_or_none(float(np.max(worse)))
     for name in solvers:
         if baseline in medians:
             out[name]["speedup_vs_cobyla"] = medians[baseline] / medians[name]

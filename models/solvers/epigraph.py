@@ -50,6 +50,10 @@ Array = NDArray[np.float64]
 #: Lower-bound violation on the true rollout below which it counts as met, K.
 LOWER_BOUND_TOLERANCE_K = 1e-7
 MAX_CCP_ITERATIONS = 30
+#: The QP keeps this far inside the comfort band, K. A backend meets its constraints to about
+#: 1e-10; without the margin a plan on the bound could exceed it by that much on the true
+#: rollout, and the linear slack penalty would turn 4e-10 K into a visible cost.
+BAND_MARGIN_K = 1e-8
 CCP_RELATIVE_DECREASE = 1e-9
 
 
@@ -152,7 +156,7 @@ class EpigraphQP:
         for s in range(n_steps):
             upper[s, self.w_index[: s + 1]] = sigma[: s + 1]
             upper[s, n_steps + s] = -1.0
-        upper_rhs = pb.upper_c - pb.initial_temperature_c + np.cumsum(beta)
+        upper_rhs = pb.upper_c - BAND_MARGIN_K - pb.initial_temperature_c + np.cumsum(beta)
         a = np.vstack([epi, upper])
         low = np.concatenate([epi_low, np.full(n_steps, -np.inf)])
         high = np.concatenate([np.full(epi.shape[0], np.inf), upper_rhs])
@@ -223,7 +227,7 @@ def snap_to_bounds(problem: MPCProblem, u: Array, relative: float = 1e-4) -> Arr
 def _linearised_lower_rows(problem: MPCProblem, u: Array) -> tuple[Array, Array]:
     """(G, rhs) of T(u_j) + G (u - u_j) >= T_min - eps, as G u + eps >= T_min - T(u_j) + G u_j."""
     temperature, jac = problem.rollout_jacobian(u)
-    return jac, problem.lower_c - temperature + jac @ u
+    return jac, problem.lower_c + BAND_MARGIN_K - temperature + jac @ u
 
 
 def solve_exact(problem: MPCProblem, backend: QPBackend, name: str) -> MPCSolution:

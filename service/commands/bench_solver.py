@@ -126,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
     document["max_heat_kwh"] = max_heat
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(document, indent=2) + "\n")
+    out.write_text(json.dumps(document, indent=2, allow_nan=False) + "\n")
     _plot(times_ms(results), out.with_suffix(".png"))
     print(json.dumps(document["solvers"], indent=2))
     print(f"bench-solver: wrote {out} and {out.with_suffix('.png')}", file=sys.stderr)
