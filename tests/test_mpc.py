@@ -251,3 +251,64 @@ def test_problem_checks_its_data() -> None:
     with pytest.raises(ValueError, match="lower_c: expected 5"):
         MPCProblem(hz, win, np.zeros(2), problem.upper_c, COOLING)
     assert T0_S % 1200 == 0
+
+
+@pytest.fixture(scope="module")
+def trained_problems(tmp_path_factory: pytest.TempPathFactory) -> list[MPCProblem]:
+    """States of a simulated summer with a 20- and a 180-minute PICNN trained on it."""
+    from models.dataset import load_base_grid
+    from models.features import training_samples
+    from models.training import fit
+    from service.cli import main
+
+    data = tmp_path_factory.mktemp("trained") / "data.csv"
+    assert (
+        main(
+            [
+                "simulate-data",
+                "--out",
+                str(data),
+                "--start",
+                "2021-06-01",
+                "--days",
+                "20",
+                "--seed",
+                "3",
+                "--resolution-minutes",
+                "20",
+            ]
+        )
+        == 0
+    )
+    grid = load_base_grid(data).grid
+    nets = {
+        m: fit(training_samples(grid, m), "picnn", "mpc", epochs=4, seed=1).icnn for m in (20, 180)
+    }
+    hz = Horizon.from_segments([(nets[20], 3), (nets[180], 2)])
+    from models.rollout import valid_starts
+
+    starts = valid_starts(grid, hz)
+    heat = grid.heat_energy_kwh[np.isfinite(grid.heat_energy_kwh)]
+    settings = MPCSettings(max_heat_kwh=float(-heat.min()), time_limit_s=30.0)
+    problems = []
+    for j in starts[:: max(1, starts.size // 6)][:6]:
+        win = RolloutWindow.from_grid(grid, hz, np.array([j]))
+        problems.append(MPCProblem.build(hz, win, ComfortBand(upper_day_c=24.0), settings))
+    return problems
+
+
+def test_exact_solver_on_trained_networks_is_exact_and_not_worse_than_cobyla(
+    trained_problems: list[MPCProblem],
+) -> None:
+    needs_cooling = [p for p in trained_problems if np.any(p.minimal_slack(p.rollout(np.zeros(5))))]
+    assert needs_cooling, "the states must include some where the band binds without cooling"
+    for problem in trained_problems:
+        exact = solve(problem, "clarabel")
+        check_plan(problem, exact)
+        if exact.status == SolveStatus.OPTIMAL:
+            assert exact.certificate is not None
+            rel = abs(exact.cost - exact.certificate.primal_objective)
+            assert rel <= 1e-6 * max(abs(exact.cost), 1e-3)
+        baseline = solve(problem, "cobyla")
+        check_plan(problem, baseline)
+        assert exact.cost <= baseline.cost * (1 + 1e-6) + 1e-9
