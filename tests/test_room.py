@@ -27,9 +27,9 @@ from models.weather import parse_utc
 from models.weather_files import read_weather
 from models.weather_synthetic import synthetic_weather
 
+from reference_weather import PAYERNE, reference_file
+
 REPO = Path(__file__).resolve().parents[1]
-WEATHER_DIR = REPO.parent / "shared" / "data" / "weather"
-PAYERNE = WEATHER_DIR / "payerne_bsrn_2016-06_1min.csv"
 
 
 class _Blinds:
@@ -199,8 +199,7 @@ def test_valve_command_validation_and_expiry() -> None:
 
 @pytest.fixture(scope="module")
 def payerne() -> tuple[list[int], list[float], list[float]]:
-    if not PAYERNE.is_file():
-        pytest.skip(f"reference weather file {PAYERNE} is not available")
+    reference_file(PAYERNE)
     w = read_weather(PAYERNE)
     return w.time_s.tolist(), w.ambient_temperature_c.tolist(), w.solar_irradiance_w_m2.tolist()
 

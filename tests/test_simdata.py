@@ -32,9 +32,7 @@ from models.weather import WeatherSeries, format_utc, parse_utc
 from models.weather_synthetic import synthetic_weather
 from service.cli import main
 
-WEATHER_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "weather"
-PAYERNE = WEATHER_DIR / "payerne_bsrn_2016-06_1min.csv"
-BASEL = WEATHER_DIR / "basel_typical_year_1h.csv"
+from reference_weather import BASEL, PAYERNE, reference_file
 
 JUNE = parse_utc("2021-06-10")
 
@@ -174,8 +172,7 @@ def test_csv_has_the_contract_header_and_empty_missing_values(
 
 
 def test_weather_for_simulation_from_files() -> None:
-    if not BASEL.is_file():
-        pytest.skip(f"reference weather file {BASEL} is not available")
+    reference_file(BASEL)
     start = parse_utc("2021-12-31")
     weather, source = weather_for_simulation(BASEL, start, start + 2 * 86400, seed=0)
     assert weather.step_s == 60 and len(weather) == 2880 and source == str(BASEL)
@@ -204,8 +201,7 @@ def test_simulate_data_cli_end_to_end(tmp_path: Path) -> None:
 
 
 def test_simulate_data_cli_with_a_weather_file(tmp_path: Path) -> None:
-    if not PAYERNE.is_file():
-        pytest.skip(f"reference weather file {PAYERNE} is not available")
+    reference_file(PAYERNE)
     out = tmp_path / "p.csv"
     rc = main(["simulate-data", "--weather", str(PAYERNE), "--out", str(out), "--start",
                "2021-06-22", "--days", "1", "--resolution-minutes", "1", "--mode", "cooling"])

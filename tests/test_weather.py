@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -11,16 +9,7 @@ from models.errors import ConfigError, DataError
 from models.weather import WeatherSeries, format_utc, parse_utc, resample, weather_for_period
 from models.weather_files import read_weather
 
-WEATHER_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "weather"
-PAYERNE = WEATHER_DIR / "payerne_bsrn_2016-06_1min.csv"
-BASEL = WEATHER_DIR / "basel_typical_year_1h.csv"
-
-
-def _need(path: Path) -> Path:
-    if not path.is_file():
-        pytest.skip(f"reference weather file {path} is not available")
-    return path
-
+from reference_weather import BASEL, PAYERNE, reference_file
 
 
 def test_resampling_hourly_to_minutes_preserves_interval_means() -> None:
@@ -47,7 +36,7 @@ def test_resampling_hourly_to_minutes_preserves_interval_means() -> None:
 
 
 def test_typical_year_repeats_and_short_files_shift_by_years() -> None:
-    basel = read_weather(_need(BASEL))
+    basel = read_weather(reference_file(BASEL))
     year = weather_for_period(basel, parse_utc("2021-01-01"), parse_utc("2022-01-01"))
     assert len(year) == 8760
     assert format_utc(year.start_s) == "2021-01-01T00:00:00Z"
@@ -59,7 +48,7 @@ def test_typical_year_repeats_and_short_files_shift_by_years() -> None:
         weather_for_period(basel, parse_utc("2021-07-01"), parse_utc("2021-07-02"))
         .ambient_temperature_c,
     )
-    payerne = read_weather(_need(PAYERNE))
+    payerne = read_weather(reference_file(PAYERNE))
     june = weather_for_period(payerne, parse_utc("2021-06-10"), parse_utc("2021-06-15"))
     assert np.array_equal(june.ambient_temperature_c,
                           payerne.window(parse_utc("2016-06-10"), parse_utc("2016-06-15"))

@@ -12,16 +12,7 @@ from models.errors import DataError
 from models.weather import format_utc, parse_utc
 from models.weather_files import read_epw, read_weather, read_weather_csv
 
-WEATHER_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "weather"
-PAYERNE = WEATHER_DIR / "payerne_bsrn_2016-06_1min.csv"
-BASEL = WEATHER_DIR / "basel_typical_year_1h.csv"
-
-
-def _need(path: Path) -> Path:
-    if not path.is_file():
-        pytest.skip(f"reference weather file {path} is not available")
-    return path
-
+from reference_weather import BASEL, PAYERNE, reference_file
 
 
 def _write_csv(path: Path, rows: list[tuple[str, str, str]]) -> Path:
@@ -40,7 +31,7 @@ def _minutes(start: str, n: int) -> list[str]:
 
 
 def test_payerne_reader_fills_gaps_and_clips_night_noise() -> None:
-    w = read_weather(_need(PAYERNE))
+    w = read_weather(reference_file(PAYERNE))
     assert w.step_s == 60
     assert len(w) == 43200
     assert format_utc(w.start_s) == "2016-06-01T00:00:00Z"
@@ -56,7 +47,7 @@ def test_payerne_reader_fills_gaps_and_clips_night_noise() -> None:
 
 
 def test_basel_typical_year_is_hourly_without_gaps() -> None:
-    w = read_weather(_need(BASEL))
+    w = read_weather(reference_file(BASEL))
     assert w.step_s == 3600
     assert len(w) == 8760
     assert format_utc(w.start_s) == "2020-12-31T23:00:00Z"
