@@ -162,7 +162,8 @@ class MPCProblem:
         )
 
     # -- the true model ----------------------------------------------------------------------
-    def _features(self, s: int, delta: Array, u: Array) -> Array:
+    def step_features(self, s: int, delta: Array, u: Array) -> Array:
+        """Features (11,) of step s given earlier changes ``delta`` (S,) and inputs ``u`` (S,)."""
         e = self.expressions[s]
         n = self.n_steps
         features: Array = (
@@ -175,7 +176,7 @@ class MPCProblem:
         u = np.asarray(u_kwh, dtype=np.float64)
         delta = np.zeros(self.n_steps)
         for s, stack in enumerate(self.stacks):
-            delta[s] = stack.predict(self._features(s, delta, u))
+            delta[s] = stack.predict(self.step_features(s, delta, u))
         return self.initial_temperature_c + np.cumsum(delta)
 
     def rollout_jacobian(self, u_kwh: Array) -> tuple[Array, Array]:
@@ -186,7 +187,7 @@ class MPCProblem:
         d_delta = np.zeros((n, n))
         for s, stack in enumerate(self.stacks):
             e = self.expressions[s]
-            value, grad = stack.value_and_gradient(self._features(s, delta, u))
+            value, grad = stack.value_and_gradient(self.step_features(s, delta, u))
             delta[s] = value
             d_features = e[:, 1 : 1 + n] @ d_delta + e[:, 1 + n :] * self.step_periods[None, :]
             d_delta[s] = grad @ d_features

@@ -89,6 +89,7 @@ class EpigraphQP:
         self.n = offset
         self._base = self._assemble()
         self._z_bounds = self._activation_bounds()
+        self._cols = self._columns()
 
     def _activations(self, u: Array) -> Array:
         """True activations of every layer of every step, laid out like x[2 S:]."""
@@ -96,7 +97,7 @@ class EpigraphQP:
         values = np.zeros(self.n)
         delta = np.zeros(pb.n_steps)
         for s, stack in enumerate(pb.stacks):
-            feats = pb._features(s, delta, u)
+            feats = pb.step_features(s, delta, u)
             z = np.zeros(0)
             for i, (a, b, c) in enumerate(zip(stack.a, stack.b, stack.c, strict=True)):
                 z = np.maximum(a @ z + b @ feats + c, 0.0)
@@ -162,52 +163,84 @@ class EpigraphQP:
         high = np.concatenate([np.full(epi.shape[0], np.inf), upper_rhs])
         return sp.csc_matrix(a), low, high
 
-    def qp(self, lower_rows: tuple[Array, Array] | None = None) -> QP:
-        """The QP; ``lower_rows = (G, rhs)`` adds ``G u + eps >= rhs`` (linearised lower bound)."""
+    def _columns(self) -> _Columns:
+        """Everything of the QP that does not change between subproblems: the columns.
+
+        Each auxiliary is scaled by its range (and each row, in ``qp``, by its largest
+        coefficient), so the backends see numbers near one whatever the network's magnitudes;
+        u and eps keep scale one, so x[u_slice] and x[eps_slice] of the scaled problem are u
+        and eps themselves. Dead units are dropped here.
+        """
         pb = self.problem
         n_steps = pb.n_steps
         st = pb.settings
-        a, low, high = self._base
-        if lower_rows is not None:
-            g, rhs = lower_rows
-            extra = np.zeros((n_steps, self.n))
-            extra[:, self.u_slice] = g
-            extra[:, self.eps_slice] = np.eye(n_steps)
-            a = sp.vstack([a, sp.csc_matrix(extra)], format="csc")
-            low = np.concatenate([low, rhs])
-            high = np.concatenate([high, np.full(n_steps, np.inf)])
         diag = np.zeros(self.n)
         diag[self.u_slice] = 2.0 * st.input_weight * pb.step_periods
         diag[self.eps_slice] = 2.0 * st.slack_weight * pb.step_periods
+        linear = np.zeros(self.n)
+        linear[self.eps_slice] = st.slack_linear_weight * pb.step_periods
         u_min, u_max = st.input_bounds_kwh
         z_low, z_high, keep = self._z_bounds
         lb = np.maximum(z_low, 0.0)
         ub = z_high.copy()
         lb[self.u_slice], ub[self.u_slice] = u_min, u_max
         lb[self.eps_slice], ub[self.eps_slice] = 0.0, np.inf
-        linear = np.zeros(self.n)
-        linear[self.eps_slice] = st.slack_linear_weight * pb.step_periods
-        # Scale each auxiliary by its range and each row by its largest coefficient, so that the
-        # backends see numbers near one whatever the network's magnitudes; u and eps keep scale
-        # one, so x[u_slice] and x[eps_slice] of the scaled problem are u and eps themselves.
         col = np.ones(self.n)
         aux = slice(2 * n_steps, self.n)
         width = ub[aux] - lb[aux]
         col[aux] = np.where(np.isfinite(width), np.maximum(width, 1.0), 1.0)
-        a = sp.csc_matrix(a)[:, keep]
-        col, diag, linear, lb, ub = col[keep], diag[keep], linear[keep], lb[keep], ub[keep]
-        a_cols = sp.csc_matrix(a @ sp.diags(col))
-        row_norm = np.asarray(abs(a_cols).max(axis=1).todense()).ravel()
+        col = col[keep]
+        base, low, high = self._base
+        return _Columns(
+            keep=keep,
+            scale=col,
+            P=sp.diags(diag[keep] * col**2, format="csc"),
+            q=linear[keep] * col,
+            lb=lb[keep] / col,
+            ub=ub[keep] / col,
+            base_rows=sp.csc_matrix(sp.csc_matrix(base)[:, keep] @ sp.diags(col)),
+            base_lower=low,
+            base_upper=high,
+        )
+
+    def qp(self, lower_rows: tuple[Array, Array] | None = None) -> QP:
+        """The QP; ``lower_rows = (G, rhs)`` adds ``G u + eps >= rhs`` (linearised lower bound)."""
+        cols = self._cols
+        a, low, high = cols.base_rows, cols.base_lower, cols.base_upper
+        if lower_rows is not None:
+            n_steps = self.problem.n_steps
+            g, rhs = lower_rows
+            extra = np.zeros((n_steps, self.n))
+            extra[:, self.u_slice] = g
+            extra[:, self.eps_slice] = np.eye(n_steps)
+            extra_cols = sp.csc_matrix(extra[:, cols.keep] * cols.scale[None, :])
+            a = sp.vstack([a, extra_cols], format="csc")
+            low = np.concatenate([low, rhs])
+            high = np.concatenate([high, np.full(n_steps, np.inf)])
+        row_norm = np.asarray(abs(a).max(axis=1).todense()).ravel()
         row = 1.0 / np.where(row_norm > 0, row_norm, 1.0)
         return QP(
-            P=sp.diags(diag * col**2, format="csc"),
-            q=linear * col,
-            A=sp.csc_matrix(sp.diags(row) @ a_cols),
+            P=cols.P,
+            q=cols.q,
+            A=sp.csc_matrix(sp.diags(row) @ a),
             lower=low * row,
             upper=high * row,
-            lb=lb / col,
-            ub=ub / col,
+            lb=cols.lb,
+            ub=cols.ub,
         )
+
+
+@dataclass(frozen=True)
+class _Columns:
+    keep: NDArray[np.bool_]
+    scale: Array
+    P: sp.csc_matrix
+    q: Array
+    lb: Array
+    ub: Array
+    base_rows: sp.csc_matrix
+    base_lower: Array
+    base_upper: Array
 
 
 def snap_to_bounds(problem: MPCProblem, u: Array, relative: float = 1e-4) -> Array:
