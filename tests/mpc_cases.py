@@ -8,6 +8,8 @@ which bound is active and whether a plan inside the band exists.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from models import features as ft
@@ -83,3 +85,12 @@ def banded_problem(
     upper = hi_t + 50.0 if upper_fraction is None else lo_t + upper_fraction * (hi_t - lo_t)
     lower = lo_t - 50.0 if lower_fraction is None else lo_t + lower_fraction * (hi_t - lo_t)
     return MPCProblem(hz, win, lower, upper, settings), t_none, t_full
+
+
+def simulated_table(path: Path, start: str, days: int, seed: int) -> Path:
+    """Write ``days`` of the simulated room at 20-minute rows to ``path`` via the command line."""
+    from service.cli import main
+
+    argv = ["simulate-data", "--out", str(path), "--start", start, "--days", str(days)]
+    assert main([*argv, "--seed", str(seed), "--resolution-minutes", "20"]) == 0
+    return path

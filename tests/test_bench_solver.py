@@ -10,29 +10,12 @@ import numpy as np
 from models.artifact import save
 from service.cli import main
 
-from mpc_cases import random_network
+from mpc_cases import random_network, simulated_table
 
 
 def test_bench_solver_writes_the_documented_figures(tmp_path: Path) -> None:
     data = tmp_path / "data.csv"
-    assert (
-        main(
-            [
-                "simulate-data",
-                "--out",
-                str(data),
-                "--start",
-                "2021-07-01",
-                "--days",
-                "3",
-                "--seed",
-                "4",
-                "--resolution-minutes",
-                "20",
-            ]
-        )
-        == 0
-    )
+    simulated_table(data, "2021-07-01", 3, seed=4)
     rng = np.random.default_rng(0)
     paths = []
     for minutes in (20, 180):

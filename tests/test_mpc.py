@@ -12,7 +12,7 @@ from models.mpc import MPCProblem, MPCSettings, MPCSolution, SolveStatus
 from models.rollout import Horizon, RolloutWindow, rollout
 from models.solvers import SOLVERS, solve
 
-from mpc_cases import T0_S, banded_problem, horizon, random_network, window
+from mpc_cases import T0_S, banded_problem, horizon, random_network, simulated_table, window
 
 COOLING = MPCSettings(mode="cooling", time_limit_s=30.0)
 HEATING = MPCSettings(mode="heating", time_limit_s=30.0)
@@ -259,27 +259,9 @@ def trained_problems(tmp_path_factory: pytest.TempPathFactory) -> list[MPCProble
     from models.dataset import load_base_grid
     from models.features import training_samples
     from models.training import fit
-    from service.cli import main
 
     data = tmp_path_factory.mktemp("trained") / "data.csv"
-    assert (
-        main(
-            [
-                "simulate-data",
-                "--out",
-                str(data),
-                "--start",
-                "2021-06-01",
-                "--days",
-                "20",
-                "--seed",
-                "3",
-                "--resolution-minutes",
-                "20",
-            ]
-        )
-        == 0
-    )
+    simulated_table(data, "2021-06-01", 20, seed=3)
     grid = load_base_grid(data).grid
     nets = {
         m: fit(training_samples(grid, m), "picnn", "mpc", epochs=4, seed=1).icnn for m in (20, 180)
