@@ -7,7 +7,7 @@ setup:
 # Main job (until the live demo exists): simulate a year of the UMAR room, train the 20-minute
 # and 180-minute PICNNs, and benchmark the MPC solvers on them. Results land in out/quickstart/.
 quickstart: setup
-	.venv/bin/python -m service.quickstart --out out/quickstart
+	.venv/bin/python -m service.cli.quickstart --out out/quickstart
 
 lint:
 	.venv/bin/ruff check .

@@ -12,8 +12,13 @@ import tempfile
 import time
 from pathlib import Path
 
-from models.simdata import SimulationConfig, simulate, weather_for_simulation, write_measurement_csv
-from models.weather import parse_utc
+from models.room.simdata import (
+    SimulationConfig,
+    simulate,
+    weather_for_simulation,
+    write_measurement_csv,
+)
+from models.timebase import parse_utc
 
 
 def main() -> None:

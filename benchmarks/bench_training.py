@@ -21,8 +21,8 @@ from pathlib import Path
 
 import torch
 
-from models import dataset, training
-from models import features as ft
+from models.icnn import dataset, training
+from models.icnn import features as ft
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from synthetic import synthetic_year, write_csv

@@ -26,7 +26,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from models.errors import ConfigError
-from models.weather import format_utc, parse_utc
+from models.timebase import format_utc, parse_utc
 
 
 @dataclass(frozen=True)

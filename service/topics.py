@@ -48,14 +48,8 @@ from pydantic import (
 )
 
 from models.errors import DataError
-
-SENSOR_NAMES: tuple[str, ...] = (
-    "room_temperature",
-    "neighbor_temperature",
-    "ambient_temperature",
-    "solar_irradiance",
-    "heat_energy",
-)
+from models.signals import SENSOR_NAMES
+from models.timebase import format_utc
 
 #: plausible ranges of the sensor values (unit in the name's documentation)
 SENSOR_RANGES: dict[str, tuple[float, float]] = {
@@ -77,11 +71,6 @@ COMMAND_MODES: tuple[str, ...] = get_args(CommandMode)
 
 class PayloadError(DataError):
     """A message that does not follow the contract; the message names topic and field."""
-
-
-def format_ts(time_s: float) -> str:
-    """``2026-07-01T12:00:00Z`` for UTC epoch seconds (whole seconds, rounded down)."""
-    return datetime.fromtimestamp(math.floor(time_s), tz=UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
 
 
 def ts_seconds(stamp: datetime) -> float:
@@ -118,7 +107,7 @@ def _number(value: Any) -> Any:
 
 
 def _serialize_ts(value: datetime) -> str:
-    return value.astimezone(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+    return format_utc(value.timestamp())
 
 
 Timestamp = Annotated[
@@ -288,7 +277,7 @@ def parse_sensor(name: str, payload: bytes | bytearray | str, received_s: float)
         raise PayloadError(f"{topic}: unknown sensor")
     data = _load(topic, payload)
     if isinstance(data, int | float) and not isinstance(data, bool):
-        data = {"value": data, "ts": format_ts(received_s)}
+        data = {"value": data, "ts": format_utc(received_s)}
     reading = _validate(SensorReading, topic, data)
     lo, hi = SENSOR_RANGES[name]
     if not lo <= reading.value <= hi:

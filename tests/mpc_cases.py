@@ -12,10 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
-from models import features as ft
-from models.mpc import MPCProblem, MPCSettings
-from models.network import ICNN, random_icnn
-from models.rollout import Horizon, RolloutWindow
+from models.control.mpc import MPCProblem, MPCSettings
+from models.icnn import features as ft
+from models.icnn.network import ICNN, random_icnn
+from models.icnn.rollout import Horizon, RolloutWindow
 
 T0_S = 1467374400  # 2016-07-01 12:00 UTC
 FEATURE_MEAN = np.array([200.0, 200.0, 200.0, 0.0, 0.0, 0.5, 3.0, 0.0, 0.0, 0.0, -0.2])

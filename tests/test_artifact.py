@@ -1,4 +1,4 @@
-"""Tests of models.artifact: JSON round trip and every refusal."""
+"""Tests of models.icnn.artifact: JSON round trip and every refusal."""
 
 from __future__ import annotations
 
@@ -9,10 +9,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from models import artifact, icnn
-from models import features as ft
 from models.errors import ArtifactError
-from models.network import ICNN, random_icnn
+from models.icnn import artifact
+from models.icnn import features as ft
+from models.icnn import torch_icnn as icnn
+from models.icnn.network import ICNN, random_icnn
 
 NETWORKS = [("ficnn", "mpc"), ("ficnn", "amos"), ("picnn", "mpc"), ("picnn", "amos")]
 MEAN = np.array([200, 200, 200, 0, 0, 0, 7, 0, 0, 0, -0.2])

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from models.artifact import save
+from models.icnn.artifact import save
 from service.cli import main
 
 from mpc_cases import random_network, simulated_table

@@ -1,4 +1,4 @@
-"""Tests of models.dataset: reading, validating and resampling the measurement table."""
+"""Tests of models.icnn.dataset: reading, validating and resampling the measurement table."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from models import dataset
 from models.errors import DataError
+from models.icnn import dataset
 
 HEADER = ",".join(dataset.COLUMNS)
 T0 = 1748736000  # 2025-06-01T00:00:00Z

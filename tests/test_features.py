@@ -1,4 +1,4 @@
-"""Tests of models.features (the paper's eq. 9 features) and models.rollout."""
+"""Tests of models.icnn.features (the paper's eq. 9 features) and models.icnn.rollout."""
 
 from __future__ import annotations
 
@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from models import features as ft
-from models import rollout
-from models.features import BaseGrid
-from models.network import ICNN, random_icnn
+from models.icnn import features as ft
+from models.icnn import rollout
+from models.icnn.features import BaseGrid
+from models.icnn.network import ICNN, random_icnn
 
 MIDNIGHT_S = 1748736000  # 2025-06-01T00:00:00Z
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from models.errors import ConfigError, DataError
-from models.forecast import ForecastError, perfect_forecast, persistence_forecast
-from models.weather import parse_utc
-from models.weather_synthetic import synthetic_weather
+from models.timebase import parse_utc
+from models.weather.forecast import ForecastError, perfect_forecast, persistence_forecast
+from models.weather.synthetic import synthetic_weather
 
 
 def test_perfect_forecast_gives_interval_means_at_interval_ends() -> None:

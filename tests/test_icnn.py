@@ -1,4 +1,4 @@
-"""Tests of models.icnn: torch networks, their numpy twins, convexity and monotonicity.
+"""Tests of models.icnn.torch_icnn: torch networks, their numpy twins, convexity and monotonicity.
 
 The convexity checks are on the quantity the MPC optimises over: the room temperature after
 1, 3 and 21 rollout steps, as a function of the heat sequence and of the initial room
@@ -13,10 +13,11 @@ import numpy as np
 import pytest
 import torch
 
-from models import features as ft
-from models import icnn, rollout, training
-from models.features import BaseGrid
-from models.network import ICNN, random_icnn
+from models.icnn import features as ft
+from models.icnn import rollout, training
+from models.icnn import torch_icnn as icnn
+from models.icnn.features import BaseGrid
+from models.icnn.network import ICNN, random_icnn
 
 NETWORKS = [("ficnn", "mpc"), ("ficnn", "amos"), ("picnn", "mpc"), ("picnn", "amos")]
 MEAN = np.array([200, 200, 200, 0, 0, 0, 7, 0, 0, 0, -0.2])

@@ -7,10 +7,10 @@ import itertools
 import numpy as np
 import pytest
 
-from models.comfort import ComfortBand
-from models.mpc import MPCProblem, MPCSettings, MPCSolution, SolveStatus
-from models.rollout import Horizon, RolloutWindow, rollout
-from models.solvers import SOLVERS, solve
+from models.control.comfort import ComfortBand
+from models.control.mpc import MPCProblem, MPCSettings, MPCSolution, SolveStatus
+from models.control.solvers import SOLVERS, solve
+from models.icnn.rollout import Horizon, RolloutWindow, rollout
 
 from mpc_cases import T0_S, banded_problem, horizon, random_network, simulated_table, window
 
@@ -256,9 +256,9 @@ def test_problem_checks_its_data() -> None:
 @pytest.fixture(scope="module")
 def trained_problems(tmp_path_factory: pytest.TempPathFactory) -> list[MPCProblem]:
     """States of a simulated summer with a 20- and a 180-minute PICNN trained on it."""
-    from models.dataset import load_base_grid
-    from models.features import training_samples
-    from models.training import fit
+    from models.icnn.dataset import load_base_grid
+    from models.icnn.features import training_samples
+    from models.icnn.training import fit
 
     data = tmp_path_factory.mktemp("trained") / "data.csv"
     simulated_table(data, "2021-06-01", 20, seed=3)
@@ -267,7 +267,7 @@ def trained_problems(tmp_path_factory: pytest.TempPathFactory) -> list[MPCProble
         m: fit(training_samples(grid, m), "picnn", "mpc", epochs=4, seed=1).icnn for m in (20, 180)
     }
     hz = Horizon.from_segments([(nets[20], 3), (nets[180], 2)])
-    from models.rollout import valid_starts
+    from models.icnn.rollout import valid_starts
 
     starts = valid_starts(grid, hz)
     heat = grid.heat_energy_kwh[np.isfinite(grid.heat_energy_kwh)]

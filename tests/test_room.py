@@ -12,20 +12,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from models.comfort import ComfortBand
+from models.control.comfort import ComfortBand
 from models.errors import ConfigError
-from models.room import (
-    Room,
-    RoomParameters,
-    RoomState,
-    Thermostat,
-    ValveCommand,
-    WeatherSample,
-    pwm_open_fraction,
-)
-from models.weather import parse_utc
-from models.weather_files import read_weather
-from models.weather_synthetic import synthetic_weather
+from models.room.plant import Room, RoomParameters, RoomState, WeatherSample
+from models.room.thermostat import Thermostat
+from models.room.valve import ValveCommand, pwm_open_fraction
+from models.timebase import parse_utc
+from models.weather.files import read_weather
+from models.weather.synthetic import synthetic_weather
 
 from reference_weather import PAYERNE, reference_file
 
@@ -323,8 +317,9 @@ def test_bad_parameters_name_the_key(tmp_path: Path, text: str, message: str) ->
 
 def test_models_do_not_import_the_service_layer() -> None:
     code = (
-        "import sys, models.room, models.weather, models.weather_files, models.weather_synthetic,"
-        " models.forecast, models.simdata\n"
+        "import sys, models.room.plant, models.weather.series, models.weather.files, "
+        "models.weather.synthetic,"
+        " models.weather.forecast, models.room.simdata\n"
         "bad = [m for m in ('service', 'paho', 'fastapi', 'sqlite3', 'apscheduler')"
         " if m in sys.modules]\n"
         "assert not bad, bad\n"

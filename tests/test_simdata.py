@@ -13,14 +13,11 @@ import numpy as np
 import pytest
 
 from models.errors import ConfigError, DataError
-from models.forecast import perfect_forecast
-from models.room import RoomParameters
-from models.simdata import (
+from models.room.disturbances import DisturbanceProcess, Disturbances, SensorFaults
+from models.room.plant import RoomParameters
+from models.room.simdata import (
     CSV_HEADER,
-    DisturbanceProcess,
-    Disturbances,
     Excitation,
-    SensorFaults,
     SimulatedTable,
     SimulationConfig,
     simulate,
@@ -28,8 +25,10 @@ from models.simdata import (
     weather_for_simulation,
     write_measurement_csv,
 )
-from models.weather import WeatherSeries, format_utc, parse_utc
-from models.weather_synthetic import synthetic_weather
+from models.timebase import format_utc, parse_utc
+from models.weather.forecast import perfect_forecast
+from models.weather.series import WeatherSeries
+from models.weather.synthetic import synthetic_weather
 from service.cli import main
 
 from reference_weather import BASEL, PAYERNE, reference_file

@@ -24,13 +24,13 @@ from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 
 from models.errors import ConfigError, DataError
-from models.room import Room, RoomParameters
-from models.simdata import DisturbanceProcess, Disturbances, SensorFaults
+from models.room.disturbances import DisturbanceProcess, Disturbances, SensorFaults
+from models.room.plant import Room, RoomParameters
+from models.signals import SENSOR_NAMES
 from service.cli import main
 from service.clock import SimClock
-from service.simroom import SimRoomDevice, SimRoomSettings
+from service.simroom.device import SimRoomDevice, SimRoomSettings
 from service.topics import (
-    SENSOR_NAMES,
     STATUS_OFFLINE_PAYLOAD,
     PayloadError,
     Topics,
@@ -248,7 +248,7 @@ def test_device_rejects_malformed_commands_counting_and_logging_each(
         variant(valid_until="9999-12-31T23:59:59-14:00"), variant(valid_until=T0 - 60),
         json.dumps({k: v for k, v in good.items() if k != "valid_until"}).encode(),
     ]
-    with caplog.at_level(logging.WARNING, logger="service.simroom"):
+    with caplog.at_level(logging.WARNING, logger="service.simroom.device"):
         for payload in bad:
             _deliver(device, payload)
         _deliver(device, variant())

@@ -1,4 +1,4 @@
-"""Tests of models.training and models.crossval, and of the train and cv commands."""
+"""Tests of models.icnn.training and models.icnn.crossval, and of the train and cv commands."""
 
 from __future__ import annotations
 
@@ -9,9 +9,11 @@ import numpy as np
 import pytest
 import torch
 
-from models import artifact, crossval, icnn, training
-from models import features as ft
-from models.features import BASE_PERIOD_S, BaseGrid
+from models.icnn import artifact, crossval, training
+from models.icnn import features as ft
+from models.icnn import torch_icnn as icnn
+from models.icnn.features import BaseGrid
+from models.timebase import BASE_PERIOD_S
 from service import cli
 
 START_S = 1735689600  # 2025-01-01T00:00:00Z

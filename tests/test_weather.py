@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from models.errors import ConfigError, DataError
-from models.weather import WeatherSeries, format_utc, parse_utc, resample, weather_for_period
-from models.weather_files import read_weather
+from models.timebase import format_utc, parse_utc
+from models.weather.files import read_weather
+from models.weather.series import WeatherSeries, resample, weather_for_period
 
 from reference_weather import BASEL, PAYERNE, reference_file
 

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from models.errors import DataError
-from models.weather import format_utc, parse_utc
-from models.weather_files import read_epw, read_weather, read_weather_csv
+from models.timebase import format_utc, parse_utc
+from models.weather.files import read_epw, read_weather, read_weather_csv
 
 from reference_weather import BASEL, PAYERNE, reference_file
 
@@ -84,7 +84,7 @@ def test_long_gap_is_filled_from_the_previous_day_and_reported(
     rows = [(t, f"{(i % 144) * 0.1:.1f}", "0") for i, t in enumerate(times)]
     for i in range(144 + 30, 144 + 48):  # 3 hours missing on day 2
         rows[i] = (times[i], "", "0")
-    with caplog.at_level(logging.WARNING, logger="models.weather_files"):
+    with caplog.at_level(logging.WARNING, logger="models.weather.files"):
         w = read_weather_csv(_write_csv(tmp_path / "w.csv", rows))
     assert np.allclose(w.ambient_temperature_c[144:], w.ambient_temperature_c[:144])
     assert "1 gaps longer than" in caplog.text

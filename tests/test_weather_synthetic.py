@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from models.weather import parse_utc
-from models.weather_synthetic import clear_sky_ghi, solar_cos_zenith, synthetic_weather
+from models.timebase import parse_utc
+from models.weather.synthetic import clear_sky_ghi, solar_cos_zenith, synthetic_weather
 
 
 def test_solar_geometry_at_duebendorf() -> None:

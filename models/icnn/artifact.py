@@ -1,0 +1,324 @@
+"""Saving and loading a trained network: one JSON file per model, no pickle.
+
+Loading parses JSON and nothing else (no code in the file is executed), checks the format
+version, the feature schema, every shape and number, and the variant's weight constraints, and
+refuses with ``ArtifactError`` otherwise. Float64 numbers are written with ``repr``, which
+round-trips exactly: a loaded network predicts bit for bit what the saved one did.
+
+Layout (format_version 1)::
+
+    {
+      "format": "icnn-mpc-model", "format_version": 1,
+      "arch": "picnn", "variant": "mpc", "step_minutes": 20, "hidden": [9, 9, 9, 9],
+      "features": {"names": [... 11 names ...], "convex_index": [...], "context_index": [...]},
+      "scaling": {"input_mean": [...], "input_std": [...], "output_scale_k": .., "beta_k": ..},
+      "weights": {"wz": [layer 0, .., layer L], "wy": [...], ...},   # nested lists, row-major
+      "training": {...}, "metrics": {...}, "created_at": "2026-07-01T12:00:00Z"
+    }
+
+``features`` is the schema of ``models.icnn.features`` (names and the PICNN's convex / context
+split); an FICNN takes every feature as a convex input. Weight names and shapes are those of
+``models.icnn.network.FicnnLayers`` / ``PicnnLayers``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from models.errors import ArtifactError
+from models.icnn import features as ft
+from models.icnn.network import ICNN, FicnnLayers, PicnnLayers
+
+FORMAT = "icnn-mpc-model"
+FORMAT_VERSION = 1
+
+Shape = tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class ModelMetadata:
+    """What is stored next to the weights: the training data summary, metrics, creation time."""
+
+    training: Mapping[str, Any] = field(default_factory=dict)
+    metrics: Mapping[str, Any] = field(default_factory=dict)
+    created_at: str | None = None
+
+
+@dataclass(frozen=True)
+class LoadedModel:
+    """A network read from an artifact, and its metadata."""
+
+    icnn: ICNN
+    metadata: ModelMetadata
+    path: str
+
+
+def _jsonable(value: Any) -> Any:
+    """Plain JSON types; non-finite floats become None, numpy scalars and arrays lists."""
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    if value is None or isinstance(value, str):
+        return value
+    return str(value)
+
+
+def expected_shapes(arch: str, hidden: tuple[int, ...]) -> dict[str, list[Shape]]:
+    """Weight name -> shape of each layer's array, for ``arch`` with these hidden widths."""
+    widths = (*hidden, 1)
+    z_in = (0, *hidden)
+    depth = len(widths)
+    if arch == "ficnn":
+        n_y = ft.N_FEATURES
+        return {
+            "wz": [(widths[i], z_in[i]) for i in range(depth)],
+            "wy": [(widths[i], n_y) for i in range(depth)],
+            "b": [(widths[i],) for i in range(depth)],
+        }
+    n_y, nv = len(ft.CONVEX_INDEX), len(ft.CONTEXT_INDEX)
+    vw = (nv, *hidden)
+    return {
+        "wt": [(vw[i + 1], vw[i]) for i in range(len(hidden))],
+        "bt": [(vw[i + 1],) for i in range(len(hidden))],
+        "wz": [(widths[i], z_in[i]) for i in range(depth)],
+        "wzv": [(z_in[i], vw[i]) for i in range(depth)],
+        "bz": [(z_in[i],) for i in range(depth)],
+        "wy": [(widths[i], n_y) for i in range(depth)],
+        "wyv": [(n_y, vw[i]) for i in range(depth)],
+        "by": [(n_y,) for i in range(depth)],
+        "wv": [(widths[i], vw[i]) for i in range(depth)],
+        "b": [(widths[i],) for i in range(depth)],
+    }
+
+
+def hidden_of(model: ICNN) -> tuple[int, ...]:
+    """Hidden widths n_1 .. n_L of a network."""
+    return tuple(int(b.shape[0]) for b in model.layers.b[:-1])
+
+
+def to_document(model: ICNN, metadata: ModelMetadata | None = None) -> dict[str, Any]:
+    """The JSON document of ``model`` (see the module docstring)."""
+    meta = metadata or ModelMetadata()
+    layers = model.layers
+    weights: dict[str, list[Any]] = {}
+    for f in fields(layers):
+        arrays = getattr(layers, f.name)
+        for i, a in enumerate(arrays):
+            if not np.all(np.isfinite(a)):
+                raise ArtifactError(f"weight {f.name}[{i}] has a non-finite entry; not saved")
+        weights[f.name] = [np.asarray(a, dtype=np.float64).tolist() for a in arrays]
+    created = meta.created_at or datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+    return {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "arch": model.arch,
+        "variant": model.variant,
+        "step_minutes": int(model.step_minutes),
+        "hidden": list(hidden_of(model)),
+        "features": {
+            "names": list(ft.FEATURE_NAMES),
+            "convex_index": list(ft.CONVEX_INDEX),
+            "context_index": list(ft.CONTEXT_INDEX),
+        },
+        "scaling": {
+            "input_mean": model.input_mean.tolist(),
+            "input_std": model.input_std.tolist(),
+            "output_scale_k": float(model.output_scale_k),
+            "beta_k": float(model.beta_k),
+        },
+        "weights": weights,
+        "training": _jsonable(meta.training),
+        "metrics": _jsonable(meta.metrics),
+        "created_at": created,
+    }
+
+
+def save(path: str | Path, model: ICNN, metadata: ModelMetadata | None = None) -> Path:
+    """Write ``model`` as a JSON artifact (atomically: a partial file never replaces a good one)."""
+    out = Path(path)
+    text = json.dumps(to_document(model, metadata), allow_nan=False, indent=1)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", dir=out.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as handle:
+            handle.write(text + "\n")
+        os.replace(tmp, out)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return out
+
+
+# -- loading ---------------------------------------------------------------------------------------
+def _reject_constant(token: str) -> float:
+    raise ArtifactError(f"non-finite number {token} (only finite numbers are allowed)")
+
+
+def _get(doc: Mapping[str, Any], key: str, kind: type | tuple[type, ...], where: str) -> Any:
+    if key not in doc:
+        raise ArtifactError(f"{where}: missing key {key!r}")
+    value = doc[key]
+    if not isinstance(value, kind) or (isinstance(value, bool) and kind is not bool):
+        raise ArtifactError(f"{where}: key {key!r} has the wrong type ({type(value).__name__})")
+    return value
+
+
+def _array(value: Any, shape: Shape, name: str) -> np.ndarray:
+    try:
+        a = np.array(value, dtype=np.float64)
+    except (ValueError, TypeError) as exc:
+        raise ArtifactError(f"{name}: not an array of numbers ({exc})") from None
+    if a.size == 0 and math.prod(shape) == 0:
+        a = a.reshape(shape)
+    if a.shape != shape:
+        raise ArtifactError(f"{name}: expected shape {shape}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ArtifactError(f"{name}: non-finite entry")
+    a.flags.writeable = False
+    return a
+
+
+def _check_schema(doc: Mapping[str, Any], where: str) -> None:
+    schema = _get(doc, "features", dict, where)
+    expected = {
+        "names": list(ft.FEATURE_NAMES),
+        "convex_index": list(ft.CONVEX_INDEX),
+        "context_index": list(ft.CONTEXT_INDEX),
+    }
+    for key, want in expected.items():
+        got = schema.get(key)
+        if got != want:
+            raise ArtifactError(
+                f"{where}: feature schema key {key!r} is {got!r}, but this software uses "
+                f"{want!r}; retrain the model with this version"
+            )
+
+
+def from_document(doc: Any, where: str = "artifact") -> tuple[ICNN, ModelMetadata]:
+    """Validate a parsed JSON document and build the network (see ``load``)."""
+    if not isinstance(doc, dict):
+        raise ArtifactError(f"{where}: expected a JSON object at the top level")
+    if doc.get("format") != FORMAT:
+        raise ArtifactError(f"{where}: key 'format' is {doc.get('format')!r}, expected {FORMAT!r}")
+    version = doc.get("format_version")
+    if version != FORMAT_VERSION:
+        raise ArtifactError(
+            f"{where}: format_version {version!r}; this software reads format_version "
+            f"{FORMAT_VERSION}"
+        )
+    arch = _get(doc, "arch", str, where)
+    variant = _get(doc, "variant", str, where)
+    if arch not in ("ficnn", "picnn"):
+        raise ArtifactError(f"{where}: key 'arch' is {arch!r}, expected 'ficnn' or 'picnn'")
+    if variant not in ("mpc", "amos"):
+        raise ArtifactError(f"{where}: key 'variant' is {variant!r}, expected 'mpc' or 'amos'")
+    step = _get(doc, "step_minutes", int, where)
+    try:
+        ft.periods_of(step)
+    except ValueError as exc:
+        raise ArtifactError(f"{where}: key 'step_minutes': {exc}") from None
+    hidden_raw = _get(doc, "hidden", list, where)
+    if not hidden_raw or not all(
+        isinstance(n, int) and not isinstance(n, bool) and n > 0 for n in hidden_raw
+    ):
+        raise ArtifactError(f"{where}: key 'hidden' must be a list of positive integers")
+    hidden = tuple(hidden_raw)
+    _check_schema(doc, where)
+    scaling = _get(doc, "scaling", dict, where)
+    n = ft.N_FEATURES
+    mean = _array(
+        _get(scaling, "input_mean", list, f"{where}: scaling"), (n,), f"{where}: input_mean"
+    )
+    std = _array(_get(scaling, "input_std", list, f"{where}: scaling"), (n,), f"{where}: input_std")
+    scale = float(_get(scaling, "output_scale_k", (int, float), f"{where}: scaling"))
+    beta = float(_get(scaling, "beta_k", (int, float), f"{where}: scaling"))
+    if not (math.isfinite(scale) and math.isfinite(beta)):
+        raise ArtifactError(f"{where}: scaling: output_scale_k and beta_k must be finite")
+    weights = _get(doc, "weights", dict, where)
+    shapes = expected_shapes(arch, hidden)
+    extra = sorted(set(weights) - set(shapes))
+    if extra:
+        raise ArtifactError(f"{where}: unexpected weights {extra} for arch {arch!r}")
+    arrays: dict[str, tuple[np.ndarray, ...]] = {}
+    for name, layer_shapes in shapes.items():
+        layers = _get(weights, name, list, f"{where}: weights")
+        if len(layers) != len(layer_shapes):
+            raise ArtifactError(
+                f"{where}: weights {name!r}: expected {len(layer_shapes)} layers, got {len(layers)}"
+            )
+        arrays[name] = tuple(
+            _array(v, s, f"{where}: weight {name}[{i}]")
+            for i, (v, s) in enumerate(zip(layers, layer_shapes, strict=True))
+        )
+    layer_obj: FicnnLayers | PicnnLayers = (
+        FicnnLayers(**arrays) if arch == "ficnn" else PicnnLayers(**arrays)
+    )
+    convex = tuple(range(n)) if arch == "ficnn" else ft.CONVEX_INDEX
+    context = () if arch == "ficnn" else ft.CONTEXT_INDEX
+    try:
+        model = ICNN(
+            arch="ficnn" if arch == "ficnn" else "picnn",
+            variant="mpc" if variant == "mpc" else "amos",
+            step_minutes=step,
+            convex_index=convex,
+            context_index=context,
+            input_mean=mean,
+            input_std=std,
+            output_scale_k=scale,
+            beta_k=beta,
+            layers=layer_obj,
+        )
+    except ArtifactError as exc:
+        raise ArtifactError(f"{where}: {exc}") from None
+    training = doc.get("training", {})
+    metrics = doc.get("metrics", {})
+    created = doc.get("created_at")
+    meta = ModelMetadata(
+        training=training if isinstance(training, dict) else {},
+        metrics=metrics if isinstance(metrics, dict) else {},
+        created_at=created if isinstance(created, str) else None,
+    )
+    return model, meta
+
+
+def load(path: str | Path) -> LoadedModel:
+    """Read an artifact; raise ArtifactError naming the key or value that is wrong.
+
+    Refused: unreadable or non-JSON files, another ``format_version``, a feature schema other
+    than ``models.icnn.features``', missing keys, wrong shapes, non-finite numbers, and weights
+    that violate the variant's constraints (``network.ICNN`` checks them).
+    """
+    where = str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ArtifactError(f"{where}: cannot read ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise ArtifactError(f"{where}: not a UTF-8 text file") from None
+    try:
+        doc = json.loads(text, parse_constant=_reject_constant)
+    except json.JSONDecodeError as exc:
+        raise ArtifactError(f"{where}: not valid JSON ({exc})") from None
+    except ArtifactError as exc:
+        raise ArtifactError(f"{where}: {exc}") from None
+    model, meta = from_document(doc, where)
+    return LoadedModel(icnn=model, metadata=meta, path=where)

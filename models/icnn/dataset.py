@@ -1,0 +1,491 @@
+"""Reading the measurement table and resampling it to the 20-minute base grid.
+
+The measurement table is a CSV file with a header and the columns
+
+==========================  =====================================================
+``timestamp``               ISO 8601, UTC, the *end* of the row's interval
+``room_temperature``        C, at the timestamp
+``neighbor_temperature``    C, at the timestamp
+``ambient_temperature``     C, at the timestamp
+``solar_irradiance``        W/m2, global horizontal, mean over the interval
+``heat_energy``             kWh delivered by the panels in the interval (< 0 cooling)
+==========================  =====================================================
+
+with one row per interval of 1 minute or more. Other columns are ignored; an empty cell, ``nan``
+or ``NA`` is a missing value. Every error names the file, the column and the line (the header is
+line 1).
+
+Row intervals. Row i covers ``(t_i - d_i, t_i]`` with ``d_i`` the spacing to the previous row;
+the nominal interval is the median spacing. A spacing longer than 1.5 nominal intervals is a gap:
+the row then covers one nominal interval and the rest is missing (so heat is never spread over
+time that was not metered). The first row covers one nominal interval.
+
+Resampling (``BaseGrid``, see ``models.icnn.features``):
+
+* temperatures at the grid instants ``t_j``: the row value when a row ends at ``t_j``, else the
+  linear interpolation between the neighbouring rows. Across a gap the interpolation is used up
+  to ``max_gap_minutes`` (60 by default) and counted as filled; longer gaps give NaN.
+* irradiance: the mean over ``(t_j, t_{j+1}]`` of the rows' interval means, weighted by overlap;
+  grid intervals covered less than half are missing; runs of missing grid values up to
+  ``max_gap_minutes`` are filled by linear interpolation between grid values (counted).
+* heat: the sum over ``(t_j, t_{j+1}]``, each row's energy spread uniformly over its interval;
+  any uncovered part of the grid interval gives NaN. Heat is never filled: samples that need it
+  are dropped by ``models.icnn.features.training_samples``, not invented.
+"""
+
+from __future__ import annotations
+
+import csv
+import difflib
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from models.errors import DataError
+from models.icnn.features import BaseGrid
+from models.signals import SENSOR_NAMES, TIMESTAMP
+from models.timebase import BASE_PERIOD_S, format_utc
+
+log = logging.getLogger(__name__)
+
+Array = NDArray[np.float64]
+
+VALUE_COLUMNS: tuple[str, ...] = SENSOR_NAMES
+COLUMNS: tuple[str, ...] = (TIMESTAMP, *VALUE_COLUMNS)
+TEMPERATURE_COLUMNS: tuple[str, ...] = VALUE_COLUMNS[:3]
+TEMPERATURE_FIELDS: tuple[str, ...] = (
+    "room_temperature_c",
+    "neighbor_temperature_c",
+    "ambient_temperature_c",
+)
+MISSING_TOKENS = frozenset({"", "nan", "NaN", "NAN", "NA", "N/A", "null", "None"})
+
+#: Plausibility limits; beyond them a unit is wrong (Kelvin for C, Wh for kWh, ...).
+TEMPERATURE_RANGE_C = (-60.0, 100.0)
+IRRADIANCE_RANGE_W_M2 = (-50.0, 2000.0)
+#: |heat| per hour of interval, kWh/h: far above what the panels of one room deliver.
+MAX_HEAT_RATE_KWH_PER_H = 50.0
+MIN_INTERVAL_S = 60.0
+GAP_FACTOR = 1.5
+
+
+@dataclass(frozen=True)
+class MeasurementTable:
+    """The rows of a measurement table, validated when constructed.
+
+    Attributes
+    ----------
+    time_s : shape (n,), UTC epoch seconds of the end of each row's interval, increasing
+    room_temperature_c, neighbor_temperature_c, ambient_temperature_c : shape (n,), C
+    solar_irradiance_w_m2 : shape (n,), W/m2, mean over the row's interval
+    heat_energy_kwh : shape (n,), kWh in the row's interval (< 0 cooling)
+    line : shape (n,), line number of each row in the source (for messages)
+    source : name of the source (file path) used in messages
+
+    NaN marks a missing value.
+    """
+
+    time_s: Array
+    room_temperature_c: Array
+    neighbor_temperature_c: Array
+    ambient_temperature_c: Array
+    solar_irradiance_w_m2: Array
+    heat_energy_kwh: Array
+    line: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    source: str = "measurement table"
+
+    def __post_init__(self) -> None:
+        n = self.time_s.shape[0]
+        if self.line.shape != (n,):
+            object.__setattr__(self, "line", np.arange(2, n + 2, dtype=np.int64))
+        for name in self._value_fields():
+            if getattr(self, name).shape != (n,):
+                raise DataError(
+                    f"{self.source}: {name}: expected shape ({n},), got {getattr(self, name).shape}"
+                )
+        if n < 2:
+            raise DataError(f"{self.source}: needs at least 2 rows, got {n}")
+        self._check_time()
+        self._check_plausible()
+
+    @staticmethod
+    def _value_fields() -> tuple[str, ...]:
+        return (*TEMPERATURE_FIELDS, "solar_irradiance_w_m2", "heat_energy_kwh")
+
+    def _where(self, i: int, column: str) -> str:
+        return f"{self.source}, line {int(self.line[i])}, column {column!r}"
+
+    def _check_time(self) -> None:
+        if not np.all(np.isfinite(self.time_s)):
+            i = int(np.flatnonzero(~np.isfinite(self.time_s))[0])
+            raise DataError(f"{self._where(i, TIMESTAMP)}: missing timestamp")
+        d = np.diff(self.time_s)
+        bad = np.flatnonzero(d <= 0)
+        if bad.size:
+            i = int(bad[0]) + 1
+            kind = "duplicates" if d[i - 1] == 0 else "is earlier than"
+            raise DataError(
+                f"{self._where(i, TIMESTAMP)}: {format_utc(self.time_s[i])} {kind} "
+                f"the previous row's "
+                f"{format_utc(self.time_s[i - 1])} (timestamps must increase)"
+            )
+        short = np.flatnonzero(d < MIN_INTERVAL_S)
+        if short.size:
+            i = int(short[0]) + 1
+            raise DataError(
+                f"{self._where(i, TIMESTAMP)}: {d[i - 1]:g} s after the previous row; rows must "
+                f"be intervals of at least {MIN_INTERVAL_S:g} s"
+            )
+
+    def _check_plausible(self) -> None:
+        columns = dict(
+            zip(VALUE_COLUMNS, (getattr(self, f) for f in self._value_fields()), strict=True)
+        )
+        for name in TEMPERATURE_COLUMNS:
+            lo, hi = TEMPERATURE_RANGE_C
+            values = columns[name]
+            bad = np.flatnonzero((values < lo) | (values > hi))
+            if bad.size:
+                i = int(bad[0])
+                hint = " (Kelvin instead of Celsius?)" if values[i] > 200.0 else ""
+                raise DataError(
+                    f"{self._where(i, name)}: {values[i]:g} C is outside the plausible range "
+                    f"[{lo:g}, {hi:g}] C{hint}"
+                )
+        lo, hi = IRRADIANCE_RANGE_W_M2
+        values = columns["solar_irradiance"]
+        bad = np.flatnonzero((values < lo) | (values > hi))
+        if bad.size:
+            i = int(bad[0])
+            raise DataError(
+                f"{self._where(i, 'solar_irradiance')}: {values[i]:g} W/m2 is outside the "
+                f"plausible range [{lo:g}, {hi:g}] W/m2 (global horizontal irradiance)"
+            )
+        hours = self.coverage_s() / 3600.0
+        rate = np.abs(columns["heat_energy"]) / hours
+        bad = np.flatnonzero(rate > MAX_HEAT_RATE_KWH_PER_H)
+        if bad.size:
+            i = int(bad[0])
+            raise DataError(
+                f"{self._where(i, 'heat_energy')}: {columns['heat_energy'][i]:g} kWh in "
+                f"{hours[i] * 60:g} min is {rate[i]:g} kWh/h, above the plausible "
+                f"{MAX_HEAT_RATE_KWH_PER_H:g} kWh/h for one room (Wh instead of kWh?)"
+            )
+
+    def __len__(self) -> int:
+        return int(self.time_s.shape[0])
+
+    @property
+    def nominal_interval_s(self) -> float:
+        """Median spacing of the rows, seconds."""
+        return float(np.median(np.diff(self.time_s)))
+
+    def coverage_s(self) -> Array:
+        """Length of the interval each row covers, seconds, shape (n,)."""
+        nominal = self.nominal_interval_s
+        d = np.diff(self.time_s, prepend=self.time_s[0] - nominal)
+        return np.where(d > GAP_FACTOR * nominal, nominal, d)
+
+
+@dataclass(frozen=True)
+class DatasetSummary:
+    """What reading and resampling did (rows, grid points, gaps filled, values missing)."""
+
+    source: str
+    rows_read: int
+    first_timestamp: str
+    last_timestamp: str
+    nominal_interval_s: float
+    row_gaps: int
+    grid_points: int
+    grid_start: str
+    grid_end: str
+    filled: dict[str, int]
+    missing: dict[str, int]
+
+    def to_dict(self) -> dict[str, object]:
+        return {
+            "source": self.source,
+            "rows_read": self.rows_read,
+            "first_timestamp": self.first_timestamp,
+            "last_timestamp": self.last_timestamp,
+            "nominal_interval_s": self.nominal_interval_s,
+            "row_gaps": self.row_gaps,
+            "grid_points": self.grid_points,
+            "grid_start": self.grid_start,
+            "grid_end": self.grid_end,
+            "filled": dict(self.filled),
+            "missing": dict(self.missing),
+        }
+
+
+@dataclass(frozen=True)
+class GridData:
+    """A measurement table on the base grid, and how it got there."""
+
+    grid: BaseGrid
+    summary: DatasetSummary
+
+
+def parse_timestamp(text: str) -> float:
+    """UTC epoch seconds of an ISO 8601 timestamp; without an offset it is taken as UTC.
+
+    Raises ValueError when ``text`` is not ISO 8601.
+    """
+    t = datetime.fromisoformat(text.strip())
+    if t.tzinfo is None:
+        t = t.replace(tzinfo=UTC)
+    return t.timestamp()
+
+
+def _match_columns(header: Sequence[str], source: str) -> dict[str, int]:
+    names = [h.strip() for h in header]
+    position: dict[str, int] = {}
+    for i, name in enumerate(names):
+        if name in COLUMNS:
+            if name in position:
+                raise DataError(f"{source}, line 1: column {name!r} appears twice")
+            position[name] = i
+    missing = [c for c in COLUMNS if c not in position]
+    if missing:
+        extra = [n for n in names if n not in COLUMNS]
+        hints = []
+        for c in missing:
+            near = difflib.get_close_matches(c, extra, n=1, cutoff=0.6)
+            hints.append(f"{c!r}" + (f" (found {near[0]!r}: misnamed?)" if near else ""))
+        raise DataError(
+            f"{source}, line 1: missing column {', '.join(hints)}; expected columns "
+            f"{', '.join(COLUMNS)}"
+        )
+    return position
+
+
+def _numbers(cells: list[str], column: str, lines: list[int], source: str) -> Array:
+    out = np.empty(len(cells))
+    for k, cell in enumerate(cells):
+        text = cell.strip()
+        if text in MISSING_TOKENS:
+            out[k] = np.nan
+            continue
+        try:
+            value = float(text)
+        except ValueError:
+            raise DataError(
+                f"{source}, line {lines[k]}, column {column!r}: {cell!r} is not a number"
+            ) from None
+        if math.isinf(value):
+            raise DataError(f"{source}, line {lines[k]}, column {column!r}: {cell!r} is infinite")
+        out[k] = value
+    return out
+
+
+def read_measurement_table(path: str | Path) -> MeasurementTable:
+    """Read and validate a measurement table CSV (see the module docstring).
+
+    Raises
+    ------
+    DataError
+        naming the file, line and column: missing or misnamed columns, a short row, an
+        unparseable, repeated or decreasing timestamp, a non-numeric cell, an implausible value.
+    """
+    source = str(path)
+    try:
+        handle = open(path, newline="", encoding="utf-8-sig")
+    except OSError as exc:
+        raise DataError(f"{source}: cannot open ({exc.strerror})") from exc
+    with handle:
+        reader = csv.reader(handle)
+        header = next(reader, None)
+        if header is None:
+            raise DataError(f"{source}: empty file (expected a header line)")
+        position = _match_columns(header, source)
+        width = max(position.values()) + 1
+        cells: dict[str, list[str]] = {c: [] for c in COLUMNS}
+        lines: list[int] = []
+        for row in reader:
+            if not row or all(not c.strip() for c in row):
+                continue
+            if len(row) < width:
+                absent = next(c for c in COLUMNS if position[c] >= len(row))
+                raise DataError(
+                    f"{source}, line {reader.line_num}, column {absent!r}: missing (the row has "
+                    f"{len(row)} fields, the header {len(header)})"
+                )
+            for c, i in position.items():
+                cells[c].append(row[i])
+            lines.append(reader.line_num)
+    times = np.empty(len(lines))
+    for k, text in enumerate(cells[TIMESTAMP]):
+        try:
+            times[k] = parse_timestamp(text)
+        except ValueError:
+            raise DataError(
+                f"{source}, line {lines[k]}, column {TIMESTAMP!r}: {text!r} is not an ISO 8601 "
+                "timestamp (e.g. 2026-07-01T12:00:00Z)"
+            ) from None
+    values = {c: _numbers(cells[c], c, lines, source) for c in VALUE_COLUMNS}
+    return MeasurementTable(
+        time_s=times,
+        room_temperature_c=values["room_temperature"],
+        neighbor_temperature_c=values["neighbor_temperature"],
+        ambient_temperature_c=values["ambient_temperature"],
+        solar_irradiance_w_m2=values["solar_irradiance"],
+        heat_energy_kwh=values["heat_energy"],
+        line=np.asarray(lines, dtype=np.int64),
+        source=source,
+    )
+
+
+def _point_values(
+    time_s: Array, values: Array, grid_t: Array, nominal_s: float, max_gap_s: float
+) -> tuple[Array, int]:
+    """Values at grid instants by linear interpolation between finite neighbouring rows.
+
+    Returns the values (NaN where the bracketing rows are more than ``max(max_gap_s, 1.5 *
+    nominal)`` apart or missing) and the number of grid points filled across a gap.
+    """
+    ok = np.isfinite(values)
+    t, v = time_s[ok], values[ok]
+    out = np.full(grid_t.shape, np.nan)
+    if t.size == 0:
+        return out, 0
+    right = np.searchsorted(t, grid_t, side="left")
+    exact = (right < t.size) & (t[np.minimum(right, t.size - 1)] == grid_t)
+    out[exact] = v[right[exact]]
+    inner = ~exact & (right > 0) & (right < t.size)
+    lo, hi = right[inner] - 1, right[inner]
+    span = t[hi] - t[lo]
+    allowed = np.maximum(max_gap_s, GAP_FACTOR * nominal_s)
+    usable = span <= allowed
+    w = (grid_t[inner] - t[lo]) / span
+    interp = v[lo] + w * (v[hi] - v[lo])
+    out[np.flatnonzero(inner)[usable]] = interp[usable]
+    filled = int(np.count_nonzero(usable & (span > GAP_FACTOR * nominal_s)))
+    return out, filled
+
+
+def _interval_integrals(
+    starts: Array, ends: Array, amounts: Array, grid_t: Array
+) -> tuple[Array, Array]:
+    """Integral of piecewise-uniform amounts over each grid interval, and its covered seconds.
+
+    Row k spreads ``amounts[k]`` uniformly over ``(starts[k], ends[k]]`` (rows disjoint,
+    increasing); rows with a NaN amount cover nothing. Returns two arrays of shape
+    (len(grid_t) - 1,).
+    """
+    ok = np.isfinite(amounts)
+    a, b, q = starts[ok], ends[ok], amounts[ok]
+    if a.size == 0:
+        z = np.zeros(grid_t.size - 1)
+        return z, z.copy()
+    knots = np.empty(2 * a.size)
+    knots[0::2], knots[1::2] = a, b
+    cum_q = np.empty_like(knots)
+    cum_c = np.empty_like(knots)
+    before_q = np.concatenate([[0.0], np.cumsum(q)[:-1]])
+    before_c = np.concatenate([[0.0], np.cumsum(b - a)[:-1]])
+    cum_q[0::2], cum_q[1::2] = before_q, before_q + q
+    cum_c[0::2], cum_c[1::2] = before_c, before_c + (b - a)
+    fq = np.interp(grid_t, knots, cum_q)
+    fc = np.interp(grid_t, knots, cum_c)
+    return np.diff(fq), np.diff(fc)
+
+
+def _fill_short_runs(values: Array, max_points: int) -> tuple[Array, int]:
+    """Linear interpolation over interior NaN runs of at most ``max_points``; count filled."""
+    out = values.copy()
+    bad = ~np.isfinite(out)
+    if not bad.any() or max_points <= 0:
+        return out, 0
+    idx = np.arange(out.size)
+    edges = np.diff(np.concatenate([[0], bad.astype(np.int8), [0]]))
+    run_starts, run_ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    good = ~bad
+    filled = 0
+    for s, e in zip(run_starts, run_ends, strict=True):
+        if s == 0 or e == out.size or e - s > max_points:
+            continue
+        out[s:e] = np.interp(idx[s:e], idx[good], out[good])
+        filled += int(e - s)
+    return out, filled
+
+
+def to_base_grid(table: MeasurementTable, max_gap_minutes: float = 60.0) -> GridData:
+    """Resample a measurement table to the 20-minute base grid (see the module docstring)."""
+    if not (max_gap_minutes >= 0):
+        raise ValueError(f"max_gap_minutes must be >= 0, got {max_gap_minutes}")
+    max_gap_s = 60.0 * float(max_gap_minutes)
+    nominal = table.nominal_interval_s
+    coverage = table.coverage_s()
+    starts = table.time_s - coverage
+    first = math.ceil(starts[0] / BASE_PERIOD_S) * BASE_PERIOD_S
+    last = math.floor(table.time_s[-1] / BASE_PERIOD_S) * BASE_PERIOD_S
+    if last <= first:
+        raise DataError(
+            f"{table.source}: the rows span {format_utc(starts[0])}.."
+            f"{format_utc(table.time_s[-1])}, less "
+            f"than one {BASE_PERIOD_S // 60}-minute grid interval"
+        )
+    n = (last - first) // BASE_PERIOD_S + 1
+    grid_t = first + BASE_PERIOD_S * np.arange(n, dtype=np.float64)
+    # interval signals live on (t_j, t_{j+1}]; the last grid instant has no complete interval
+    edges = np.append(grid_t, grid_t[-1] + BASE_PERIOD_S)
+    filled: dict[str, int] = {}
+    temps: dict[str, Array] = {}
+    for column, name in zip(TEMPERATURE_COLUMNS, TEMPERATURE_FIELDS, strict=True):
+        temps[column], filled[column] = _point_values(
+            table.time_s, getattr(table, name), grid_t, nominal, max_gap_s
+        )
+    full = BASE_PERIOD_S * (1.0 - 1e-9)
+    solar_int, solar_cov = _interval_integrals(
+        starts, table.time_s, table.solar_irradiance_w_m2 * coverage, edges
+    )
+    with np.errstate(invalid="ignore", divide="ignore"):
+        solar = np.where(solar_cov >= 0.5 * BASE_PERIOD_S, solar_int / solar_cov, np.nan)
+    solar, filled["solar_irradiance"] = _fill_short_runs(solar, int(max_gap_s // BASE_PERIOD_S))
+    heat_int, heat_cov = _interval_integrals(starts, table.time_s, table.heat_energy_kwh, edges)
+    heat = np.where(heat_cov >= full, heat_int, np.nan)
+    filled["heat_energy"] = 0
+    grid = BaseGrid(
+        start_s=int(first),
+        room_temperature_c=temps["room_temperature"],
+        neighbor_temperature_c=temps["neighbor_temperature"],
+        ambient_temperature_c=temps["ambient_temperature"],
+        solar_irradiance_w_m2=solar,
+        heat_energy_kwh=heat,
+    )
+    missing = {
+        "room_temperature": int(np.count_nonzero(np.isnan(grid.room_temperature_c))),
+        "neighbor_temperature": int(np.count_nonzero(np.isnan(grid.neighbor_temperature_c))),
+        "ambient_temperature": int(np.count_nonzero(np.isnan(grid.ambient_temperature_c))),
+        "solar_irradiance": int(np.count_nonzero(np.isnan(solar))),
+        "heat_energy": int(np.count_nonzero(np.isnan(heat))),
+    }
+    d = np.diff(table.time_s)
+    summary = DatasetSummary(
+        source=table.source,
+        rows_read=len(table),
+        first_timestamp=format_utc(table.time_s[0]),
+        last_timestamp=format_utc(table.time_s[-1]),
+        nominal_interval_s=nominal,
+        row_gaps=int(np.count_nonzero(d > GAP_FACTOR * nominal)),
+        grid_points=int(n),
+        grid_start=format_utc(first),
+        grid_end=format_utc(last),
+        filled=filled,
+        missing=missing,
+    )
+    if any(missing.values()):
+        log.debug("%s: grid values missing after resampling: %s", table.source, missing)
+    return GridData(grid=grid, summary=summary)
+
+
+def load_base_grid(path: str | Path, max_gap_minutes: float = 60.0) -> GridData:
+    """``read_measurement_table`` then ``to_base_grid``."""
+    return to_base_grid(read_measurement_table(path), max_gap_minutes=max_gap_minutes)

@@ -1,0 +1,336 @@
+"""Input convex networks evaluated with numpy: parameters, forward pass and their affine form.
+
+Training happens in torch (``torch_icnn``); everything downstream (validation rollouts, the MPC,
+the controller process) evaluates the numpy parameters here, so a controller never imports torch.
+
+Notation follows the paper. A network has ``L`` hidden layers of widths ``n_1 .. n_L`` and an
+output layer of width 1; layer ``i = 0 .. L`` maps ``(z_i, y)`` to ``z_{i+1}`` (``z_0`` is empty).
+Hidden activations are ReLU; the output is the shifted ReLU of the paper scaled to kelvin:
+
+    dT = output_scale_k * max(a_L, 0) - beta_k
+
+FICNN (paper eq. 2):  ``z_{i+1} = relu(Wz_i z_i + Wy_i y + b_i)``.
+
+PICNN (paper eq. 3 and 6), with context path ``v_0 = y~``, ``v_{i+1} = relu(Wt_i v_i + bt_i)``:
+
+    z_{i+1} = relu( Wz_i (z_i * gz(Wzv_i v_i + bz_i)) + Wy_i (y * gy(Wyv_i v_i + by_i))
+                    + Wv_i v_i + b_i )
+
+Variants:
+  "mpc"  (paper Propositions 1 and 2): every Wz and Wy non-negative, gates gz = gy = relu.
+         The prediction is convex and non-decreasing in y, so it stays convex along rollouts.
+  "amos" (Amos et al. 2017): only Wz non-negative; gz = relu, gy = identity (linear y gate);
+         Wy of any sign. Convex in y for one step only.
+
+Inputs are scaled before the network: ``x_scaled = (x - input_mean) / input_std`` with
+``input_std > 0``; a positive scaling keeps convexity and monotonicity.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from models.errors import ArtifactError
+
+Array = NDArray[np.float64]
+Arch = Literal["ficnn", "picnn"]
+Variant = Literal["mpc", "amos"]
+
+
+@dataclass(frozen=True)
+class FicnnLayers:
+    """FICNN weights: ``wz[0]`` (n_1, 0), ``wz[i]`` (n_{i+1}, n_i), ``wy[i]`` (n_{i+1}, n_y)."""
+
+    wz: tuple[Array, ...]
+    wy: tuple[Array, ...]
+    b: tuple[Array, ...]
+
+
+@dataclass(frozen=True)
+class PicnnLayers:
+    """PICNN weights, one tuple entry per layer i = 0 .. L (the context path has L entries).
+
+    Shapes: wt[i] (nv_{i+1}, nv_i), bt[i] (nv_{i+1},), wz[i] (n_{i+1}, n_i), wzv[i] (n_i, nv_i),
+    bz[i] (n_i,), wy[i] (n_{i+1}, n_y), wyv[i] (n_y, nv_i), by[i] (n_y,), wv[i] (n_{i+1}, nv_i),
+    b[i] (n_{i+1},); with n_0 = 0 and nv_0 = number of context inputs.
+    """
+
+    wt: tuple[Array, ...]
+    bt: tuple[Array, ...]
+    wz: tuple[Array, ...]
+    wzv: tuple[Array, ...]
+    bz: tuple[Array, ...]
+    wy: tuple[Array, ...]
+    wyv: tuple[Array, ...]
+    by: tuple[Array, ...]
+    wv: tuple[Array, ...]
+    b: tuple[Array, ...]
+
+
+def _relu(x: Array) -> Array:
+    return np.maximum(x, 0.0)
+
+
+@dataclass(frozen=True)
+class AffineStack:
+    """The network with its context fixed: a max-affine composition in the raw feature vector x.
+
+    ``z_{i+1} = relu(a[i] @ z_i + b[i] @ x + c[i])`` for i = 0 .. L, ``dT = output_scale_k *
+    z_{L+1} - beta_k``. ``a[0]`` has shape (n_1, 0), ``b[i]`` (n_{i+1}, n_features) acts on the
+    *unscaled* feature vector (scaling folded in; zero columns for context features of a PICNN).
+    For variant "mpc" every ``a[i]`` and ``b[i]`` is non-negative.
+    """
+
+    a: tuple[Array, ...]
+    b: tuple[Array, ...]
+    c: tuple[Array, ...]
+    output_scale_k: float
+    beta_k: float
+
+    def predict(self, x: Array) -> Array:
+        """dT in K for features ``x`` of shape (..., n_features); returns shape (...)."""
+        z = np.zeros((*x.shape[:-1], 0))
+        for a, b, c in zip(self.a, self.b, self.c, strict=True):
+            z = _relu(z @ a.T + x @ b.T + c)
+        return self.output_scale_k * z[..., 0] - self.beta_k
+
+    def value_and_gradient(self, x: Array) -> tuple[float, Array]:
+        """dT in K at one feature vector ``x`` (n_features,) and a (sub)gradient d dT / dx.
+
+        At a kink of a ReLU the derivative of the active-side (positive argument) is used; any
+        choice is a valid subgradient of the convex function.
+        """
+        z = np.zeros(0)
+        jac = np.zeros((0, x.shape[0]))
+        for a, b, c in zip(self.a, self.b, self.c, strict=True):
+            pre = a @ z + b @ x + c
+            active = (pre > 0.0).astype(np.float64)
+            jac = active[:, None] * (a @ jac + b)
+            z = active * pre
+        return float(self.output_scale_k * z[0] - self.beta_k), self.output_scale_k * jac[0]
+
+
+@dataclass(frozen=True)
+class ICNN:
+    """A trained input convex network with its feature scaling, for one sampling time.
+
+    Parameters
+    ----------
+    arch, variant : network family and convexity variant (see module docstring)
+    step_minutes : sampling time the network predicts over, minutes
+    convex_index : positions in the feature vector of the convex inputs y (PICNN); an FICNN
+        takes every feature as convex input and has ``convex_index == all``
+    context_index : positions of the non-convex (context) inputs; empty for an FICNN
+    input_mean, input_std : shape (n_features,), feature units; ``input_std > 0``
+    output_scale_k, beta_k : the output is ``output_scale_k * max(a_L, 0) - beta_k`` in K
+    layers : the weights
+    """
+
+    arch: Arch
+    variant: Variant
+    step_minutes: int
+    convex_index: tuple[int, ...]
+    context_index: tuple[int, ...]
+    input_mean: Array
+    input_std: Array
+    output_scale_k: float
+    beta_k: float
+    layers: FicnnLayers | PicnnLayers
+
+    def __post_init__(self) -> None:
+        n = self.input_mean.shape[0]
+        if self.input_std.shape != (n,) or np.any(~(self.input_std > 0)):
+            raise ArtifactError(f"input_std must have shape ({n},) and be positive")
+        if sorted(self.convex_index + self.context_index) != list(range(n)):
+            raise ArtifactError("convex_index and context_index must partition the features")
+        if not (self.output_scale_k > 0):
+            raise ArtifactError(f"output_scale_k must be positive, got {self.output_scale_k}")
+        if self.arch == "ficnn" and not isinstance(self.layers, FicnnLayers):
+            raise ArtifactError("arch 'ficnn' needs FicnnLayers")
+        if self.arch == "picnn" and not isinstance(self.layers, PicnnLayers):
+            raise ArtifactError("arch 'picnn' needs PicnnLayers")
+        if self.arch == "ficnn" and self.context_index:
+            raise ArtifactError("an FICNN has no context inputs")
+        violation = self.constraint_violation()
+        if violation > 0.0:
+            raise ArtifactError(
+                f"{self.arch}-{self.variant} weights violate the convexity constraints by "
+                f"{violation:.3g} (negative entries where non-negative ones are required)"
+            )
+
+    @property
+    def n_features(self) -> int:
+        return int(self.input_mean.shape[0])
+
+    @property
+    def rollout_convex(self) -> bool:
+        """True when predictions are convex and non-decreasing in y along multi-step rollouts."""
+        return self.variant == "mpc"
+
+    def constraint_violation(self) -> float:
+        """Largest negative entry (as a positive number) among the weights required >= 0."""
+        required = list(self.layers.wz)
+        if self.variant == "mpc":
+            required += list(self.layers.wy)
+        worst = [float(-w.min()) for w in required if w.size]
+        return max([0.0, *worst])
+
+    # -- evaluation -----------------------------------------------------------------------
+    def predict(self, features: Array) -> Array:
+        """dT in K over one step for ``features`` of shape (batch, n_features); returns (batch,)."""
+        x = np.asarray(features, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != self.n_features:
+            raise ValueError(
+                f"expected features of shape (batch, {self.n_features}), got {x.shape}"
+            )
+        xs = (x - self.input_mean) / self.input_std
+        y = xs[:, list(self.convex_index)]
+        if isinstance(self.layers, FicnnLayers):
+            z = np.zeros((x.shape[0], 0))
+            for wz, wy, b in zip(self.layers.wz, self.layers.wy, self.layers.b, strict=True):
+                z = _relu(z @ wz.T + y @ wy.T + b)
+        else:
+            z = self._picnn_forward(xs[:, list(self.context_index)], y)
+        return self.output_scale_k * z[:, 0] - self.beta_k
+
+    def _gates(self, v: Array, i: int) -> tuple[Array, Array]:
+        """(gz, gy) of layer i for context activations v (batch, nv_i)."""
+        p = self.layers
+        assert isinstance(p, PicnnLayers)
+        gz = _relu(v @ p.wzv[i].T + p.bz[i])
+        gy_pre = v @ p.wyv[i].T + p.by[i]
+        gy = _relu(gy_pre) if self.variant == "mpc" else gy_pre
+        return gz, gy
+
+    def _picnn_forward(self, v: Array, y: Array) -> Array:
+        p = self.layers
+        assert isinstance(p, PicnnLayers)
+        z = np.zeros((y.shape[0], 0))
+        for i in range(len(p.b)):
+            gz, gy = self._gates(v, i)
+            z = _relu((z * gz) @ p.wz[i].T + (y * gy) @ p.wy[i].T + v @ p.wv[i].T + p.b[i])
+            if i < len(p.wt):
+                v = _relu(v @ p.wt[i].T + p.bt[i])
+        return z
+
+    def affine_stack(self, context_features: Array) -> AffineStack:
+        """The network with context fixed at one feature vector (n_features,), raw units.
+
+        Only the context entries of ``context_features`` are used (none for an FICNN); the
+        returned stack is valid for every value of the convex inputs.
+        """
+        x = np.asarray(context_features, dtype=np.float64)
+        if x.shape != (self.n_features,):
+            raise ValueError(
+                f"expected context features of shape ({self.n_features},), got {x.shape}"
+            )
+        n = self.n_features
+        inv_std = 1.0 / self.input_std
+        # Embed y-weights into the full feature vector: y = S @ ((x - mean) * inv_std).
+        select = np.zeros((len(self.convex_index), n))
+        select[np.arange(len(self.convex_index)), list(self.convex_index)] = 1.0
+        a_list: list[Array] = []
+        b_list: list[Array] = []
+        c_list: list[Array] = []
+
+        def embed(wy_eff: Array, c: Array) -> None:
+            b_full = (wy_eff @ select) * inv_std
+            b_list.append(b_full)
+            c_list.append(c - b_full @ self.input_mean)
+
+        if isinstance(self.layers, FicnnLayers):
+            for wz, wy, b in zip(self.layers.wz, self.layers.wy, self.layers.b, strict=True):
+                a_list.append(wz)
+                embed(wy, b)
+        else:
+            p = self.layers
+            v = (((x - self.input_mean) * inv_std)[list(self.context_index)])[None, :]
+            for i in range(len(p.b)):
+                gz, gy = self._gates(v, i)
+                a_list.append(p.wz[i] * gz[0][None, :])
+                embed(p.wy[i] * gy[0][None, :], (v @ p.wv[i].T)[0] + p.b[i])
+                if i < len(p.wt):
+                    v = _relu(v @ p.wt[i].T + p.bt[i])
+        return AffineStack(
+            a=tuple(a_list),
+            b=tuple(b_list),
+            c=tuple(c_list),
+            output_scale_k=self.output_scale_k,
+            beta_k=self.beta_k,
+        )
+
+
+def random_icnn(
+    arch: Arch,
+    variant: Variant,
+    rng: np.random.Generator,
+    *,
+    step_minutes: int = 20,
+    hidden: Sequence[int] = (9, 9, 9, 9),
+    convex_index: Sequence[int],
+    context_index: Sequence[int],
+    input_mean: Array,
+    input_std: Array,
+    output_scale_k: float = 0.1,
+    beta_k: float = 0.8,
+) -> ICNN:
+    """A network with random weights that satisfy the variant's constraints (tests, benchmarks).
+
+    Weights required non-negative are drawn from |N(0, s)|, the others from N(0, s), with s the
+    inverse square root of the fan-in.
+    """
+
+    def draw(shape: tuple[int, ...], non_negative: bool) -> Array:
+        scale = 1.0 / np.sqrt(max(shape[-1], 1)) if len(shape) > 1 else 0.5
+        w = rng.normal(0.0, scale, size=shape)
+        return np.abs(w) if non_negative else w
+
+    mpc = variant == "mpc"
+    widths = [*hidden, 1]
+    if arch == "ficnn":
+        n_y = len(input_mean)
+        wz, wy, b = [], [], []
+        prev = 0
+        for n in widths:
+            wz.append(draw((n, prev), True))
+            wy.append(draw((n, n_y), mpc))
+            b.append(draw((n,), False))
+            prev = n
+        layers: FicnnLayers | PicnnLayers = FicnnLayers(tuple(wz), tuple(wy), tuple(b))
+        convex_index, context_index = tuple(range(n_y)), ()
+    else:
+        n_y, nv = len(convex_index), len(context_index)
+        vw = [nv, *hidden]
+        cols: dict[str, list[Array]] = {k: [] for k in PicnnLayers.__dataclass_fields__}
+        prev = 0
+        for i, n in enumerate(widths):
+            if i < len(hidden):
+                cols["wt"].append(draw((vw[i + 1], vw[i]), False))
+                cols["bt"].append(draw((vw[i + 1],), False))
+            cols["wz"].append(draw((n, prev), True))
+            cols["wzv"].append(draw((prev, vw[i]), False))
+            cols["bz"].append(np.abs(draw((prev,), False)) + 0.5)
+            cols["wy"].append(draw((n, n_y), mpc))
+            cols["wyv"].append(draw((n_y, vw[i]), False))
+            cols["by"].append(np.abs(draw((n_y,), False)) + 0.5)
+            cols["wv"].append(draw((n, vw[i]), False))
+            cols["b"].append(draw((n,), False))
+            prev = n
+        layers = PicnnLayers(**{k: tuple(v) for k, v in cols.items()})
+    return ICNN(
+        arch=arch,
+        variant=variant,
+        step_minutes=step_minutes,
+        convex_index=tuple(convex_index),
+        context_index=tuple(context_index),
+        input_mean=np.asarray(input_mean, dtype=np.float64),
+        input_std=np.asarray(input_std, dtype=np.float64),
+        output_scale_k=output_scale_k,
+        beta_k=beta_k,
+        layers=layers,
+    )

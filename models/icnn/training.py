@@ -1,0 +1,409 @@
+"""Fitting ICNNs (one model, or an ensemble of independent members) and validating them.
+
+Training minimises the one-step MSE of dT with Adam, in mini-batches; each member of an
+ensemble sees only its own training rows (see ``train_ensemble``). The loss is computed on the
+target scaled by the member's ``output_scale_k`` (the target's std), so learning rates do not
+depend on the step length; losses are *reported* in K^2.
+
+Validation metrics (``evaluate``), all MSE in K^2 of the room temperature, driven by the
+measured heat and weather (a perfect forecast):
+
+* ``one_step``: over one step of the model (its own sampling time);
+* ``1h``: at the end of a 1-hour rollout, 3 steps of a 20-minute model;
+* ``6h``: at the end of a 6-hour rollout, 2 steps of a 180-minute model (or 18 of a
+  20-minute one).
+
+A metric is defined for a model when its step divides the horizon. Only samples and rollouts
+whose whole window (history, horizon and target) lies inside the evaluation mask count, and
+training samples must lie inside the training mask, so no measurement is on both sides.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from models.icnn import features as ft
+from models.icnn import torch_icnn as icnn
+from models.icnn.features import BaseGrid, TrainingSamples
+from models.icnn.network import ICNN, Arch, Variant
+from models.icnn.rollout import Horizon, multi_step_mse, valid_starts
+
+log = logging.getLogger(__name__)
+
+Array = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+#: Multi-step metrics: label -> horizon in minutes.
+HORIZONS_MIN: dict[str, int] = {"1h": 60, "6h": 360}
+#: Rows used to calibrate the output bias before training.
+CALIBRATION_ROWS = 4096
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    """Optimiser settings: Adam learning rate, mini-batch size, seed of init and shuffling.
+
+    The paper gives the optimiser (Adam) and the epochs only. Batches of 64 at lr 3e-3 reach
+    the validation errors of batches of 32 at lr 1e-3 (the Keras defaults) in half the time
+    on a year of 20-minute data.
+    """
+
+    lr: float = 3e-3
+    batch_size: int = 64
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not (self.lr > 0):
+            raise ValueError(f"lr must be positive, got {self.lr}")
+        if int(self.batch_size) < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+
+
+@dataclass(frozen=True)
+class EpochReport:
+    """Progress after one epoch: mean training loss of every member in K^2, shape (E,)."""
+
+    label: str
+    epoch: int
+    epochs: int
+    loss_k2: Array
+    elapsed_s: float
+
+
+ProgressCallback = Callable[[EpochReport], None]
+
+
+@dataclass(frozen=True)
+class EnsembleFit:
+    """Trained ensemble: the torch module, each member as numpy network, training losses.
+
+    loss_history_k2 : shape (epochs, E), mean training loss of each epoch, K^2
+    train_mse_k2 : shape (E,), one-step MSE of the final networks on their training rows, K^2
+    n_train : shape (E,), training rows of each member
+    """
+
+    architecture: icnn.Architecture
+    module: icnn.FICNN | icnn.PICNN
+    icnns: tuple[ICNN, ...]
+    loss_history_k2: Array
+    train_mse_k2: Array
+    n_train: NDArray[np.int64]
+    seconds: float
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """One trained model (``fit``): torch module, numpy network and metrics.
+
+    metrics : "train_one_step" (K^2) and, with validation data, the ``evaluate`` metrics
+    """
+
+    architecture: icnn.Architecture
+    module: icnn.FICNN | icnn.PICNN
+    icnn: ICNN
+    metrics: dict[str, float | int | None]
+    loss_history_k2: Array
+    seconds: float
+
+
+def scaling_of(features: Array, target_k: Array) -> tuple[Array, Array, float]:
+    """(input_mean, input_std, output_scale_k) of training rows; a constant column gets std 1."""
+    mean = features.mean(axis=0)
+    std = features.std(axis=0)
+    std = np.where(std > 1e-9 * np.maximum(1.0, np.abs(mean)), std, 1.0)
+    scale = float(target_k.std())
+    return mean, std, scale if scale > 1e-9 else 1.0
+
+
+def _padded_permutation(
+    rng: np.random.Generator, rows: NDArray[np.int64], n: int
+) -> NDArray[np.int64]:
+    """A random order of ``rows`` extended to length ``n`` by rows drawn again at random."""
+    perm = rng.permutation(rows)
+    if perm.size < n:
+        perm = np.concatenate([perm, rng.choice(rows, size=n - perm.size)])
+    return perm
+
+
+def train_ensemble(
+    architecture: icnn.Architecture,
+    features: Array,
+    target_k: Array,
+    member_rows: Sequence[NDArray[np.int64]],
+    *,
+    config: TrainingConfig | None = None,
+    progress: ProgressCallback | None = None,
+    label: str = "",
+) -> EnsembleFit:
+    """Train E = len(member_rows) independent networks, member e on ``features[member_rows[e]]``.
+
+    Parameters
+    ----------
+    features : shape (N, 11), raw features (``models.icnn.features`` order)
+    target_k : shape (N,), dT over one step, K
+    member_rows : E integer arrays of row indices into ``features``
+
+    Every member gets its own scaling (from its rows), initialisation and shuffling. An epoch is
+    ``ceil(n_max / batch_size)`` steps, with ``n_max`` the most rows of any member; a member
+    with fewer rows draws the difference again at random (months differ by a few days, so this
+    is a few percent). Constrained weights are projected after every Adam step.
+    """
+    cfg = config or TrainingConfig()
+    x = np.asarray(features, dtype=np.float64)
+    t = np.asarray(target_k, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != ft.N_FEATURES or t.shape != (x.shape[0],):
+        raise ValueError(
+            f"expected features (N, {ft.N_FEATURES}) and target (N,), got {x.shape}, {t.shape}"
+        )
+    rows = [np.asarray(r, dtype=np.int64) for r in member_rows]
+    if not rows or any(r.size == 0 for r in rows):
+        raise ValueError("every ensemble member needs at least one training row")
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(t))):
+        raise ValueError("features and target must be finite (drop missing samples first)")
+    start = time.perf_counter()
+    members = len(rows)
+    scalings = [scaling_of(x[r], t[r]) for r in rows]
+    module = icnn.build(
+        architecture,
+        members=members,
+        input_mean=np.stack([s[0] for s in scalings]),
+        input_std=np.stack([s[1] for s in scalings]),
+        output_scale_k=np.array([s[2] for s in scalings]),
+        seed=cfg.seed,
+    )
+    rng = np.random.default_rng(cfg.seed)
+    x_t, t_t = torch.from_numpy(x), torch.from_numpy(t)
+    calib = np.stack(
+        [_padded_permutation(rng, r, CALIBRATION_ROWS)[:CALIBRATION_ROWS] for r in rows]
+    )
+    module.calibrate_output_(x_t[calib], t_t[calib])
+    inv_scale = 1.0 / module.output_scale_k.detach().clone()
+    optimiser = torch.optim.Adam(module.parameters(), lr=cfg.lr)
+    n_max = max(r.size for r in rows)
+    bs = int(cfg.batch_size)
+    steps = -(-n_max // bs)
+    epochs = int(architecture.epochs)
+    history = np.zeros((epochs, members))
+    for epoch in range(epochs):
+        order = torch.from_numpy(np.stack([_padded_permutation(rng, r, n_max) for r in rows]))
+        running = torch.zeros(members, dtype=icnn.DTYPE)
+        for k in range(steps):
+            idx = order[:, k * bs : (k + 1) * bs]
+            err = (module(x_t[idx]) - t_t[idx]) * inv_scale[:, None]
+            loss_e = (err * err).mean(dim=1)
+            optimiser.zero_grad(set_to_none=True)
+            loss_e.sum().backward()
+            optimiser.step()
+            module.project_()
+            running += loss_e.detach()
+        history[epoch] = (running / steps).numpy() / inv_scale.numpy() ** 2
+        if progress is not None:
+            progress(
+                EpochReport(
+                    label, epoch + 1, epochs, history[epoch].copy(), time.perf_counter() - start
+                )
+            )
+    nets = tuple(module.to_numpy(e) for e in range(members))
+    train_mse = np.array(
+        [float(np.mean((n.predict(x[r]) - t[r]) ** 2)) for n, r in zip(nets, rows, strict=True)]
+    )
+    return EnsembleFit(
+        architecture=architecture,
+        module=module,
+        icnns=nets,
+        loss_history_k2=history,
+        train_mse_k2=train_mse,
+        n_train=np.array([r.size for r in rows], dtype=np.int64),
+        seconds=time.perf_counter() - start,
+    )
+
+
+# -- masks and windows -----------------------------------------------------------------------------
+def window_inside(mask: BoolArray, starts: NDArray[np.int64], before: int, after: int) -> BoolArray:
+    """True where ``mask[s - before : s + after + 1]`` is all True (False if out of range)."""
+    m = np.asarray(mask, dtype=bool)
+    s = np.asarray(starts, dtype=np.int64)
+    cum = np.concatenate([[0], np.cumsum(m, dtype=np.int64)])
+    lo, hi = s - before, s + after + 1
+    ok = (lo >= 0) & (hi <= m.size)
+    out = np.zeros(s.shape, dtype=bool)
+    out[ok] = (cum[hi[ok]] - cum[lo[ok]]) == (before + after + 1)
+    return out
+
+
+def sample_window(step_minutes: int) -> tuple[int, int]:
+    """(before, after) base periods that a training sample at index j reads: j-3m .. j+m."""
+    m = ft.periods_of(step_minutes)
+    return ft.HISTORY_PERIODS_PER_STEP * m, m
+
+
+def rows_inside(samples: TrainingSamples, mask: BoolArray) -> NDArray[np.int64]:
+    """Indices of the samples whose whole window lies inside ``mask`` (base-grid booleans)."""
+    before, after = sample_window(samples.step_minutes)
+    return np.flatnonzero(window_inside(mask, samples.start_index, before, after))
+
+
+def time_split(n: int, validation_fraction: float) -> tuple[BoolArray, BoolArray]:
+    """(train, validation) masks of n grid points: the last fraction of the time is validation."""
+    if not 0.0 <= validation_fraction < 1.0:
+        raise ValueError(f"validation_fraction must be in [0, 1), got {validation_fraction}")
+    split = round(n * (1.0 - validation_fraction))
+    idx = np.arange(n)
+    return idx < split, idx >= split
+
+
+# -- evaluation --------------------------------------------------------------------------------
+def horizon_steps(step_minutes: int, horizon_minutes: int) -> int | None:
+    """Steps of ``step_minutes`` in the horizon, or None when it does not divide it."""
+    if horizon_minutes % step_minutes:
+        return None
+    return horizon_minutes // step_minutes
+
+
+def _subsample(starts: NDArray[np.int64], max_starts: int | None) -> NDArray[np.int64]:
+    if max_starts is None or starts.size <= max_starts:
+        return starts
+    pick = np.linspace(0, starts.size - 1, int(max_starts)).round().astype(np.int64)
+    return starts[np.unique(pick)]
+
+
+def multi_step_metric(
+    model: ICNN,
+    grid: BaseGrid,
+    horizon_minutes: int,
+    mask: BoolArray | None = None,
+    *,
+    max_starts: int | None = None,
+) -> tuple[float | None, int]:
+    """MSE (K^2) at the end of a rollout of ``horizon_minutes`` and the number of rollouts.
+
+    Rollouts start at every valid grid index whose window (history .. horizon end) lies inside
+    ``mask``; with ``max_starts``, at most that many, evenly spaced. None when there is none or
+    the model's step does not divide the horizon.
+    """
+    steps = horizon_steps(model.step_minutes, horizon_minutes)
+    if steps is None:
+        return None, 0
+    horizon = Horizon.from_segments([(model, steps)])
+    starts = valid_starts(grid, horizon)
+    if mask is not None:
+        inside = window_inside(mask, starts, horizon.history_periods, horizon.forecast_periods)
+        starts = starts[inside]
+    starts = _subsample(starts, max_starts)
+    if starts.size == 0:
+        return None, 0
+    mse, count = multi_step_mse(grid, horizon, starts)
+    return mse, count
+
+
+def one_step_metric(
+    model: ICNN, samples: TrainingSamples, rows: NDArray[np.int64]
+) -> tuple[float | None, int]:
+    """One-step MSE (K^2) of ``model`` on ``samples`` rows ``rows``, and the count."""
+    if rows.size == 0:
+        return None, 0
+    pred = model.predict(samples.features[rows])
+    return float(np.mean((pred - samples.target_k[rows]) ** 2)), int(rows.size)
+
+
+def evaluate(
+    model: ICNN,
+    grid: BaseGrid,
+    mask: BoolArray | None = None,
+    *,
+    max_starts: int | None = None,
+) -> dict[str, float | int | None]:
+    """Validation metrics of one model on ``grid`` restricted to ``mask`` (see module docstring).
+
+    Keys: ``one_step`` and ``one_step_count``, and for each defined horizon label (``1h``,
+    ``6h``) the MSE and ``<label>_count``; MSE in K^2, None where there is no sample.
+    """
+    m = np.ones(len(grid), dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+    if m.shape != (len(grid),):
+        raise ValueError(f"mask: expected shape ({len(grid)},), got {m.shape}")
+    samples = ft.training_samples(grid, model.step_minutes)
+    out: dict[str, float | int | None] = {}
+    out["one_step"], out["one_step_count"] = one_step_metric(
+        model, samples, rows_inside(samples, m)
+    )
+    for label, minutes in HORIZONS_MIN.items():
+        if horizon_steps(model.step_minutes, minutes) is None:
+            continue
+        out[label], out[f"{label}_count"] = multi_step_metric(
+            model, grid, minutes, m, max_starts=max_starts
+        )
+    return out
+
+
+# -- one model ----------------------------------------------------------------------------------
+def fit(
+    samples: TrainingSamples,
+    arch: Arch,
+    variant: Variant,
+    step_minutes: int | None = None,
+    *,
+    epochs: int | None = None,
+    hidden: Sequence[int] | None = None,
+    beta_k: float | None = None,
+    lr: float = 3e-3,
+    batch_size: int = 64,
+    seed: int = 0,
+    rows: NDArray[np.int64] | None = None,
+    progress: ProgressCallback | None = None,
+    validation: tuple[BaseGrid, BoolArray] | None = None,
+) -> FitResult:
+    """Train one network on one-step samples (Table 1 defaults for what is not given).
+
+    Parameters
+    ----------
+    samples : training pairs of one sampling time (``models.icnn.features.training_samples``)
+    arch, variant : "ficnn" / "picnn" and "mpc" / "amos"
+    step_minutes : must equal ``samples.step_minutes`` when given
+    rows : the sample rows to train on (default: all)
+    validation : (grid, mask) to compute ``evaluate`` metrics on after training
+
+    Returns
+    -------
+    FitResult with metrics ``train_one_step`` (K^2), ``n_train`` and the validation metrics.
+    """
+    if step_minutes is not None and int(step_minutes) != samples.step_minutes:
+        raise ValueError(
+            f"step_minutes={step_minutes} but the samples are of {samples.step_minutes} minutes"
+        )
+    architecture = icnn.Architecture.paper(
+        arch, variant, samples.step_minutes, hidden=hidden, beta_k=beta_k, epochs=epochs
+    )
+    use = np.arange(samples.target_k.size) if rows is None else np.asarray(rows, dtype=np.int64)
+    if use.size == 0:
+        raise ValueError("no training samples (all dropped, or none inside the training data)")
+    result = train_ensemble(
+        architecture,
+        samples.features,
+        samples.target_k,
+        [use],
+        config=TrainingConfig(lr=lr, batch_size=batch_size, seed=seed),
+        progress=progress,
+        label=architecture.name,
+    )
+    metrics: dict[str, float | int | None] = {
+        "train_one_step": float(result.train_mse_k2[0]),
+        "n_train": int(use.size),
+    }
+    if validation is not None:
+        grid, mask = validation
+        metrics.update(evaluate(result.icnns[0], grid, mask))
+    return FitResult(
+        architecture=architecture,
+        module=result.module,
+        icnn=result.icnns[0],
+        metrics=metrics,
+        loss_history_k2=result.loss_history_k2[:, 0],
+        seconds=result.seconds,
+    )

@@ -1,0 +1,189 @@
+"""``icnn-mpc train``: fit one ICNN to a measurement table and write its JSON artifact.
+
+The last ``--validation-fraction`` of the time range is held out: training samples lie wholly
+before it, validation samples and rollouts wholly inside it. Progress (epoch, loss) goes to
+stderr; a JSON summary of the run to stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from models.icnn import artifact, dataset, training
+from models.icnn import features as ft
+from models.timebase import format_utc
+from service.cli import CommandError
+
+
+def _widths(text: str) -> tuple[int, ...]:
+    try:
+        widths = tuple(int(w) for w in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected widths like 9,9,9,9, got {text!r}") from None
+    if not widths or any(w < 1 for w in widths):
+        raise argparse.ArgumentTypeError(f"widths must be positive integers, got {text!r}")
+    return widths
+
+
+def register(subparsers: Any) -> None:
+    parser = subparsers.add_parser(
+        "train",
+        help="fit one ICNN to a measurement table",
+        description=(
+            "Fit an FICNN or PICNN ('mpc' variant: convex over multi-step rollouts; 'amos': "
+            "convex for one step) with the paper's Table 1 defaults, validate it on the last "
+            "part of the data and write the model artifact (JSON)."
+        ),
+    )
+    parser.add_argument("--data", required=True, type=Path, help="measurement table (CSV)")
+    parser.add_argument("--arch", required=True, choices=("ficnn", "picnn"))
+    parser.add_argument("--variant", required=True, choices=("mpc", "amos"))
+    parser.add_argument("--step-minutes", required=True, type=int, choices=(20, 180))
+    parser.add_argument("--out", required=True, type=Path, help="model artifact to write (JSON)")
+    parser.add_argument(
+        "--epochs",
+        type=int,
+        default=None,
+        help="epochs (default: Table 1, 20 for 20 min, 40 for 180 min)",
+    )
+    parser.add_argument(
+        "--hidden",
+        type=_widths,
+        default=None,
+        help="hidden widths, e.g. 9,9,9,9 (default: Table 1)",
+    )
+    parser.add_argument(
+        "--beta",
+        type=float,
+        default=None,
+        help="output offset beta in K (default: Table 1, 0.8 or 12)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
+    parser.add_argument(
+        "--validation-fraction",
+        type=float,
+        default=0.25,
+        help="last share of the time range held out (default: %(default)s)",
+    )
+    parser.add_argument("--lr", type=float, default=3e-3, help="Adam step (default: %(default)s)")
+    parser.add_argument(
+        "--batch-size", type=int, default=64, help="mini-batch size (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--max-gap-minutes",
+        type=float,
+        default=60.0,
+        help="longest temperature gap interpolated (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads; 1 is fastest for these small networks (default: %(default)s)",
+    )
+    parser.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if not 0.0 <= args.validation_fraction < 1.0:
+        raise CommandError(
+            f"--validation-fraction must be in [0, 1), got {args.validation_fraction}"
+        )
+    if args.epochs is not None and args.epochs < 1:
+        raise CommandError(f"--epochs must be >= 1, got {args.epochs}")
+    torch.set_num_threads(max(1, args.threads))
+    wall = time.perf_counter()
+    data = dataset.load_base_grid(args.data, max_gap_minutes=args.max_gap_minutes)
+    grid = data.grid
+    samples = ft.training_samples(grid, args.step_minutes)
+    train_mask, val_mask = training.time_split(len(grid), args.validation_fraction)
+    rows = training.rows_inside(samples, train_mask)
+    if rows.size == 0:
+        raise CommandError(
+            f"{args.data}: no complete {args.step_minutes}-minute training sample "
+            f"({samples.n_dropped} of {samples.n_candidates} dropped for missing values)"
+        )
+    print(
+        f"train: {rows.size} samples of {args.step_minutes} min from {args.data} "
+        f"({samples.n_dropped} dropped for missing values)",
+        file=sys.stderr,
+    )
+
+    def progress(report: training.EpochReport) -> None:
+        print(
+            f"train: epoch {report.epoch}/{report.epochs} loss {report.loss_k2[0]:.5g} K^2 "
+            f"({report.elapsed_s:.1f} s)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    try:
+        result = training.fit(
+            samples,
+            args.arch,
+            args.variant,
+            args.step_minutes,
+            epochs=args.epochs,
+            hidden=args.hidden,
+            beta_k=args.beta,
+            lr=args.lr,
+            batch_size=args.batch_size,
+            seed=args.seed,
+            rows=rows,
+            progress=progress,
+            validation=(grid, val_mask) if args.validation_fraction > 0 else None,
+        )
+    except ValueError as exc:
+        raise CommandError(str(exc)) from exc
+    start_index = samples.start_index[rows]
+    time_s = grid.time_s
+    summary_training = {
+        "data": data.summary.to_dict(),
+        "time_range": [
+            format_utc(time_s[start_index.min()]), format_utc(time_s[start_index.max()])
+        ],
+        "samples": int(rows.size),
+        "candidates": int(samples.n_candidates),
+        "dropped": int(samples.n_dropped),
+        "validation_fraction": args.validation_fraction,
+        "validation_range": (
+            [format_utc(time_s[np.flatnonzero(val_mask)[0]]), format_utc(time_s[-1])]
+            if val_mask.any()
+            else None
+        ),
+        "epochs": result.architecture.epochs,
+        "lr": args.lr,
+        "batch_size": args.batch_size,
+        "seed": args.seed,
+        "seconds": round(result.seconds, 3),
+        "loss_history_k2": result.loss_history_k2.tolist(),
+    }
+    path = artifact.save(
+        args.out,
+        result.icnn,
+        artifact.ModelMetadata(training=summary_training, metrics=result.metrics),
+    )
+    out = {
+        "model": str(path),
+        "network": result.architecture.name,
+        "step_minutes": args.step_minutes,
+        "hidden": list(result.architecture.hidden),
+        "beta_k": result.architecture.beta_k,
+        "epochs": result.architecture.epochs,
+        "samples": int(rows.size),
+        "dropped": int(samples.n_dropped),
+        "metrics_k2": result.metrics,
+        "seconds": round(time.perf_counter() - wall, 3),
+    }
+    print(json.dumps(out, indent=1))
+    return 0
+
+
