@@ -12,12 +12,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.control.comfort import ComfortBand
+from models.control.horizon import build_horizon, capacity_from_data, parse_steps
 from models.control.mpc import MPCSettings
 from models.control.solvers import SOLVERS
 from models.icnn.rollout import Horizon
 from service.cli import CommandError
-
-DEFAULT_STEPS = {20: 3, 180: 2}
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -69,17 +68,7 @@ def _horizon(model_paths: list[str], steps_arg: str | None) -> Horizon:
     for path in model_paths:
         loaded = load(path)
         models[loaded.icnn.step_minutes] = loaded.icnn
-    if steps_arg is None:
-        steps = {m: DEFAULT_STEPS.get(m, 3) for m in models}
-    else:
-        try:
-            steps = {int(k): int(v) for k, v in (part.split(":") for part in steps_arg.split(","))}
-        except ValueError as exc:
-            raise CommandError(f"--steps: expected e.g. '20:3,180:2', got {steps_arg!r}") from exc
-    missing = sorted(set(steps) - set(models))
-    if missing:
-        raise CommandError(f"--steps names {missing} min but no --model has that sampling time")
-    return Horizon.from_segments([(models[m], steps[m]) for m in sorted(steps)])
+    return build_horizon(models, None if steps_arg is None else parse_steps(steps_arg))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -97,13 +86,7 @@ def run(args: argparse.Namespace) -> int:
     comfort = ComfortBand()
     max_heat = args.max_heat_kwh
     if max_heat is None:
-        heat = grid.heat_energy_kwh[np.isfinite(grid.heat_energy_kwh)]
-        delivered = -heat.min(initial=0.0) if args.mode == "cooling" else heat.max(initial=0.0)
-        if not delivered > 0:
-            raise CommandError(
-                f"the data holds no {args.mode} energy; give the capacity with --max-heat-kwh"
-            )
-        max_heat = float(delivered)
+        max_heat = capacity_from_data(grid.heat_energy_kwh, args.mode)
     settings = MPCSettings(mode=args.mode, time_limit_s=args.time_limit, max_heat_kwh=max_heat)
     cases = select_cases(grid, horizon, comfort, settings, args.cases, args.seed)
     print(
