@@ -52,6 +52,7 @@ from typing import Any, Literal, NamedTuple, Protocol
 from zoneinfo import ZoneInfo
 
 from models.errors import ConfigError
+from models.room.changeover import mode_for_mean, running_mean_c
 
 log = logging.getLogger(__name__)
 
@@ -470,14 +471,7 @@ class Room:
     def _change_over(self, mode: SupplyMode, ambient_c: float) -> None:
         """Update the running mean with this step's ambient temperature; set the next mode."""
         p = self.params
-        mean = self._ambient_mean_c
-        if mean is None:
-            mean = ambient_c
-        else:
-            mean += (ambient_c - mean) * STEP_S / (3600.0 * p.changeover_time_constant_h)
+        mean = running_mean_c(self._ambient_mean_c, ambient_c, STEP_S, p.changeover_time_constant_h)
         self._ambient_mean_c = mean
-        if mean > p.changeover_cooling_above_c:
-            mode = "cooling"
-        elif mean < p.changeover_heating_below_c:
-            mode = "heating"
-        self._mode = mode
+        self._mode = mode_for_mean(mean, mode, p.changeover_cooling_above_c,
+                                   p.changeover_heating_below_c) or mode

@@ -1,0 +1,349 @@
+"""The decision of one control cycle: snapshot in, decision out. No I/O, no clock, no globals.
+
+The same function decides live (``icnn-mpc serve``), in accelerated simulation and in unit tests;
+the service builds the :class:`Snapshot` from what it received and measured (ages of signals),
+and publishes and records the :class:`Decision`.
+
+Order of the checks; the first that applies decides:
+
+1. an operator override forces the thermostat;
+2. supply ``off``: nothing to control, the valve stays closed (duty 0, mode ``mpc``: the
+   controller is in charge and decided so);
+3. no model loaded (a new site): the thermostat;
+4. a required signal missing, stale or out of range (the service lists them): the thermostat;
+5. the history on the 20-minute grid does not cover the features (9 h for the paper's 180-minute
+   model): the thermostat, reason ``warming up: 3.2 h of 9.0 h history``;
+6. a forecast that does not cover the horizon: the MPC still runs, on a persistence forecast
+   built from the measured ambient temperature and irradiance (``degraded: persistence
+   forecast``);
+7. the solver returns no plan, or an unusable one: the thermostat, reason ``solver: ...``.
+
+Otherwise the first move of the plan becomes the duty cycle
+(:func:`models.room.valve.duty_from_heat`).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from models.control.comfort import ComfortBand
+from models.control.mpc import MPCProblem, MPCSettings, MPCSolution, SolveStatus
+from models.control.solvers import DEFAULT_SOLVER, solve
+from models.errors import DataError
+from models.icnn.rollout import Horizon, RolloutWindow
+from models.room.thermostat import Thermostat
+from models.room.valve import duty_from_heat
+from models.timebase import BASE_PERIOD_S
+from models.weather.forecast import WeatherForecast, persistence_forecast
+from models.weather.series import WeatherSeries
+
+Array = NDArray[np.float64]
+SupplyState = Literal["cooling", "heating", "off"]
+DecisionMode = Literal["mpc", "thermostat"]
+
+#: gaps in the grid history up to this many base periods are interpolated (1 hour)
+MAX_FILLED_GAP_PERIODS = 3
+#: a plan whose predicted temperatures leave this range is refused as unusable, C
+PLAUSIBLE_TEMPERATURE_C = (-20.0, 60.0)
+SolveFunction = Callable[[MPCProblem, str], MPCSolution]
+
+
+@dataclass(frozen=True, eq=False)
+class GridHistory:
+    """Measured values on the 20-minute grid, oldest first, the last at ``end_s``; NaN = missing.
+
+    Attributes
+    ----------
+    end_s : UTC epoch seconds of the last grid instant (the cycle's t0), a multiple of 1200
+    room_temperature_c, neighbor_temperature_c, ambient_temperature_c : shape (n,), C, at the
+        grid instants ``end_s - (n - 1 - i) * 1200``
+    solar_irradiance_w_m2 : shape (n,), W/m2, mean over the 20 minutes ending at instant i
+    """
+
+    end_s: int
+    room_temperature_c: Array
+    neighbor_temperature_c: Array
+    ambient_temperature_c: Array
+    solar_irradiance_w_m2: Array
+
+    def __post_init__(self) -> None:
+        if self.end_s % BASE_PERIOD_S:
+            raise DataError(f"grid history: end_s {self.end_s} is not on the 20-minute grid")
+        n = self.room_temperature_c.shape
+        for name in ("neighbor_temperature_c", "ambient_temperature_c", "solar_irradiance_w_m2"):
+            if getattr(self, name).shape != n or len(n) != 1:
+                raise DataError(f"grid history: {name} has shape {getattr(self, name).shape}, "
+                                f"expected {n}")
+
+    def __len__(self) -> int:
+        return int(self.room_temperature_c.shape[0])
+
+    @property
+    def time_s(self) -> NDArray[np.int64]:
+        n = len(self)
+        return self.end_s - BASE_PERIOD_S * np.arange(n - 1, -1, -1, dtype=np.int64)
+
+
+@dataclass(frozen=True, eq=False)
+class Snapshot:
+    """Everything one cycle decides on, as the service measured it.
+
+    time_s : the cycle's instant t0 (UTC epoch seconds, on the 20-minute grid)
+    history : the grid history ending at t0
+    room_temperature_c : the latest room temperature reading (NaN if none), C
+    forecast : the latest weather forecast, or None
+    supply_mode : "cooling", "heating" or "off"
+    signal_problems : one text per required signal that is missing, stale or out of range,
+        e.g. ``"room_temperature 5.0 min old (max 2.0 min)"``; the service measures the ages
+    override_reason : the operator's override in force (its reason), or None
+    """
+
+    time_s: int
+    history: GridHistory
+    room_temperature_c: float
+    forecast: WeatherForecast | None
+    supply_mode: SupplyState
+    signal_problems: tuple[str, ...] = ()
+    override_reason: str | None = None
+
+
+@dataclass(frozen=True)
+class RoomModel:
+    """The learned part of a room's controller: the horizon of networks and the solver."""
+
+    horizon: Horizon
+    solver: str = DEFAULT_SOLVER
+
+
+@dataclass(frozen=True)
+class DecisionSettings:
+    """Comfort band and MPC weights and limits of a room (cooling/heating is set per cycle)."""
+
+    comfort: ComfortBand = field(default_factory=ComfortBand)
+    mpc: MPCSettings = field(default_factory=MPCSettings)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The last solve, for display: inputs, predicted trajectory and how it was found.
+
+    step_end_s : shape (S,), end of every step, UTC epoch seconds
+    u_kwh : shape (S,), heat per 20-minute period in every step, kWh (negative: cooling)
+    room_temperature_c : shape (S,), predicted at the end of every step, C
+    lower_c, upper_c : shape (S,), the comfort band there, C
+    """
+
+    start_s: int
+    step_end_s: tuple[int, ...]
+    u_kwh: tuple[float, ...]
+    room_temperature_c: tuple[float, ...]
+    lower_c: tuple[float, ...]
+    upper_c: tuple[float, ...]
+    solver: str
+    status: str
+    cost: float
+    solve_time_s: float
+    message: str = ""
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What the cycle decided: the duty cycle for the coming period, who decided and why."""
+
+    mode: DecisionMode
+    duty: float
+    reason: str
+    plan: Plan | None = None
+    degraded: str | None = None
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.duty) and 0.0 <= self.duty <= 1.0):
+            raise ValueError(f"decision: duty must be finite in [0, 1], got {self.duty!r}")
+
+
+def decide(
+    snapshot: Snapshot,
+    model: RoomModel | None,
+    settings: DecisionSettings,
+    thermostat: Thermostat,
+    solve_function: SolveFunction = solve,
+) -> Decision:
+    """The decision of one cycle (see the module docstring for the order of the checks).
+
+    ``thermostat`` is stepped (it keeps its hysteresis state) whenever it decides.
+    """
+    if snapshot.override_reason is not None:
+        return _thermostat(snapshot, thermostat, f"override: {snapshot.override_reason}")
+    if snapshot.supply_mode == "off":
+        return Decision("mpc", 0.0, "supply off: valve closed")
+    if model is None:
+        return _thermostat(snapshot, thermostat, "no model loaded")
+    if snapshot.signal_problems:
+        return _thermostat(snapshot, thermostat, "signals: " + "; ".join(snapshot.signal_problems))
+    horizon = model.horizon
+    need = horizon.history_periods
+    history, covered = _filled_history(snapshot.history, need)
+    if history is None:
+        return _thermostat(snapshot, thermostat, f"warming up: {covered * BASE_PERIOD_S / 3600:.1f}"
+                           f" h of {need * BASE_PERIOD_S / 3600:.1f} h history")
+    degraded = None
+    forecast = snapshot.forecast
+    if forecast is None or not covers(forecast, snapshot.time_s, horizon):
+        forecast = _persistence(snapshot.history, snapshot.time_s, horizon)
+        degraded = "persistence forecast"
+    window = rollout_window(history, forecast, snapshot.time_s, horizon)
+    mpc_settings = _with_mode(settings.mpc, "cooling" if snapshot.supply_mode == "cooling"
+                              else "heating")
+    try:
+        problem = MPCProblem.build(horizon, window, settings.comfort, mpc_settings)
+    except ValueError as exc:
+        return _thermostat(snapshot, thermostat, f"problem: {exc}")
+    solution = solve_function(problem, model.solver)
+    usable = _usable(solution)
+    if usable is not None:
+        return _thermostat(snapshot, thermostat, f"solver: {usable}", _plan(problem, solution))
+    duty = duty_from_heat(float(solution.u_kwh[0]), mpc_settings.mode, mpc_settings.max_heat_kwh)
+    return Decision("mpc", duty, f"mpc: {solution.status.value}", _plan(problem, solution),
+                    degraded)
+
+
+def _thermostat(snapshot: Snapshot, thermostat: Thermostat, reason: str,
+                plan: Plan | None = None) -> Decision:
+    mode = snapshot.supply_mode
+    if mode == "off":
+        return Decision("thermostat", 0.0, reason + "; supply off", plan)
+    duty = thermostat.step(snapshot.room_temperature_c, snapshot.time_s, supply_mode=mode)
+    return Decision("thermostat", duty, reason, plan)
+
+
+def _with_mode(settings: MPCSettings, mode: Literal["cooling", "heating"]) -> MPCSettings:
+    return settings if settings.mode == mode else replace(settings, mode=mode)
+
+
+def _usable(solution: MPCSolution) -> str | None:
+    """None if the plan may be executed, else why not."""
+    if not solution.has_plan:
+        return f"{solution.status.value}, no plan ({solution.message or 'no message'})"
+    if solution.status not in (SolveStatus.OPTIMAL, SolveStatus.FEASIBLE, SolveStatus.TIME_LIMIT):
+        return f"{solution.status.value} ({solution.message or 'no message'})"
+    lo, hi = PLAUSIBLE_TEMPERATURE_C
+    t = solution.room_temperature_c
+    if not (np.all(np.isfinite(t)) and np.all((t >= lo) & (t <= hi))):
+        return f"implausible prediction {np.round(t, 1).tolist()} C"
+    return None
+
+
+def _plan(problem: MPCProblem, solution: MPCSolution) -> Plan | None:
+    if not solution.has_plan:
+        return None
+    start = int(problem.window.start_s[0])
+    return Plan(
+        start_s=start,
+        step_end_s=tuple(int(start + o) for o in problem.horizon.end_offsets_s),
+        u_kwh=tuple(float(u) for u in solution.u_kwh),
+        room_temperature_c=tuple(float(t) for t in solution.room_temperature_c),
+        lower_c=tuple(float(x) for x in problem.lower_c),
+        upper_c=tuple(float(x) for x in problem.upper_c),
+        solver=solution.solver,
+        status=solution.status.value,
+        cost=float(solution.cost),
+        solve_time_s=float(solution.solve_time_s),
+        message=solution.message,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# from measurements to the rollout window
+
+
+def _filled_history(history: GridHistory, need: int) -> tuple[GridHistory | None, int]:
+    """The history with gaps of up to an hour interpolated, if its last ``need + 1`` instants are
+    all known; else (None, periods covered by the contiguous known suffix)."""
+    arrays = [history.room_temperature_c, history.neighbor_temperature_c,
+              history.ambient_temperature_c, history.solar_irradiance_w_m2]
+    filled = [_fill_gaps(a, MAX_FILLED_GAP_PERIODS) for a in arrays]
+    # the neighbour temperature is used at t0 only
+    known = np.isfinite(filled[0]) & np.isfinite(filled[2]) & np.isfinite(filled[3])
+    known[-1] &= bool(np.isfinite(filled[1][-1]))
+    suffix = 0
+    for ok in known[::-1]:
+        if not ok:
+            break
+        suffix += 1
+    covered = max(0, suffix - 1)
+    if suffix < need + 1:
+        return None, covered
+    return GridHistory(history.end_s, *filled), covered
+
+
+def _fill_gaps(values: Array, max_periods: int) -> Array:
+    """Linear interpolation across interior NaN runs of at most ``max_periods`` values."""
+    out = np.array(values, dtype=np.float64)
+    known = np.flatnonzero(np.isfinite(out))
+    if known.size < 2:
+        return out
+    for a, b in itertools.pairwise(known):
+        if 1 < b - a <= max_periods + 1:
+            out[a + 1 : b] = np.interp(np.arange(a + 1, b), [a, b], [out[a], out[b]])
+    return out
+
+
+def covers(forecast: WeatherForecast, t0_s: int, horizon: Horizon) -> bool:
+    """Whether ``forecast`` covers t0 + 20 min .. the end of the horizon."""
+    end = t0_s + horizon.forecast_periods * BASE_PERIOD_S
+    t = forecast.time_s
+    finite = (np.isfinite(forecast.ambient_temperature_c)
+              & np.isfinite(forecast.solar_irradiance_w_m2))
+    return bool(t.size and t[0] <= t0_s + BASE_PERIOD_S and t[-1] >= end and finite.all())
+
+
+def _persistence(history: GridHistory, t0_s: int, horizon: Horizon) -> WeatherForecast:
+    """Persistence forecast from the measured history (:func:`persistence_forecast` when a day of
+    irradiance is known; otherwise temperature and irradiance are both held)."""
+    horizon_s = horizon.forecast_periods * BASE_PERIOD_S
+    amb = _fill_gaps(history.ambient_temperature_c, MAX_FILLED_GAP_PERIODS)
+    sun = _fill_gaps(history.solar_irradiance_w_m2, MAX_FILLED_GAP_PERIODS)
+    day = 86400 // BASE_PERIOD_S + 1
+    if len(history) > day and np.all(np.isfinite(amb[-day:])) and np.all(np.isfinite(sun[-day:])):
+        # the weather grid stamps interval starts: the interval ending at instant i starts 20 min
+        # earlier; its temperature is the reading at its end, as the measurement table has it
+        series = WeatherSeries(history.time_s[-day:] - BASE_PERIOD_S, amb[-day:], sun[-day:],
+                               BASE_PERIOD_S)
+        return persistence_forecast(series, t0_s, horizon_s, BASE_PERIOD_S)
+    n = horizon.forecast_periods
+    times = t0_s + BASE_PERIOD_S * np.arange(1, n + 1, dtype=np.int64)
+    last_amb = float(amb[np.isfinite(amb)][-1]) if np.isfinite(amb).any() else 20.0
+    last_sun = float(sun[np.isfinite(sun)][-1]) if np.isfinite(sun).any() else 0.0
+    return WeatherForecast(times, np.full(n, last_amb), np.full(n, last_sun), BASE_PERIOD_S)
+
+
+def rollout_window(history: GridHistory, forecast: WeatherForecast, t0_s: int,
+                   horizon: Horizon) -> RolloutWindow:
+    """The rollout window of one problem from the grid history and a forecast covering it.
+
+    Ambient forecast values are interpolated linearly to the grid instants; irradiance means are
+    taken at the interval ends (exact for a 20-minute forecast aligned to the grid, as
+    ``sim-room`` and the contract's example publish it).
+    """
+    h, f = horizon.history_periods, horizon.forecast_periods
+    if len(history) < h + 1 or history.end_s != t0_s:
+        raise DataError(f"rollout window: need {h + 1} history values ending at t0")
+    instants = t0_s + BASE_PERIOD_S * np.arange(1, f + 1, dtype=np.float64)
+    amb_f = np.interp(instants, forecast.time_s, forecast.ambient_temperature_c)
+    sun_f = np.interp(instants, forecast.time_s, forecast.solar_irradiance_w_m2)
+    return RolloutWindow(
+        start_s=np.array([t0_s], dtype=np.int64),
+        room_history_c=history.room_temperature_c[None, -(h + 1):],
+        neighbor_c=history.neighbor_temperature_c[-1:],
+        ambient_c=np.concatenate([history.ambient_temperature_c[-(h + 1):], amb_f])[None, :],
+        solar_w_m2=np.concatenate([history.solar_irradiance_w_m2[len(history) - h:], sun_f])[
+            None, :
+        ],
+    )
