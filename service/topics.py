@@ -13,7 +13,16 @@ topic                          direction                    payload
                                                             retained, message expiry two periods
 ``controller/status``          controller -> anyone         :class:`ControllerStatusPayload`,
                                                             retained; last will ``offline``
+``sensor/supply_mode``         gateway -> controller        :class:`SupplyModeReading`, optional,
+                                                            retained
 ============================== ============================ =====================================
+
+Last will: MQTT gives one will per connection, and one controller process serves many rooms over
+one connection. Its will is therefore the site's availability topic
+(``icnn-mpc/<site>/controller/availability``, retained, ``online`` / ``offline``), and every
+room's status names it (``availability_topic``). A clean stop also writes ``offline`` to every
+room's status; a ``kill -9`` leaves the retained room status as it was, and the availability topic
+(and the expiry of the retained valve command) says that the controller is gone.
 
 Sensor names: ``room_temperature``, ``neighbor_temperature``, ``ambient_temperature`` (C),
 ``solar_irradiance`` (W/m2, global horizontal), ``heat_energy`` (kWh metered over the last
@@ -151,6 +160,16 @@ class WeatherForecastPayload(_Payload):
         return [ts_seconds(t) for t in self.ts]
 
 
+SupplyMode = Literal["cooling", "heating", "off"]
+
+
+class SupplyModeReading(_Payload):
+    """``{"value": "cooling", "ts": "2026-07-01T12:00:00Z"}``: the supply the panels get."""
+
+    value: SupplyMode
+    ts: Timestamp
+
+
 class ValveCommandPayload(_Payload):
     """``{"duty": 0.42, "period_s": 1200, "mode": "mpc", "seq": 17, "ts": .., "valid_until": ..}``
 
@@ -215,6 +234,10 @@ class Topics:
     @property
     def sensor_wildcard(self) -> str:
         return f"{self.base}/sensor/+"
+
+    @property
+    def supply_mode(self) -> str:
+        return f"{self.base}/sensor/supply_mode"
 
     @property
     def forecast_weather(self) -> str:
@@ -283,6 +306,20 @@ def parse_sensor(name: str, payload: bytes | bytearray | str, received_s: float)
     if not lo <= reading.value <= hi:
         raise PayloadError(f"{topic}: value: {reading.value} outside [{lo}, {hi}]")
     return reading
+
+
+def parse_supply_mode(payload: bytes | bytearray | str, received_s: float) -> SupplyModeReading:
+    """The supply mode; a bare JSON string (``"cooling"``) gets ``ts`` = ``received_s``."""
+    topic = "sensor/supply_mode"
+    data = _load(topic, payload)
+    if isinstance(data, str):
+        data = {"value": data, "ts": format_utc(received_s)}
+    return _validate(SupplyModeReading, topic, data)
+
+
+def supply_mode_payload(value: str, time_s: float) -> bytes:
+    return encode(_validate(SupplyModeReading, "sensor/supply_mode",
+                            {"value": value, "ts": _dt(time_s)}))
 
 
 def parse_forecast(payload: bytes | bytearray | str) -> WeatherForecastPayload:

@@ -20,6 +20,8 @@ COMMANDS: dict[str, str] = {
     "cv": "cv",
     "bench-solver": "bench_solver",
     "sim-room": "sim_room",
+    "serve": "serve",
+    "export": "export",
 }
 
 
@@ -53,6 +55,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
+    # the scheduler logs every run of every job at INFO: once a minute per room is noise
+    logging.getLogger("apscheduler").setLevel(logging.DEBUG if args.verbose else logging.WARNING)
     if args.command is None:
         parser.print_help()
         return 2

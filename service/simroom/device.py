@@ -12,7 +12,8 @@ Once per simulated minute the device
 3. steps the :class:`~models.room.plant.Room` and, every ``publish_interval_s``, publishes the five
    sensors stamped with the end of the interval (``heat_energy``: kWh over the interval); a first
    interval that began before the device started is incomplete and not published;
-4. every ``forecast_interval_s`` publishes the retained weather forecast (``forecast_horizon_s``,
+4. every ``forecast_interval_s`` (and when it changes) publishes the retained supply mode, and
+   every ``forecast_interval_s`` the retained weather forecast (``forecast_horizon_s``,
    25 h by default, at 20-minute steps, so at least 24 h are always ahead).
 
 Malformed, non-finite or out-of-range commands, commands already expired on arrival and stale
@@ -60,6 +61,7 @@ from service.topics import (
     forecast_payload,
     parse_valve_command,
     sensor_payload,
+    supply_mode_payload,
     ts_seconds,
 )
 
@@ -353,6 +355,7 @@ class SimRoomDevice:
         energy_kwh = sun_sum = 0.0
         minutes = 0
         warned_behind_s = -math.inf
+        published_supply: str | None = None
         while self.clock.sleep_until(t + STEP_S, stop):
             mode = room.supply_mode_at(t)
             fallback = self._thermostat.step(air, t, supply_mode=mode)
@@ -392,6 +395,12 @@ class SimRoomDevice:
                 minutes = 0
             if t % s.forecast_interval_s == 0:
                 self._publish_forecast(client, t)
+            supply = room.supply_mode_at(t)
+            if supply != published_supply or t % s.forecast_interval_s == 0:
+                # retained, so a controller that starts later knows it at once
+                client.publish(self.topics.supply_mode, supply_mode_payload(supply, t),
+                               qos=1, retain=True)
+                published_supply = supply
             behind_s = self.clock.now_s() - t
             if behind_s > 10 * STEP_S and t - warned_behind_s > 3600:
                 log.warning("simulation %.0f s behind the clock: speed too high for this machine",

@@ -1,0 +1,1 @@
+"""The REST API (FastAPI): status, override, history, metrics, readiness; OpenAPI at ``/docs``."""

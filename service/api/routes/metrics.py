@@ -1,0 +1,26 @@
+"""Prometheus metrics and the model reload."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Response
+
+from service.api.deps import Caller, RuntimeDep
+from service.api.schemas import ReloadResult
+
+router = APIRouter(tags=["operations"])
+
+
+@router.get("/metrics", response_class=Response,
+            responses={200: {"content": {"text/plain": {}}, "description": "Prometheus text"}})
+def metrics(runtime: RuntimeDep) -> Response:
+    return Response(runtime.metrics.render(),
+                    media_type="text/plain; version=0.0.4; charset=utf-8")
+
+
+@router.post("/reload", response_model=ReloadResult,
+             responses={401: {"description": "missing or wrong token"},
+                        403: {"description": "no token configured"},
+                        429: {"description": "too many failed token checks"}})
+def reload(runtime: RuntimeDep, caller: Caller) -> ReloadResult:
+    """Load the configured model artifacts again; each is checked before it replaces the old."""
+    return ReloadResult(rooms=runtime.reload_models())

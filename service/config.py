@@ -1,0 +1,286 @@
+"""The controller's settings: one object, built once at start-up and passed in.
+
+Sources, later ones winning: defaults, the TOML file of ``serve --config``, environment variables
+``ICNN_MPC_<KEY>`` with ``__`` between nested keys (``ICNN_MPC_MQTT__HOST=mosquitto``,
+``ICNN_MPC_STORE__PATH=/data/store.sqlite``). Lists (``rooms``) come from the file only.
+
+Secrets never come from the TOML file and never appear in logs or status: the API token from
+``ICNN_MPC_API_TOKEN`` or a file named by ``ICNN_MPC_API_TOKEN_FILE`` (a Docker or compose
+secret), the broker password likewise from ``ICNN_MPC_MQTT_PASSWORD`` or
+``ICNN_MPC_MQTT_PASSWORD_FILE``. A file that names them is refused.
+
+A wrong setting stops start-up with one line that names it (:class:`models.errors.ConfigError`).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, model_validator
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+
+from models.control.comfort import ComfortBand
+from models.control.horizon import parse_steps
+from models.control.solvers import SOLVERS
+from models.errors import ConfigError
+from models.signals import SENSOR_NAMES
+from models.timebase import BASE_PERIOD_S
+from service.topics import Topics
+
+ENV_PREFIX = "ICNN_MPC_"
+SECRET_KEYS = ("api_token", "mqtt_password", "password", "token")
+#: tokens an example or a tutorial would use; refused so that no site runs with one
+PLACEHOLDER_TOKENS = frozenset({"changeme", "change-me", "secret", "token", "password", "example"})
+MIN_TOKEN_LENGTH = 16
+Name = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")]
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class MqttSettings(_Section):
+    """The broker connection. The password is a secret (see the module docstring)."""
+
+    host: str = "127.0.0.1"
+    port: int = Field(1883, ge=1, le=65535)
+    username: str | None = None
+    tls: bool = False
+    ca_file: Path | None = None
+    certfile: Path | None = None
+    keyfile: Path | None = None
+    client_id: str | None = None
+    keepalive_s: int = Field(30, ge=5, le=3600)
+    reconnect_min_s: float = Field(1.0, gt=0, le=60)
+    reconnect_max_s: float = Field(30.0, gt=0, le=600)
+    availability_topic: str | None = None
+
+
+class ApiSettings(_Section):
+    host: str = "127.0.0.1"
+    port: int = Field(8080, ge=0, le=65535)
+    #: failed token checks per client address and minute before 429
+    max_auth_failures_per_minute: int = Field(10, ge=1, le=10000)
+
+
+class StoreSettings(_Section):
+    path: Path = Path("icnn-mpc-store.sqlite")
+    retention_days: float = Field(400.0, gt=0, le=36500)
+
+
+class ComfortSettings(_Section):
+    """The comfort band of a room; the time zone is the site's."""
+
+    lower_c: float = 22.0
+    upper_day_c: float = 25.0
+    upper_night_c: float = 23.0
+    day_start_h: float = Field(6.0, ge=0, le=24)
+    day_end_h: float = Field(22.0, ge=0, le=24)
+
+
+class ThermostatSettings(_Section):
+    open_margin_k: float = Field(0.5, ge=0, le=5)
+    hysteresis_k: float = Field(0.5, ge=0, le=5)
+
+
+class ChangeoverSettings(_Section):
+    """The ambient running-mean rule, used where the gateway publishes no supply mode."""
+
+    cooling_above_c: float = 15.0
+    heating_below_c: float = 12.0
+    time_constant_h: float = Field(24.0, gt=0, le=1000)
+
+
+class RoomSettings(_Section):
+    """One controlled room."""
+
+    name: Name
+    base: str | None = None
+    models: list[Path] = Field(default_factory=list, max_length=4)
+    steps: str | None = None
+    max_heat_kwh: float = Field(0.25, gt=0, le=100)
+    supply_mode: Literal["auto", "cooling", "heating"] = "auto"
+    solver: str = "clarabel"
+    solve_time_limit_s: float = Field(10.0, gt=0, le=600)
+    input_weight: float = Field(1.0, ge=0)
+    slack_weight: float = Field(100.0, gt=0)
+    slack_linear_weight: float = Field(1000.0, ge=0)
+    enforce_lower_bound: bool = True
+    #: usual time between two readings of a sensor; a reading is stale after twice that
+    sensor_interval_s: float = Field(60.0, gt=0, le=86400)
+    max_age_s: dict[str, float] = Field(default_factory=dict)
+    forecast_max_age_s: float = Field(2 * BASE_PERIOD_S, gt=0, le=7 * 86400)
+    comfort: ComfortSettings = ComfortSettings()
+    thermostat: ThermostatSettings = ThermostatSettings()
+    changeover: ChangeoverSettings = ChangeoverSettings()
+
+    @model_validator(mode="after")
+    def _consistent(self) -> RoomSettings:
+        if self.steps is not None:
+            parse_steps(self.steps)
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver {self.solver!r} unknown; choose from {sorted(SOLVERS)}")
+        unknown = sorted(set(self.max_age_s) - set(SENSOR_NAMES))
+        if unknown:
+            raise ValueError(f"max_age_s names unknown sensors {unknown}")
+        if any(not (math.isfinite(v) and v > 0) for v in self.max_age_s.values()):
+            raise ValueError("max_age_s values must be positive seconds")
+        if self.base is not None:
+            Topics(self.base)
+        return self
+
+    def topics(self, site: str) -> Topics:
+        return Topics(self.base) if self.base else Topics.for_room(site, self.name)
+
+    def max_age_of(self, sensor: str) -> float:
+        return self.max_age_s.get(sensor, 2.0 * self.sensor_interval_s)
+
+    def comfort_band(self, timezone: str) -> ComfortBand:
+        return ComfortBand(**self.comfort.model_dump(), timezone=timezone)
+
+
+class Settings(BaseSettings):
+    """Everything ``icnn-mpc serve`` needs; see the module docstring for the sources."""
+
+    model_config = SettingsConfigDict(
+        env_prefix=ENV_PREFIX, env_nested_delimiter="__", extra="forbid", frozen=True,
+        case_sensitive=False,
+    )
+
+    site: Name = "site"
+    timezone: str = "Europe/Zurich"
+    period_s: int = Field(BASE_PERIOD_S, ge=BASE_PERIOD_S, le=BASE_PERIOD_S)
+    mqtt: MqttSettings = MqttSettings()
+    api: ApiSettings = ApiSettings()
+    store: StoreSettings = StoreSettings()
+    rooms: list[RoomSettings] = Field(default_factory=list, max_length=10000)
+    api_token: SecretStr | None = None
+    api_token_file: Path | None = None
+    mqtt_password: SecretStr | None = None
+    mqtt_password_file: Path | None = None
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        # the TOML file arrives as init arguments; the environment wins over it
+        return (env_settings, init_settings)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Settings:
+        names = [r.name for r in self.rooms]
+        duplicates = sorted({n for n in names if names.count(n) > 1})
+        if duplicates:
+            raise ValueError(f"rooms: duplicate room names {duplicates}")
+        bases = [r.topics(self.site).base for r in self.rooms]
+        if len(set(bases)) != len(bases):
+            raise ValueError("rooms: two rooms share one MQTT base topic")
+        ComfortBand(timezone=self.timezone)
+        for room in self.rooms:
+            room.comfort_band(self.timezone)
+        return self
+
+    # -- secrets ---------------------------------------------------------------------------
+    def token(self) -> str | None:
+        """The API bearer token, or None (then every change of state is refused)."""
+        return _secret(self.api_token, self.api_token_file, "api_token")
+
+    def broker_password(self) -> str | None:
+        return _secret(self.mqtt_password, self.mqtt_password_file, "mqtt_password")
+
+    @property
+    def availability_topic(self) -> str:
+        """The site's availability topic: ``online`` while the controller is connected, the
+        retained last will ``offline`` when it is gone (every room's status names it)."""
+        return self.mqtt.availability_topic or f"icnn-mpc/{self.site}/controller/availability"
+
+
+def _secret(value: SecretStr | None, path: Path | None, key: str) -> str | None:
+    if value is not None and path is not None:
+        raise ConfigError(f"{ENV_PREFIX}{key.upper()} and {ENV_PREFIX}{key.upper()}_FILE are both "
+                          "set; give one")
+    if path is not None:
+        try:
+            text = path.read_text(encoding="utf-8").strip()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"{ENV_PREFIX}{key.upper()}_FILE: cannot read {path}: "
+                              f"{type(exc).__name__}") from None
+        return text or None
+    return value.get_secret_value() if value is not None else None
+
+
+def check_token(token: str | None) -> None:
+    """Refuse placeholder and short tokens (never prints the token)."""
+    if token is None:
+        return
+    if token.lower() in PLACEHOLDER_TOKENS or len(token) < MIN_TOKEN_LENGTH:
+        raise ConfigError(f"api_token: a placeholder or shorter than {MIN_TOKEN_LENGTH} "
+                          "characters; generate one, e.g. with `openssl rand -hex 24`")
+
+
+def _find_secrets(data: Any, where: str = "") -> list[str]:
+    found: list[str] = []
+    if isinstance(data, dict):
+        for key, value in data.items():
+            here = f"{where}.{key}" if where else str(key)
+            if str(key).lower() in SECRET_KEYS or (str(key).lower().endswith("_file") and str(
+                    key).lower().startswith(("api_token", "mqtt_password"))):
+                found.append(here)
+            found += _find_secrets(value, here)
+    elif isinstance(data, list):
+        for i, value in enumerate(data):
+            found += _find_secrets(value, f"{where}.{i}")
+    return found
+
+
+def load_settings(path: str | Path | None) -> Settings:
+    """Settings from the TOML file ``path`` (or none) and the environment.
+
+    Raises :class:`ConfigError` with one line.
+    """
+    data: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            data = tomllib.loads(p.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise ConfigError(f"config: {p}: no such file") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"config: {p}: cannot read: {type(exc).__name__}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"config: {p}: not valid TOML: {exc}") from None
+        secrets = _find_secrets(data)
+        if secrets:
+            raise ConfigError(f"config: {p}: {', '.join(secrets)}: secrets come from the "
+                              f"environment ({ENV_PREFIX}API_TOKEN[_FILE], "
+                              f"{ENV_PREFIX}MQTT_PASSWORD[_FILE]), never from the file")
+    try:
+        settings = Settings(**data)
+    except ValidationError as exc:
+        raise ConfigError("config: " + _first_problem(exc)) from None
+    except ConfigError:
+        raise
+    except ValueError as exc:  # a pydantic-settings source that cannot parse a variable
+        raise ConfigError(f"config: {exc}".splitlines()[0]) from None
+    check_token(settings.token())
+    settings.broker_password()
+    return settings
+
+
+def _first_problem(exc: ValidationError) -> str:
+    err = exc.errors()[0]
+    where = ".".join(str(p) for p in err["loc"]) or "settings"
+    got = "" if err["type"] == "missing" else f" (got {err.get('input')!r})"
+    msg = err["msg"].removeprefix("Value error, ")
+    more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
+    if "token" in where or "password" in where:
+        got = ""
+    return f"{where}: {msg}{got}{more}"

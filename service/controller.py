@@ -1,0 +1,420 @@
+"""The shell around the decision step for one room: snapshot, checks, decision, command, record.
+
+Every 20 minutes (:meth:`RoomController.run_cycle`) the room's readings of the interval become a
+grid row, the decision step (:func:`models.control.decision.decide`) decides on the snapshot,
+the command goes out and the cycle is recorded in the store. Once a minute
+(:meth:`RoomController.run_minute`) the controller looks after the fallback: while the thermostat
+is in charge (fallback or override) it steps the thermostat on the latest room temperature and
+publishes its valve state as a duty command with mode ``thermostat`` and a 60 s period; while the
+MPC is in charge it hands over to the thermostat as soon as a required signal goes stale, so the
+fallback takes over within the sensor's maximum age rather than at the next cycle.
+
+Safety rules:
+
+- every published duty is a finite number in [0, 1] (the decision and the payload check it);
+- the decision runs in a worker with a hard time limit (the solver's limit plus a grace); a solve
+  that raises or overruns leaves the thermostat in charge, and the next cycle tries again;
+- a store failure never stops a command: the cycle publishes first and records after, and the
+  error shows in ``/status`` and ``/metrics``;
+- without a fresh room temperature the thermostat keeps its valve state for one period, then
+  closes the valve.
+
+Sequence numbers come from the store in blocks (:meth:`service.store.Store.reserve_seq`), so they
+increase across restarts.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
+from dataclasses import asdict, dataclass
+from typing import Any, Literal, Protocol
+
+import numpy as np
+
+from models.control.decision import (
+    Decision,
+    DecisionSettings,
+    GridHistory,
+    RoomModel,
+    Snapshot,
+    SupplyState,
+    decide,
+)
+from models.control.mpc import MPCSettings
+from models.room.changeover import Changeover
+from models.room.thermostat import Thermostat
+from models.signals import SENSOR_NAMES
+from models.timebase import BASE_PERIOD_S, format_utc
+from service.config import RoomSettings
+from service.inputs import RoomInputs
+from service.metrics import Metrics, fallback_kind
+from service.store import DecisionRecord, GridRow, Override, Store, StoreError
+from service.topics import Topics, command_expiry_s, valve_command_payload
+
+log = logging.getLogger(__name__)
+
+#: history kept in memory: a day and an hour of grid rows (persistence forecast, warm start)
+HISTORY_PERIODS = 25 * 3600 // BASE_PERIOD_S + 1
+THERMOSTAT_PERIOD_S = 60
+#: added to the solver's own time limit before the decision counts as hung, s (wall clock)
+SOLVE_GRACE_S = 2.0
+
+
+class Publisher(Protocol):
+    """Where commands and statuses go (the MQTT link, or a recorder in tests and backtests)."""
+
+    def publish_command(self, topics: Topics, payload: bytes, expiry_s: int) -> bool: ...
+
+    def publish_status(self, topics: Topics, payload: bytes) -> None: ...
+
+
+@dataclass(frozen=True)
+class PublishedCommand:
+    time_s: int
+    duty: float
+    mode: str
+    period_s: int
+    seq: int
+    valid_until_s: int
+    queued: bool
+
+
+class RoomController:
+    """One room's controller; thread-safe (cycles, minutes, MQTT and the API call in)."""
+
+    def __init__(
+        self,
+        settings: RoomSettings,
+        site: str,
+        timezone: str,
+        model: RoomModel | None,
+        store: Store,
+        publisher: Publisher,
+        metrics: Metrics,
+        *,
+        speed: float = 1.0,
+        availability_topic: str = "",
+        executor: ThreadPoolExecutor | None = None,
+        wall_time: Callable[[], float] = time.perf_counter,
+    ) -> None:
+        self.name = settings.name
+        self.settings = settings
+        self.topics = settings.topics(site)
+        self.model = model
+        self.store = store
+        self.publisher = publisher
+        self.metrics = metrics
+        self.speed = speed
+        self.availability_topic = availability_topic
+        self._executor = executor or ThreadPoolExecutor(max_workers=1)
+        self._wall = wall_time
+        band = settings.comfort_band(timezone)
+        self.decision_settings = DecisionSettings(band, MPCSettings(
+            input_weight=settings.input_weight, slack_weight=settings.slack_weight,
+            slack_linear_weight=settings.slack_linear_weight, max_heat_kwh=settings.max_heat_kwh,
+            enforce_lower_bound=settings.enforce_lower_bound,
+            time_limit_s=settings.solve_time_limit_s))
+        self.inputs = RoomInputs({n: settings.max_age_of(n) for n in SENSOR_NAMES},
+                                 settings.forecast_max_age_s, future_tolerance_s=60.0 + speed)
+        self.thermostat = Thermostat(band, open_margin_k=settings.thermostat.open_margin_k,
+                                     hysteresis_k=settings.thermostat.hysteresis_k)
+        c = settings.changeover
+        self.changeover = Changeover(c.cooling_above_c, c.heating_below_c, c.time_constant_h)
+        self._lock = threading.RLock()
+        self._history: dict[int, GridRow] = {}
+        self.mode: Literal["mpc", "thermostat"] = "thermostat"
+        self.reason = "starting: no cycle yet"
+        self.degraded: str | None = None
+        self.plan: dict[str, Any] | None = None
+        self.override: Override | None = None
+        self.last_command: PublishedCommand | None = None
+        self.last_cycle_s: int | None = None
+        self.last_solve_ms: float | None = None
+        self.store_error: str | None = None
+        self._seq_next = 0
+        self._seq_end = 0
+        self._pending: Future[tuple[Decision, Thermostat]] | None = None
+        self._last_fresh_room_s = -math.inf
+
+    # -- start-up ------------------------------------------------------------------------------
+    def restore(self, now_s: float) -> None:
+        """History, override, last decision and sequence numbers from the store."""
+        with self._lock:
+            since = int(now_s) - HISTORY_PERIODS * BASE_PERIOD_S
+            try:
+                for row in self.store.readings(self.name, since, int(now_s)):
+                    self._history[row.time_s] = row
+                self.override = self.store.overrides().get(self.name)
+                last = self.store.last_decision(self.name)
+                self._seq_next, self._seq_end = self.store.reserve_seq(self.name)
+            except StoreError as exc:
+                self._store_failed("restore", exc)
+                last = None
+            if last is not None:
+                self.plan = last.plan
+                self.last_cycle_s = last.time_s
+            if self.override is not None:
+                self.mode, self.reason = "thermostat", f"override: {self.override.reason}"
+            log.info("room %s: %d h of history, override %s, seq from %d", self.name,
+                     len(self._history) * BASE_PERIOD_S // 3600,
+                     "on" if self.override else "off", self._seq_next)
+
+    # -- inputs --------------------------------------------------------------------------------
+    def supply_mode(self) -> SupplyState:
+        if self.settings.supply_mode != "auto":
+            return self.settings.supply_mode
+        received = self.inputs.supply_mode()
+        if received is not None:
+            return received
+        if self.changeover.mode is not None:
+            return self.changeover.mode
+        mean = self.changeover.mean_c
+        c = self.settings.changeover
+        return "cooling" if mean is None or mean >= 0.5 * (c.cooling_above_c +
+                                                            c.heating_below_c) else "heating"
+
+    def history(self, t0_s: int) -> GridHistory:
+        rows = [self._history.get(t0_s - k * BASE_PERIOD_S) for k in range(HISTORY_PERIODS)][::-1]
+        arrays = {n: np.array([math.nan if r is None else getattr(r, n) for r in rows])
+                  for n in ("room_temperature", "neighbor_temperature", "ambient_temperature",
+                            "solar_irradiance")}
+        return GridHistory(t0_s, arrays["room_temperature"], arrays["neighbor_temperature"],
+                           arrays["ambient_temperature"], arrays["solar_irradiance"])
+
+    # -- the cycle -----------------------------------------------------------------------------
+    def run_cycle(self, t0_s: int, now_s: float) -> Decision | None:
+        """The control cycle of grid instant ``t0_s``; None if that instant was already run."""
+        started = self._wall()
+        with self._lock:
+            if self.last_cycle_s is not None and t0_s <= self.last_cycle_s:
+                return None
+            self.last_cycle_s = t0_s
+            row = self.inputs.grid_row(t0_s)
+            self._history[t0_s] = row
+            for old in [t for t in self._history if t <= t0_s - HISTORY_PERIODS * BASE_PERIOD_S]:
+                del self._history[old]
+            self._expire_override(now_s)
+            self._feed_changeover(now_s)
+            problems = tuple(self.inputs.problems(now_s))
+            snapshot = Snapshot(
+                time_s=t0_s, history=self.history(t0_s),
+                room_temperature_c=self.inputs.fresh_value("room_temperature", now_s),
+                forecast=self.inputs.forecast(now_s), supply_mode=self.supply_mode(),
+                signal_problems=problems,
+                override_reason=None if self.override is None else self.override.reason)
+            thermostat = copy.copy(self.thermostat)
+        decision, thermostat_after, solve_ms = self._decide(snapshot, thermostat)
+        with self._lock:
+            if thermostat_after is not None:
+                self.thermostat = thermostat_after
+            else:  # hung or failed: the shell's own thermostat decides
+                decision = self._thermostat_decision(snapshot, decision.reason)
+            self.mode, self.reason = decision.mode, decision.reason
+            self.degraded = decision.degraded
+            if decision.plan is not None:
+                self.plan = asdict(decision.plan)
+            self.last_solve_ms = solve_ms
+            period = BASE_PERIOD_S if decision.mode == "mpc" else THERMOSTAT_PERIOD_S
+            command = self._publish(decision.duty, decision.mode, period, now_s)
+            self.metrics.cycles.labels(self.name).inc()
+            if decision.mode != "mpc" and not decision.reason.startswith("supply off"):
+                self.metrics.fallbacks.labels(self.name, fallback_kind(decision.reason)).inc()
+            self.metrics.cycle_seconds.observe(self._wall() - started)
+            record = DecisionRecord(
+                self.name, t0_s, decision.mode, decision.reason, decision.duty, command.seq,
+                None if decision.plan is None else decision.plan.solver,
+                None if decision.plan is None else decision.plan.status, solve_ms,
+                decision.degraded, self.plan if decision.plan is not None else None)
+            try:
+                self.store.record_cycle(self.name, row, record)
+                self.store_error = None
+            except StoreError as exc:
+                self._store_failed("record_cycle", exc)
+            self._publish_status(now_s)
+        return decision
+
+    def _decide(self, snapshot: Snapshot,
+                thermostat: Thermostat) -> tuple[Decision, Thermostat | None, float | None]:
+        """The decision step in a worker with a hard time limit."""
+        if self._pending is not None and not self._pending.done():
+            return Decision("thermostat", 0.0, "busy: the last solve is still running"), None, None
+        started = self._wall()
+        future = self._executor.submit(
+            lambda: (decide(snapshot, self.model, self.decision_settings, thermostat), thermostat))
+        self._pending = future
+        limit = self.settings.solve_time_limit_s + SOLVE_GRACE_S
+        try:
+            decision, after = future.result(timeout=limit)
+        except FutureTimeout:
+            log.error("room %s: the decision did not finish within %.1f s", self.name, limit)
+            return (Decision("thermostat", 0.0, f"timeout: no decision within {limit:.1f} s"),
+                    None, None)
+        except Exception as exc:
+            log.exception("room %s: the decision step raised", self.name)
+            return Decision("thermostat", 0.0, f"error: {type(exc).__name__}: {exc}"[:200]), \
+                None, None
+        elapsed_ms = 1000.0 * (self._wall() - started)
+        if decision.plan is not None:
+            self.metrics.solve_seconds.observe(elapsed_ms / 1000.0)
+        return decision, after, elapsed_ms if decision.plan is not None else None
+
+    def _thermostat_decision(self, snapshot: Snapshot, reason: str) -> Decision:
+        duty = self._thermostat_duty(snapshot.time_s, snapshot.room_temperature_c,
+                                     snapshot.supply_mode)
+        return Decision("thermostat", duty, reason)
+
+    # -- every minute --------------------------------------------------------------------------
+    def run_minute(self, t_s: int, now_s: float) -> None:
+        """Fallback duties: hand over on stale signals, run the thermostat, expire overrides."""
+        with self._lock:
+            self._expire_override(now_s)
+            self._feed_changeover(now_s)
+            if self.mode == "mpc":
+                problems = self.inputs.problems(now_s)
+                if not problems:
+                    return
+                self.mode, self.reason = "thermostat", "signals: " + "; ".join(problems)
+                self.metrics.fallbacks.labels(self.name, "signals").inc()
+                log.warning("room %s: thermostat takes over: %s", self.name, self.reason)
+            room_c = self.inputs.fresh_value("room_temperature", now_s)
+            duty = self._thermostat_duty(t_s, room_c, self.supply_mode())
+            self._publish(duty, "thermostat", THERMOSTAT_PERIOD_S, now_s)
+            self._publish_status(now_s)
+
+    def _thermostat_duty(self, t_s: int, room_c: float, supply: SupplyState) -> float:
+        if supply == "off":
+            return 0.0
+        if math.isfinite(room_c):
+            self._last_fresh_room_s = t_s
+        elif t_s - self._last_fresh_room_s > BASE_PERIOD_S:
+            return 0.0  # no room temperature for a period: close the valve
+        return self.thermostat.step(room_c, t_s, supply_mode=supply)
+
+    def _feed_changeover(self, now_s: float) -> None:
+        reading = self.inputs.latest("ambient_temperature")
+        if reading is not None:
+            self.changeover.update(reading.value, reading.ts_s)
+
+    # -- override ------------------------------------------------------------------------------
+    def set_override(self, reason: str, until_s: float | None, actor: str, now_s: float) -> None:
+        """Force the thermostat until ``until_s`` (or until ended); recorded and audited."""
+        override = Override(self.name, now_s, until_s, reason, actor)
+        self.store.set_override(override, now_s)  # StoreError: refused, the caller says so
+        with self._lock:
+            self.override = override
+            self.mode, self.reason = "thermostat", f"override: {reason}"
+        self.run_minute(int(now_s // 60) * 60, now_s)
+
+    def clear_override(self, actor: str, now_s: float, event: str = "override ended") -> bool:
+        ended = self.store.clear_override(self.name, now_s, event, actor)
+        with self._lock:
+            had = self.override is not None
+            self.override = None
+            if had:
+                self.reason = f"{event}; MPC from the next cycle"
+                self._publish_status(now_s)
+        return ended or had
+
+    def _expire_override(self, now_s: float) -> None:
+        o = self.override
+        if o is not None and o.until_s is not None and now_s >= o.until_s:
+            try:
+                self.clear_override("expiry", now_s, "override expired")
+            except StoreError as exc:
+                self._store_failed("clear_override", exc)
+                self.override = None
+
+    # -- output --------------------------------------------------------------------------------
+    def _next_seq(self) -> int:
+        if self._seq_next >= self._seq_end:
+            try:
+                self._seq_next, self._seq_end = self.store.reserve_seq(self.name)
+            except StoreError as exc:  # keep counting; a restart may then repeat a few
+                self._store_failed("reserve_seq", exc)
+                self._seq_end = self._seq_next + 1
+        seq = self._seq_next
+        self._seq_next += 1
+        return seq
+
+    def _publish(self, duty: float, mode: str, period_s: int, now_s: float) -> PublishedCommand:
+        if not (math.isfinite(duty) and 0.0 <= duty <= 1.0):  # never a bad valve command
+            log.error("room %s: refusing to publish duty %r; publishing 0", self.name, duty)
+            duty = 0.0
+        ts = int(now_s)
+        if self.last_command is not None and ts < self.last_command.time_s:
+            ts = self.last_command.time_s  # never a timestamp before the last command's
+        seq = self._next_seq()
+        valid_until = ts + 2 * period_s
+        payload = valve_command_payload(duty, period_s, mode, seq, ts, valid_until)
+        queued = self.publisher.publish_command(self.topics, payload,
+                                                command_expiry_s(period_s, self.speed))
+        if not queued:
+            self.metrics.publish_failures.labels(self.name).inc()
+        self.metrics.commands.labels(self.name, mode).inc()
+        self.metrics.duty.labels(self.name).set(duty)
+        self.last_command = PublishedCommand(ts, duty, mode, period_s, seq, valid_until, queued)
+        return self.last_command
+
+    def _publish_status(self, now_s: float) -> None:
+        c = self.last_command
+        body = {
+            "state": "online", "mode": self.mode, "reason": self.reason,
+            "ts": format_utc(now_s), "availability_topic": self.availability_topic,
+            "degraded": self.degraded,
+            "last_cycle": None if c is None else {
+                "ts": format_utc(c.time_s), "duty": c.duty, "seq": c.seq, "mode": c.mode,
+                "solve_time_ms": self.last_solve_ms},
+        }
+        self.publisher.publish_status(self.topics, json.dumps(body, allow_nan=False).encode())
+
+    def _store_failed(self, operation: str, exc: Exception) -> None:
+        self.store_error = f"{operation}: {exc}"
+        self.metrics.store_errors.labels(operation).inc()
+        log.error("room %s: store failed in %s: %s", self.name, operation, exc)
+
+    # -- what an operator sees -----------------------------------------------------------------
+    def status(self, now_s: float, next_cycle_s: float | None) -> dict[str, Any]:
+        with self._lock:
+            ages = self.inputs.ages(now_s)
+            signals = {}
+            for name, age in ages.items():
+                latest = self.inputs.latest(name)
+                signals[name] = {
+                    "value": None if latest is None else latest.value,
+                    "age_s": None if age is None else round(age, 1),
+                    "max_age_s": self.inputs.max_age_s[name],
+                    "fresh": age is not None and age <= self.inputs.max_age_s[name],
+                }
+            f_age = self.inputs.forecast_age_s(now_s)
+            signals["forecast"] = {
+                "value": None, "age_s": None if f_age is None else round(f_age, 1),
+                "max_age_s": self.inputs.forecast_max_age_s,
+                "fresh": f_age is not None and f_age <= self.inputs.forecast_max_age_s}
+            c = self.last_command
+            return {
+                "room": self.name,
+                "mode": self.mode,
+                "reason": self.reason,
+                "degraded": self.degraded,
+                "supply_mode": self.supply_mode(),
+                "model_loaded": self.model is not None,
+                "override": None if self.override is None else asdict(self.override),
+                "signals": signals,
+                "plan": self.plan,
+                "last_command": None if c is None else asdict(c),
+                "last_cycle_s": self.last_cycle_s,
+                "next_cycle_s": next_cycle_s,
+                "store_error": self.store_error,
+                "topics": {"base": self.topics.base, "valve_command": self.topics.valve_command,
+                           "status": self.topics.controller_status,
+                           "availability": self.availability_topic},
+            }
+

@@ -1,0 +1,195 @@
+"""What a room's gateway and weather source told the controller: checked readings, their ages,
+and their accumulation onto the 20-minute grid.
+
+A reading is accepted when it parses (:mod:`service.topics` checks types, finiteness and
+physical ranges) and its timestamp is plausible: not older than the sensor's maximum age
+(``stale``), not in the future beyond a tolerance (``future``), not the timestamp of the last
+accepted reading again (``duplicate``), not older than it (``out_of_order``). Each rejection has
+that reason; the caller counts and logs it.
+
+Grid rows (the measurement table's convention, stamped by the end of their interval): the
+temperatures of the row at ``t`` are the latest readings at or before ``t`` that are not older
+than their maximum age; irradiance is the mean of the readings stamped in ``(t - 20 min, t]``;
+heat energy their sum.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from models.signals import SENSOR_NAMES
+from models.timebase import BASE_PERIOD_S
+from models.weather.forecast import WeatherForecast
+from service.store import GridRow
+from service.topics import SupplyMode, WeatherForecastPayload
+
+INSTANT_SENSORS = ("room_temperature", "neighbor_temperature", "ambient_temperature")
+INTERVAL_SENSORS = ("solar_irradiance", "heat_energy")
+#: signals the MPC cannot run without
+REQUIRED_SENSORS = ("room_temperature", "neighbor_temperature", "ambient_temperature",
+                    "solar_irradiance")
+
+
+@dataclass(frozen=True)
+class Reading:
+    value: float
+    ts_s: float
+    received_s: float
+
+
+@dataclass(frozen=True)
+class ForecastReading:
+    forecast: WeatherForecast
+    received_s: float
+
+
+class RoomInputs:
+    """The latest checked inputs of one room; thread-safe (MQTT thread writes, cycles read).
+
+    Parameters
+    ----------
+    max_age_s : maximum age of each sensor's reading, s (simulated time)
+    forecast_max_age_s : a forecast received longer ago than this is not used
+    future_tolerance_s : how far ahead of the controller's clock a timestamp may be, s
+    """
+
+    def __init__(self, max_age_s: dict[str, float], forecast_max_age_s: float,
+                 future_tolerance_s: float = 60.0) -> None:
+        self.max_age_s = {name: float(max_age_s[name]) for name in SENSOR_NAMES}
+        self.forecast_max_age_s = forecast_max_age_s
+        self.future_tolerance_s = future_tolerance_s
+        self._lock = threading.Lock()
+        self._latest: dict[str, Reading] = {}
+        self._recent: dict[str, deque[Reading]] = {n: deque(maxlen=256) for n in SENSOR_NAMES}
+        self._forecast: ForecastReading | None = None
+        self._supply: tuple[SupplyMode, float, float] | None = None
+
+    # -- accepting -----------------------------------------------------------------------------
+    def _plausible(self, ts_s: float, max_age_s: float, last_ts_s: float | None,
+                   now_s: float) -> str | None:
+        if ts_s > now_s + self.future_tolerance_s:
+            return "future"
+        if ts_s < now_s - max_age_s:
+            return "stale"
+        if last_ts_s is not None:
+            if ts_s == last_ts_s:
+                return "duplicate"
+            if ts_s < last_ts_s:
+                return "out_of_order"
+        return None
+
+    def accept_sensor(self, name: str, value: float, ts_s: float, now_s: float) -> str | None:
+        """Keep a parsed sensor reading; returns the rejection reason, or None if accepted."""
+        if not math.isfinite(value):  # parse_sensor refuses these already
+            return "not_finite"
+        with self._lock:
+            last = self._latest.get(name)
+            why = self._plausible(ts_s, self.max_age_s[name], None if last is None else last.ts_s,
+                                  now_s)
+            if why is None:
+                reading = Reading(value, ts_s, now_s)
+                self._latest[name] = reading
+                self._recent[name].append(reading)
+            return why
+
+    def accept_forecast(self, payload: WeatherForecastPayload, now_s: float) -> str | None:
+        times = np.array(payload.times_s(), dtype=np.float64)
+        if times[-1] < now_s:
+            return "stale"
+        if times[0] > now_s + self.forecast_max_age_s + BASE_PERIOD_S:
+            return "future"
+        steps = np.diff(times)
+        if times.size > 1 and not np.all(steps == steps[0]):
+            return "irregular"
+        step = int(steps[0]) if times.size > 1 else BASE_PERIOD_S
+        if step <= 0 or step > 6 * 3600 or step % 60 or np.any(times % 60):
+            return "irregular"
+        forecast = WeatherForecast(times.astype(np.int64),
+                                   np.array(payload.ambient_temperature, dtype=np.float64),
+                                   np.array(payload.solar_irradiance, dtype=np.float64), step)
+        with self._lock:
+            self._forecast = ForecastReading(forecast, now_s)
+        return None
+
+    def accept_supply_mode(self, value: SupplyMode, ts_s: float, now_s: float) -> str | None:
+        with self._lock:
+            last = None if self._supply is None else self._supply[1]
+            # a retained supply mode may be old: it stays valid until changed
+            why = self._plausible(ts_s, math.inf, last, now_s)
+            if why is None:
+                self._supply = (value, ts_s, now_s)
+            return why
+
+    # -- reading ---------------------------------------------------------------------------------
+    def latest(self, name: str) -> Reading | None:
+        with self._lock:
+            return self._latest.get(name)
+
+    def fresh_value(self, name: str, now_s: float) -> float:
+        """The latest reading if it is not older than its maximum age, else NaN."""
+        reading = self.latest(name)
+        if reading is None or now_s - reading.ts_s > self.max_age_s[name]:
+            return math.nan
+        return reading.value
+
+    def ages(self, now_s: float) -> dict[str, float | None]:
+        """Age of every sensor's latest reading, s (None: never received)."""
+        with self._lock:
+            return {n: (None if n not in self._latest else now_s - self._latest[n].ts_s)
+                    for n in SENSOR_NAMES}
+
+    def problems(self, now_s: float, required: tuple[str, ...] = REQUIRED_SENSORS) -> list[str]:
+        """One text per required sensor that is missing or older than its maximum age."""
+        out = []
+        ages = self.ages(now_s)
+        for name in required:
+            age = ages[name]
+            if age is None:
+                out.append(f"{name} missing")
+            elif age > self.max_age_s[name]:
+                out.append(f"{name} {age / 60:.1f} min old (max {self.max_age_s[name] / 60:.1f} "
+                           "min)")
+        return out
+
+    def forecast(self, now_s: float) -> WeatherForecast | None:
+        with self._lock:
+            f = self._forecast
+        if f is None or now_s - f.received_s > self.forecast_max_age_s:
+            return None
+        return f.forecast
+
+    def forecast_age_s(self, now_s: float) -> float | None:
+        with self._lock:
+            return None if self._forecast is None else now_s - self._forecast.received_s
+
+    def supply_mode(self) -> SupplyMode | None:
+        with self._lock:
+            return None if self._supply is None else self._supply[0]
+
+    def grid_row(self, t_s: int) -> GridRow:
+        """The measurement-table row of the grid instant ``t_s`` from the readings kept."""
+        with self._lock:
+            values: dict[str, float] = {}
+            for name in INSTANT_SENSORS:
+                best = math.nan
+                for r in reversed(self._recent[name]):
+                    if r.ts_s <= t_s:
+                        if t_s - r.ts_s <= self.max_age_s[name]:
+                            best = r.value
+                        break
+                values[name] = best
+            for name in INTERVAL_SENSORS:
+                inside = [r.value for r in self._recent[name]
+                          if t_s - BASE_PERIOD_S < r.ts_s <= t_s]
+                if not inside:
+                    values[name] = math.nan
+                elif name == "solar_irradiance":
+                    values[name] = float(np.mean(inside))
+                else:
+                    values[name] = float(np.sum(inside))
+        return GridRow(int(t_s), **values)

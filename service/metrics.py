@@ -1,0 +1,60 @@
+"""The controller's Prometheus metrics, in a registry of their own (one per service instance).
+
+Reasons are bounded label values (the kind of a fallback or a rejection), never free text, so the
+number of series stays small.
+"""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+
+#: fallback reasons as label values: the first word(s) of a decision's reason
+FALLBACK_KINDS = ("override", "no_model", "signals", "warming_up", "solver", "problem",
+                  "store", "timeout", "busy", "error")
+
+
+def fallback_kind(reason: str) -> str:
+    """The label value of a fallback reason (``"warming up: 3.2 h of 9 h"`` -> ``warming_up``)."""
+    head = reason.split(":", 1)[0].strip().replace(" ", "_")
+    return head if head in FALLBACK_KINDS else "other"
+
+
+class Metrics:
+    """Counters, gauges and the solve-time histogram of one service."""
+
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry()
+        r = self.registry
+        self.cycles = Counter("icnn_mpc_cycles", "Control cycles run", ["room"], registry=r)
+        self.fallbacks = Counter("icnn_mpc_fallbacks", "Cycles decided by the thermostat",
+                                 ["room", "reason"], registry=r)
+        self.rejected = Counter("icnn_mpc_rejected_payloads",
+                                "MQTT payloads rejected, by topic kind and reason",
+                                ["kind", "reason"], registry=r)
+        self.accepted = Counter("icnn_mpc_accepted_payloads", "MQTT payloads accepted",
+                                ["kind"], registry=r)
+        self.commands = Counter("icnn_mpc_commands_published", "Valve commands published",
+                                ["room", "mode"], registry=r)
+        self.publish_failures = Counter("icnn_mpc_publish_failures",
+                                        "Valve commands the MQTT client could not queue",
+                                        ["room"], registry=r)
+        self.reconnects = Counter("icnn_mpc_broker_reconnects", "Connections to the broker after "
+                                  "the first", registry=r)
+        self.connected = Gauge("icnn_mpc_broker_connected", "1 while connected to the broker",
+                               registry=r)
+        self.store_errors = Counter("icnn_mpc_store_errors", "Store operations that failed",
+                                    ["operation"], registry=r)
+        self.auth_failures = Counter("icnn_mpc_auth_failures", "Requests refused for a missing "
+                                     "or wrong token", registry=r)
+        self.solve_seconds = Histogram(
+            "icnn_mpc_solve_seconds", "Wall time of the MPC decision (build and solve)",
+            buckets=(0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 30.0),
+            registry=r)
+        self.cycle_seconds = Histogram(
+            "icnn_mpc_cycle_seconds", "Wall time from wake-up to the command handed to MQTT",
+            buckets=(0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0, 2.0, 5.0, 10.0, 30.0),
+            registry=r)
+        self.duty = Gauge("icnn_mpc_duty", "Last published duty cycle", ["room"], registry=r)
+
+    def render(self) -> bytes:
+        return generate_latest(self.registry)

@@ -1,0 +1,278 @@
+"""The running controller of one site: settings, store, models, rooms, MQTT and the scheduler.
+
+:meth:`Runtime.create` builds everything and checks it (settings, model artifacts, the store)
+before anything starts, so a wrong setting or a corrupt artifact ends start-up with one line.
+The API's lifespan calls :meth:`start` and :meth:`stop`; nothing of it lives in module globals.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any
+
+from models.control.decision import RoomModel
+from models.control.horizon import build_horizon, parse_steps
+from models.errors import ArtifactError, ConfigError
+from models.icnn.artifact import load
+from service.clock import SimClock
+from service.config import RoomSettings, Settings
+from service.controller import RoomController
+from service.metrics import Metrics
+from service.mqtt import MqttLink
+from service.scheduler import ControlScheduler
+from service.store import Store, StoreError
+from service.topics import PayloadError, parse_forecast, parse_sensor, parse_supply_mode
+
+log = logging.getLogger(__name__)
+
+SECONDS_PER_DAY = 86400
+
+
+def load_room_model(room: RoomSettings) -> RoomModel | None:
+    """The room's horizon from its artifacts, checked; None for a room without models.
+
+    Raises ConfigError naming the room and the file.
+    """
+    if not room.models:
+        return None
+    networks = {}
+    for path in room.models:
+        try:
+            loaded = load(path)
+        except (ArtifactError, OSError, ValueError) as exc:
+            raise ConfigError(f"room {room.name}: model {path}: {exc}".splitlines()[0]) from None
+        if loaded.icnn.variant != "mpc":
+            raise ConfigError(f"room {room.name}: model {path} is a {loaded.icnn.arch}-"
+                              f"{loaded.icnn.variant} network; the exact MPC needs the 'mpc' "
+                              "variant (convex along rollouts)")
+        minutes = loaded.icnn.step_minutes
+        if minutes in networks:
+            raise ConfigError(f"room {room.name}: two models with a {minutes}-minute step")
+        networks[minutes] = loaded.icnn
+    steps = None if room.steps is None else parse_steps(room.steps)
+    try:
+        horizon = build_horizon(networks, steps)
+    except ConfigError as exc:
+        raise ConfigError(f"room {room.name}: {exc}") from None
+    return RoomModel(horizon, room.solver)
+
+
+class RateLimitedLog:
+    """At most ``per_minute`` log lines per key and minute; the rest are counted and summarised."""
+
+    def __init__(self, logger: logging.Logger, per_minute: int = 5) -> None:
+        self._log = logger
+        self._per_minute = per_minute
+        self._window: dict[str, tuple[float, int]] = {}
+
+    def warning(self, key: str, message: str) -> None:
+        now = time.monotonic()
+        start, count = self._window.get(key, (now, 0))
+        if now - start >= 60.0:
+            if count > self._per_minute:
+                self._log.warning("%s: %d more like this in the last minute", key,
+                                  count - self._per_minute)
+            start, count = now, 0
+        count += 1
+        self._window[key] = (start, count)
+        if count <= self._per_minute:
+            self._log.warning("%s", message)
+
+
+@dataclass
+class Runtime:
+    settings: Settings
+    clock: SimClock
+    store: Store
+    rooms: dict[str, RoomController]
+    metrics: Metrics
+    link: MqttLink | None = None
+    scheduler: ControlScheduler | None = None
+    started_wall_s: float = field(default_factory=time.time)
+    reload_error: str | None = None
+    _by_base: dict[str, RoomController] = field(default_factory=dict)
+    _executor: ThreadPoolExecutor | None = None
+    _rejections: RateLimitedLog = field(default_factory=lambda: RateLimitedLog(log))
+
+    # -- building --------------------------------------------------------------------------
+    @classmethod
+    def create(cls, settings: Settings, clock: SimClock, *, connect: bool = True) -> Runtime:
+        """Everything checked and built, nothing started. Raises ConfigError (one line)."""
+        models = {room.name: load_room_model(room) for room in settings.rooms}
+        token = settings.token()
+        if token is None:
+            log.warning("no API token configured (ICNN_MPC_API_TOKEN[_FILE]): every change of "
+                        "state through the API is refused")
+        try:
+            store = Store(settings.store.path)
+        except StoreError as exc:
+            raise ConfigError(f"store: {exc}") from None
+        metrics = Metrics()
+        executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="decide")
+        runtime = cls(settings, clock, store, {}, metrics, _executor=executor)
+        for room in settings.rooms:
+            controller = RoomController(
+                room, settings.site, settings.timezone, models[room.name], store,
+                runtime, metrics, speed=clock.speed,
+                availability_topic=settings.availability_topic, executor=executor)
+            runtime.rooms[room.name] = controller
+            runtime._by_base[controller.topics.base] = controller
+        if connect:
+            runtime.link = MqttLink(settings.mqtt, settings.broker_password(),
+                                    settings.availability_topic,
+                                    [c.topics for c in runtime.rooms.values()],
+                                    runtime.on_message, runtime._on_connection)
+        runtime.scheduler = ControlScheduler(clock, settings.period_s, runtime.run_cycle,
+                                             runtime.run_minute, runtime.maintenance)
+        return runtime
+
+    def start(self) -> None:
+        now = self.clock.now_s()
+        for room in self.rooms.values():
+            room.restore(now)
+        if self.link is not None:
+            self.link.start()
+        if self.scheduler is not None:
+            self.scheduler.start()
+        log.info("controller running: %d rooms, %s", len(self.rooms), self.clock.describe())
+
+    def stop(self) -> None:
+        if self.scheduler is not None:
+            self.scheduler.shutdown()
+        if self.link is not None:
+            self.link.stop([room.topics for room in self.rooms.values()])
+        if self._executor is not None:
+            self._executor.shutdown(wait=False, cancel_futures=True)
+        self.store.close()
+        log.info("controller stopped")
+
+    # -- Publisher, for the rooms ------------------------------------------------------------
+    def publish_command(self, topics: Any, payload: bytes, expiry_s: int) -> bool:
+        if self.link is None:
+            return False
+        return self.link.publish_command(topics, payload, expiry_s)
+
+    def publish_status(self, topics: Any, payload: bytes) -> None:
+        if self.link is not None:
+            self.link.publish_status(topics, payload)
+
+    # -- jobs ---------------------------------------------------------------------------------
+    def run_cycle(self, t0_s: int, now_s: float) -> None:
+        for room in list(self.rooms.values()):
+            try:
+                room.run_cycle(t0_s, now_s)
+            except Exception:
+                log.exception("room %s: cycle %d failed", room.name, t0_s)
+
+    def run_minute(self, t_s: int, now_s: float) -> None:
+        for room in list(self.rooms.values()):
+            try:
+                room.run_minute(t_s, now_s)
+            except Exception:
+                log.exception("room %s: minute %d failed", room.name, t_s)
+
+    def maintenance(self, t_s: int, now_s: float) -> None:
+        """Nightly: enforce the retention of the store."""
+        before = now_s - self.settings.store.retention_days * SECONDS_PER_DAY
+        try:
+            deleted = self.store.prune(before)
+            log.info("maintenance: %d rows older than %d days removed", deleted,
+                     self.settings.store.retention_days)
+        except StoreError as exc:
+            self.metrics.store_errors.labels("prune").inc()
+            log.error("maintenance: %s", exc)
+
+    # -- MQTT input ---------------------------------------------------------------------------
+    def _on_connection(self, up: bool) -> None:
+        self.metrics.connected.set(1 if up else 0)
+        if up and self.link is not None and self.link.connections > 1:
+            self.metrics.reconnects.inc()
+
+    def on_message(self, topic: str, payload: bytes) -> None:
+        """Route, parse, check and keep one message; count and log every rejection."""
+        now = self.clock.now_s()
+        if "/sensor/" in topic:
+            base, name = topic.rsplit("/sensor/", 1)
+            kind = "supply_mode" if name == "supply_mode" else "sensor"
+        elif topic.endswith("/forecast/weather"):
+            base, name, kind = topic[: -len("/forecast/weather")], "", "forecast"
+        else:
+            return
+        room = self._by_base.get(base)
+        if room is None:
+            return
+        if len(payload) > 1_000_000:
+            self._reject(kind, "oversized", f"{topic}: {len(payload)} bytes")
+            return
+        try:
+            if kind == "sensor":
+                reading = parse_sensor(name, payload, now)
+                why = room.inputs.accept_sensor(name, reading.value, reading.ts.timestamp(), now)
+            elif kind == "supply_mode":
+                mode = parse_supply_mode(payload, now)
+                why = room.inputs.accept_supply_mode(mode.value, mode.ts.timestamp(), now)
+            else:
+                why = room.inputs.accept_forecast(parse_forecast(payload), now)
+        except PayloadError as exc:
+            self._reject(kind, _payload_reason(str(exc)), str(exc))
+            return
+        if why is not None:
+            self._reject(kind, why, f"{topic}: rejected ({why})")
+        else:
+            self.metrics.accepted.labels(kind).inc()
+
+    def _reject(self, kind: str, reason: str, message: str) -> None:
+        self.metrics.rejected.labels(kind, reason).inc()
+        self._rejections.warning(f"rejected {kind} ({reason})",
+                                 f"rejected payload: {message}"[:300])
+
+    # -- models ---------------------------------------------------------------------------------
+    def reload_models(self, rooms: Sequence[str] | None = None) -> dict[str, str]:
+        """Load the configured artifacts again, check them, and swap only those that pass."""
+        result: dict[str, str] = {}
+        for room in self.settings.rooms:
+            if rooms is not None and room.name not in rooms:
+                continue
+            try:
+                model = load_room_model(room)
+            except ConfigError as exc:
+                result[room.name] = f"kept the loaded model: {exc}"
+                log.error("reload: %s", exc)
+                continue
+            self.rooms[room.name].model = model
+            result[room.name] = "reloaded" if model is not None else "no model configured"
+        errors = [v for v in result.values() if v.startswith("kept")]
+        self.reload_error = "; ".join(errors) or None
+        log.info("reload: %s", result)
+        return result
+
+    # -- what an operator sees ----------------------------------------------------------------
+    def ready(self) -> dict[str, Any]:
+        broker = self.link is not None and self.link.connected
+        models = all(r.model is not None or not s.models
+                     for r, s in zip(self.rooms.values(), self.settings.rooms, strict=True))
+        store = self.store.writable()
+        return {"ready": broker and models and store, "broker_connected": broker,
+                "models_loaded": models, "store_writable": store}
+
+    def next_cycle_s(self) -> float | None:
+        return None if self.scheduler is None else self.scheduler.next_cycle_s()
+
+
+def _payload_reason(message: str) -> str:
+    """A bounded label for a payload error."""
+    text = message.lower()
+    for key, reason in (("not json", "not_json"), ("outside", "out_of_range"),
+                        ("finite", "not_finite"), ("nan", "not_finite"), ("inf", "not_finite"),
+                        ("timestamp", "bad_timestamp"), ("time zone", "bad_timestamp"),
+                        ("expected a number", "wrong_type"), ("missing", "missing_field"),
+                        ("extra", "unknown_field"), ("unknown sensor", "unknown_sensor"),
+                        ("increasing", "not_increasing"), ("values, ts has", "length_mismatch")):
+        if key in text:
+            return reason
+    return "invalid"
+

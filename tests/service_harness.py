@@ -1,0 +1,210 @@
+"""Running the real service in tests: ``icnn-mpc serve`` and ``sim-room`` as processes on a shared
+time base, an MQTT recorder, a small trained model pair, and free ports on 127.0.0.1."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+import paho.mqtt.client as mqtt
+from paho.mqtt.enums import CallbackAPIVersion
+
+REPO = Path(__file__).resolve().parents[1]
+TOKEN = "test-token-0123456789abcdef"
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def wait_for(predicate: Callable[[], bool], timeout_s: float, what: str,
+             every_s: float = 0.05) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(every_s)
+
+
+def train_model_pair(out: Path, days: int = 90, seed: int = 1) -> list[Path]:
+    """A 20-minute and a 180-minute picnn-mpc trained on simulated summer days (~15 s)."""
+    from service.cli import main
+
+    data = out / "data.csv"
+    assert main(["simulate-data", "--out", str(data), "--start", "2021-05-01", "--days",
+                 str(days), "--seed", str(seed), "--mode", "cooling"]) == 0
+    paths = []
+    for minutes in (20, 180):
+        path = out / f"m{minutes}.json"
+        assert main(["train", "--data", str(data), "--arch", "picnn", "--variant", "mpc",
+                     "--step-minutes", str(minutes), "--out", str(path)]) == 0
+        paths.append(path)
+    return paths
+
+
+def write_config(path: Path, *, broker_port: int, api_port: int, store: Path,
+                 rooms: list[dict[str, Any]], site: str = "test") -> Path:
+    lines = [f'site = "{site}"', "[mqtt]", 'host = "127.0.0.1"', f"port = {broker_port}",
+             "[api]", 'host = "127.0.0.1"', f"port = {api_port}", "[store]",
+             f'path = "{store}"']
+    for room in rooms:
+        lines.append("[[rooms]]")
+        for key, value in room.items():
+            if isinstance(value, dict):
+                continue
+            text = str(value).lower() if isinstance(value, bool) else json.dumps(value)
+            lines.append(f"{key} = {text}")
+        for key, value in room.items():
+            if isinstance(value, dict):
+                lines.append(f"[rooms.{key}]")
+                lines += [f"{k} = {json.dumps(v)}" for k, v in value.items()]
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path
+
+
+@dataclass
+class TimeBase:
+    start: str
+    speed: float
+    anchor: str
+    anchor_wall_s: float
+    start_s: float
+
+    @classmethod
+    def now(cls, start: str, speed: float) -> TimeBase:
+        from datetime import UTC, datetime
+
+        wall = float(int(time.time()))
+        anchor = datetime.fromtimestamp(wall, tz=UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+        start_s = datetime.fromisoformat(start.replace("Z", "+00:00")).timestamp()
+        return cls(start, speed, anchor, wall, start_s)
+
+    def args(self) -> list[str]:
+        return ["--clock-start", self.start, "--speed", str(self.speed), "--clock-anchor",
+                self.anchor]
+
+    def now_s(self) -> float:
+        return self.start_s + self.speed * (time.time() - self.anchor_wall_s)
+
+    def wall_s_for(self, sim_s: float) -> float:
+        return self.anchor_wall_s + (sim_s - self.start_s) / self.speed
+
+
+class Process:
+    """A child process of the command line, its output in a file, stopped by its pid."""
+
+    def __init__(self, argv: list[str], log: Path, env: dict[str, str] | None = None) -> None:
+        self.log_path = log
+        self._log = log.open("ab")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", *argv], cwd=REPO, stdout=self._log,
+            stderr=subprocess.STDOUT,
+            env={**os.environ, "PYTHONPATH": str(REPO), **(env or {})})
+
+    def output(self) -> str:
+        self._log.flush()
+        return self.log_path.read_text(errors="replace")
+
+    def kill9(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(timeout=10)
+
+    def stop(self) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=10)
+        self._log.close()
+        return int(self.proc.returncode)
+
+
+class Serve(Process):
+    def __init__(self, config: Path, clock: TimeBase, api_port: int, log: Path,
+                 token: str | None = TOKEN, env: dict[str, str] | None = None) -> None:
+        extra = dict(env or {})
+        if token is not None:
+            extra["ICNN_MPC_API_TOKEN"] = token
+        super().__init__(["serve", "--config", str(config), *clock.args()], log, extra)
+        self.url = f"http://127.0.0.1:{api_port}"
+        self.http = httpx.Client(base_url=self.url, timeout=10.0)
+
+    def wait_healthy(self, timeout_s: float = 30.0) -> None:
+        def up() -> bool:
+            if self.proc.poll() is not None:
+                raise AssertionError(f"serve exited with {self.proc.returncode}:\n"
+                                     f"{self.output()[-3000:]}")
+            try:
+                return self.http.get("/health").status_code == 200
+            except httpx.HTTPError:
+                return False
+        wait_for(up, timeout_s, "the service's /health", every_s=0.1)
+
+    def status(self, room: str) -> dict[str, Any]:
+        body: dict[str, Any] = self.http.get("/status").json()["rooms"][room]
+        return body
+
+    def auth(self) -> dict[str, str]:
+        return {"Authorization": f"Bearer {TOKEN}"}
+
+    def stop(self) -> int:
+        self.http.close()
+        return super().stop()
+
+    def kill9(self) -> None:
+        self.http.close()
+        super().kill9()
+
+
+@dataclass
+class Recorder:
+    """Subscribes to ``topics`` and keeps every message (topic, payload, wall time)."""
+
+    host: str
+    port: int
+    topics: list[str]
+    messages: list[tuple[str, bytes, float]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self._lock = threading.Lock()
+        self.client = mqtt.Client(callback_api_version=CallbackAPIVersion.VERSION2,
+                                  client_id=f"recorder-{id(self)}", protocol=mqtt.MQTTv5)
+        self.client.on_message = self._on_message
+        subscribed = threading.Event()
+        self.client.on_connect = lambda c, *a: (
+            c.subscribe([(t, 1) for t in self.topics]), subscribed.set())
+        self.client.connect(self.host, self.port)
+        self.client.loop_start()
+        assert subscribed.wait(10), "recorder could not connect"
+        time.sleep(0.2)
+
+    def _on_message(self, client: mqtt.Client, userdata: object, msg: mqtt.MQTTMessage) -> None:
+        with self._lock:
+            self.messages.append((msg.topic, bytes(msg.payload), time.time()))
+
+    def on(self, suffix: str) -> list[tuple[bytes, float]]:
+        with self._lock:
+            return [(p, w) for t, p, w in self.messages if t.endswith(suffix)]
+
+    def commands(self) -> list[dict[str, Any]]:
+        return [json.loads(p) for p, _ in self.on("/valve/command")]
+
+    def close(self) -> None:
+        self.client.disconnect()
+        self.client.loop_stop()
