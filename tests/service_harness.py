@@ -115,13 +115,15 @@ class Process:
             env={**os.environ, "PYTHONPATH": str(REPO), **(env or {})})
 
     def output(self) -> str:
-        self._log.flush()
+        if not self._log.closed:
+            self._log.flush()
         return self.log_path.read_text(errors="replace")
 
     def kill9(self) -> None:
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGKILL)
         self.proc.wait(timeout=10)
+        self._log.close()
 
     def stop(self) -> int:
         if self.proc.poll() is None:
