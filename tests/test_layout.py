@@ -27,6 +27,10 @@ CONTROLLER_PATH = (
     "models.control.solvers",
     "models.icnn.artifact",
     "models.control.comfort",
+    "models.control.decision",
+    "service.runtime",
+    "service.api.app",
+    "service.cli.serve",
 )
 
 

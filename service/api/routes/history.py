@@ -34,13 +34,13 @@ def history(
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no room {room!r}")
     for value in (since, until):
         if value is not None and value.tzinfo is None:
-            raise HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY,
+            raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT,
                                 "since and until need a time zone (e.g. 2026-07-01T00:00:00Z)")
     end = until or sim_datetime(runtime.clock.now_s())
     assert end is not None
     start = since or end - timedelta(hours=24)
     if not start <= end or end - start > MAX_SPAN:
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY,
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT,
                             f"need since <= until and at most {MAX_SPAN.days} days between")
     try:
         s, e = int(start.timestamp()), int(end.timestamp())

@@ -60,11 +60,11 @@ def put_override(room: str, body: OverrideCreate, runtime: RuntimeDep,
     until_s = None
     if body.until is not None:
         if body.until.tzinfo is None:
-            raise HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY,
+            raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT,
                                 "until needs a time zone (e.g. 2026-07-01T18:00:00Z)")
         until_s = body.until.timestamp()
         if until_s <= now:
-            raise HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY,
+            raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT,
                                 "until must be in the future (the controller's clock)")
     try:
         controller.set_override(body.reason, until_s, caller, now)

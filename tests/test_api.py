@@ -1,0 +1,161 @@
+"""The REST API on a runtime without a broker: token rules, override, status, history, metrics,
+and what the MQTT input path counts."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service.api.app import create_app
+from service.clock import SimClock
+from service.config import ApiSettings, RoomSettings, Settings, StoreSettings
+from service.runtime import Runtime
+from service.topics import sensor_payload
+
+TOKEN = "api-test-token-0123456789"
+T0 = 1_625_140_800.0  # 2021-07-01T12:00:00Z
+
+
+def _runtime(tmp_path: Path, token: str | None) -> Runtime:
+    settings = Settings(site="t", rooms=[RoomSettings(name="r1")],
+                        store=StoreSettings(path=tmp_path / "s.sqlite"),
+                        api=ApiSettings(max_auth_failures_per_minute=5),
+                        api_token=token)  # type: ignore[arg-type]
+    clock = SimClock(T0, 1.0, 0.0, wall_time=lambda: 0.0)
+    return Runtime.create(settings, clock, connect=False)
+
+
+@pytest.fixture
+def api(tmp_path: Path) -> Iterator[tuple[TestClient, Runtime]]:
+    runtime = _runtime(tmp_path, TOKEN)
+    runtime.rooms["r1"].restore(T0)
+    with TestClient(create_app(runtime, manage=False)) as client:
+        yield client, runtime
+    runtime.store.close()
+
+
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+def test_health_ready_and_status(api: tuple[TestClient, Runtime]) -> None:
+    client, runtime = api
+    assert client.get("/health").json()["status"] == "ok"
+    ready = client.get("/ready")
+    assert ready.status_code == 503 and ready.json()["broker_connected"] is False
+    room = client.get("/status").json()["rooms"]["r1"]
+    assert room["mode"] == "thermostat" and room["model_loaded"] is False
+    assert room["signals"]["room_temperature"] == {"value": None, "age_s": None,
+                                                   "max_age_s": 120.0, "fresh": False}
+    assert room["topics"]["valve_command"] == "icnn-mpc/t/r1/valve/command"
+    runtime.run_cycle(int(T0), T0)
+    room = client.get("/status").json()["rooms"]["r1"]
+    assert room["reason"] == "no model loaded"
+    assert room["last_command"]["mode"] == "thermostat"
+
+
+def test_every_change_of_state_needs_the_token(api: tuple[TestClient, Runtime]) -> None:
+    client, runtime = api
+    body = {"reason": "test"}
+    assert client.put("/rooms/nope/override", json=body, headers=AUTH).status_code == 404
+    assert client.put("/rooms/r1/override", json=body).status_code == 401
+    assert client.put("/rooms/r1/override", json=body,
+                      headers={"Authorization": "Bearer nope"}).status_code == 401
+    assert client.put("/rooms/r1/override", json=body,
+                      headers={"Authorization": TOKEN}).status_code == 401
+    assert client.delete("/rooms/r1/override").status_code == 401
+    assert client.post("/reload").status_code == 401
+    assert runtime.rooms["r1"].override is None
+
+
+def test_override_is_set_audited_and_ended(api: tuple[TestClient, Runtime]) -> None:
+    client, runtime = api
+    r = client.put("/rooms/r1/override", json={"reason": "cleaning",
+                                                "until": "2021-07-01T13:00:00Z"}, headers=AUTH)
+    assert r.status_code == 200, r.text
+    o = r.json()["override"]
+    assert (o["reason"], o["until"], o["actor"]) == ("cleaning", "2021-07-01T13:00:00Z",
+                                                     "testclient")
+    assert runtime.rooms["r1"].mode == "thermostat"
+    assert runtime.rooms["r1"].last_command is not None
+    assert client.get("/rooms/r1/override").json()["override"]["reason"] == "cleaning"
+    r = client.delete("/rooms/r1/override", headers=AUTH)
+    assert r.json()["override"] is None
+    assert [e["event"] for e in r.json()["audit"]] == ["override ended", "override set"]
+    past = client.put("/rooms/r1/override", json={"until": "2021-07-01T11:00:00Z"}, headers=AUTH)
+    naive = client.put("/rooms/r1/override", json={"until": "2021-07-01T14:00:00"}, headers=AUTH)
+    assert past.status_code == 422 and naive.status_code == 422
+
+
+def test_an_override_expires_by_itself(api: tuple[TestClient, Runtime]) -> None:
+    client, runtime = api
+    client.put("/rooms/r1/override", json={"until": "2021-07-01T12:30:00Z"}, headers=AUTH)
+    runtime.run_minute(int(T0) + 1800, T0 + 1800)
+    assert runtime.rooms["r1"].override is None
+    assert client.get("/rooms/r1/override").json()["audit"][0]["event"] == "override expired"
+
+
+def test_without_a_token_configured_changes_are_refused(tmp_path: Path) -> None:
+    runtime = _runtime(tmp_path, None)
+    with TestClient(create_app(runtime, manage=False)) as client:
+        r = client.put("/rooms/r1/override", json={}, headers={"Authorization": "Bearer x"})
+        assert r.status_code == 403 and "no API token" in r.json()["detail"]
+    runtime.store.close()
+
+
+def test_repeated_failures_are_rate_limited(api: tuple[TestClient, Runtime]) -> None:
+    client, _ = api
+    codes = [client.delete("/rooms/r1/override", headers={"Authorization": "Bearer bad"})
+             .status_code for _ in range(7)]
+    assert codes[:5] == [401] * 5 and codes[5:] == [429, 429]
+    assert client.delete("/rooms/r1/override", headers=AUTH).status_code == 429
+
+
+def test_the_token_never_shows(api: tuple[TestClient, Runtime],
+                               caplog: pytest.LogCaptureFixture) -> None:
+    client, runtime = api
+    caplog.set_level(logging.DEBUG)
+    client.put("/rooms/r1/override", json={"reason": "x"}, headers=AUTH)
+    client.put("/rooms/r1/override", json={"reason": "x"}, headers={"Authorization": "Bearer b"})
+    runtime.run_cycle(int(T0), T0)
+    texts = [client.get(p).text for p in ("/status", "/metrics", "/openapi.json",
+                                          "/history?room=r1")]
+    texts.append(caplog.text)
+    assert all(TOKEN not in t for t in texts)
+
+
+def test_history_ranges_are_checked(api: tuple[TestClient, Runtime]) -> None:
+    client, runtime = api
+    runtime.run_cycle(int(T0), T0)
+    h = client.get("/history", params={"room": "r1", "since": "2021-07-01T00:00:00Z",
+                                       "until": "2021-07-02T00:00:00Z"}).json()
+    assert [d["mode"] for d in h["decisions"]] == ["thermostat"]
+    assert h["readings"][0]["ts"] == "2021-07-01T12:00:00Z"
+    assert client.get("/history", params={"room": "x"}).status_code == 404
+    bad = client.get("/history", params={"room": "r1", "since": "2021-07-03T00:00:00Z",
+                                         "until": "2021-07-02T00:00:00Z"})
+    assert bad.status_code == 422
+
+
+def test_mqtt_input_is_checked_and_counted(api: tuple[TestClient, Runtime]) -> None:
+    client, runtime = api
+    base = "icnn-mpc/t/r1/sensor/"
+    runtime.on_message(base + "room_temperature", sensor_payload(24.0, T0))
+    runtime.on_message(base + "room_temperature", sensor_payload(24.0, T0))  # duplicate
+    runtime.on_message(base + "room_temperature", b'{"value": NaN, "ts": "2021-07-01T12:00:01Z"}')
+    runtime.on_message(base + "room_temperature", b"\xff\xfe")
+    runtime.on_message(base + "room_temperature", b'{"value": 500, "ts": "2021-07-01T12:00:02Z"}')
+    runtime.on_message(base + "solar_irradiance", sensor_payload(10.0, T0 - 3600))  # stale
+    runtime.on_message("icnn-mpc/t/r1/forecast/weather", b"[]")
+    runtime.on_message("icnn-mpc/other/room/sensor/room_temperature", b"1")  # not ours: ignored
+    metrics = client.get("/metrics").text
+    for kind, reason in (("sensor", "duplicate"), ("sensor", "not_json"),
+                         ("sensor", "out_of_range"), ("sensor", "stale"),
+                         ("forecast", "invalid")):
+        assert f'icnn_mpc_rejected_payloads_total{{kind="{kind}",reason="{reason}"}} 1.0' \
+            in metrics, (kind, reason)
+    assert 'icnn_mpc_accepted_payloads_total{kind="sensor"} 1.0' in metrics
+    assert runtime.rooms["r1"].inputs.latest("room_temperature").value == 24.0  # type: ignore[union-attr]

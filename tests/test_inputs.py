@@ -1,0 +1,79 @@
+"""Inputs of a room: rejection reasons, ages, and the grid row of an interval."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from models.timebase import BASE_PERIOD_S
+from service.inputs import RoomInputs
+from service.topics import parse_forecast
+
+T0 = 1_625_140_800  # 2021-07-01T12:00:00Z, on the grid
+
+
+def _inputs() -> RoomInputs:
+    ages = dict.fromkeys(("room_temperature", "neighbor_temperature", "ambient_temperature",
+                          "solar_irradiance", "heat_energy"), 120.0)
+    return RoomInputs(ages, forecast_max_age_s=2400.0, future_tolerance_s=60.0)
+
+
+def test_implausible_timestamps_are_rejected_with_a_reason() -> None:
+    inputs = _inputs()
+    now = T0 + 30.0
+    assert inputs.accept_sensor("room_temperature", 24.0, T0, now) is None
+    assert inputs.accept_sensor("room_temperature", 24.1, T0, now) == "duplicate"
+    assert inputs.accept_sensor("room_temperature", 24.1, T0 - 60, now) == "out_of_order"
+    assert inputs.accept_sensor("room_temperature", 24.1, T0 - 600, now) == "stale"
+    assert inputs.accept_sensor("room_temperature", 24.1, T0 + 600, now) == "future"
+    assert inputs.accept_sensor("room_temperature", math.nan, T0 + 10, now) == "not_finite"
+    assert inputs.latest("room_temperature").value == 24.0  # type: ignore[union-attr]
+
+
+def test_ages_and_problems_name_each_signal() -> None:
+    inputs = _inputs()
+    inputs.accept_sensor("room_temperature", 24.0, T0, T0)
+    for name in ("neighbor_temperature", "ambient_temperature", "solar_irradiance"):
+        inputs.accept_sensor(name, 1.0, T0, T0)
+    assert inputs.problems(T0 + 100) == []
+    problems = inputs.problems(T0 + 300)
+    assert problems[0] == "room_temperature 5.0 min old (max 2.0 min)"
+    assert math.isnan(inputs.fresh_value("room_temperature", T0 + 300))
+    assert _inputs().problems(T0)[0] == "room_temperature missing"
+
+
+def test_the_grid_row_follows_the_measurement_table() -> None:
+    inputs = _inputs()
+    for k in range(1, 21):  # one reading a minute over the interval ending at T0
+        t = T0 - BASE_PERIOD_S + 60 * k
+        inputs.accept_sensor("room_temperature", 24.0 + 0.01 * k, t, t)
+        inputs.accept_sensor("solar_irradiance", 10.0 * k, t, t)
+        inputs.accept_sensor("heat_energy", -0.001, t, t)
+    late = T0 + 60  # belongs to the next interval
+    inputs.accept_sensor("room_temperature", 99.0, late, late)
+    row = inputs.grid_row(T0)
+    assert row.time_s == T0
+    assert row.room_temperature == 24.2
+    assert row.solar_irradiance == np.mean(10.0 * np.arange(1, 21))
+    assert row.heat_energy == pytest.approx(-0.02, abs=1e-15)
+    assert math.isnan(row.neighbor_temperature)
+
+
+def test_forecasts_must_be_regular_and_current() -> None:
+    inputs = _inputs()
+    def payload(times: list[int]) -> bytes:
+        from models.timebase import format_utc
+
+        n = len(times)
+        return json.dumps({"ts": [format_utc(t) for t in times],
+                           "ambient_temperature": [20.0] * n,
+                           "solar_irradiance": [0.0] * n}).encode()
+    good = [T0 + 1200 * k for k in range(1, 30)]
+    assert inputs.accept_forecast(parse_forecast(payload(good)), T0) is None
+    assert inputs.forecast(T0) is not None and inputs.forecast(T0 + 3000) is None
+    irregular = [*good[:3], good[3] + 60, *good[4:]]
+    assert inputs.accept_forecast(parse_forecast(payload(irregular)), T0) == "irregular"
+    assert inputs.accept_forecast(parse_forecast(payload(good)), T0 + 10**6) == "stale"

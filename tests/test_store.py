@@ -1,0 +1,105 @@
+"""The SQLite store: what a cycle commits survives a kill -9, seq never repeats, a full disk is a
+StoreError (not a crash), retention prunes."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from service.store import DecisionRecord, GridRow, Override, Store, StoreError
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _cycle(store: Store, room: str, t: int) -> None:
+    store.record_cycle(room, GridRow(t, 24.0, 23.0, 20.0, 100.0, -0.01),
+                       DecisionRecord(room, t, "mpc", "mpc: optimal", 0.4, t // 1200, "clarabel",
+                                      "optimal", 12.5, None, {"u_kwh": [-0.1]}))
+
+
+def test_a_cycle_round_trips_with_missing_values(tmp_path: Path) -> None:
+    store = Store(tmp_path / "s.sqlite")
+    store.record_cycle("a", GridRow(1200, room_temperature=24.0), None)
+    _cycle(store, "a", 2400)
+    rows = store.readings("a", 0, 10**10)
+    assert [r.time_s for r in rows] == [1200, 2400]
+    assert rows[0].room_temperature == 24.0 and math.isnan(rows[0].solar_irradiance)
+    last = store.last_decision("a")
+    assert last is not None and last.plan == {"u_kwh": [-0.1]} and last.duty == 0.4
+    assert store.readings("b", 0, 10**10) == []
+
+
+def test_committed_cycles_survive_kill_9(tmp_path: Path) -> None:
+    path = tmp_path / "s.sqlite"
+    code = textwrap.dedent(f"""
+        import os, signal, sys
+        sys.path.insert(0, {str(REPO)!r})
+        from service.store import Store, GridRow, DecisionRecord
+        s = Store({str(path)!r})
+        for k in range(1, 51):
+            s.record_cycle("a", GridRow(k * 1200, 24.0), DecisionRecord("a", k * 1200, "mpc",
+                           "r", 0.5, k))
+        s.reserve_seq("a")
+        os.kill(os.getpid(), signal.SIGKILL)
+    """)
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True)
+    assert result.returncode == -9
+    store = Store(path)
+    assert len(store.readings("a", 0, 10**10)) == 50
+    assert len(store.decisions("a", 0, 10**10)) == 50
+
+
+def test_sequence_numbers_never_repeat_across_reopen(tmp_path: Path) -> None:
+    path = tmp_path / "s.sqlite"
+    first = Store(path).reserve_seq("a", block=10)
+    second = Store(path).reserve_seq("a", block=10)
+    other = Store(path).reserve_seq("b", block=10)
+    assert first == (0, 10) and second == (10, 20) and other == (0, 10)
+
+
+def test_overrides_and_their_audit_survive(tmp_path: Path) -> None:
+    path = tmp_path / "s.sqlite"
+    store = Store(path)
+    store.set_override(Override("a", 100.0, 5000.0, "cleaning", "10.0.0.7"), 100.0)
+    again = Store(path)
+    assert again.overrides()["a"] == Override("a", 100.0, 5000.0, "cleaning", "10.0.0.7")
+    assert again.clear_override("a", 200.0, "override ended", "10.0.0.8")
+    assert not again.clear_override("a", 201.0, "override ended", "x")
+    events = [(e["event"], e["actor"]) for e in again.audit("a")]
+    assert events == [("override ended", "10.0.0.8"), ("override set", "10.0.0.7")]
+
+
+def test_a_full_disk_is_a_store_error_and_loses_nothing_committed(tmp_path: Path) -> None:
+    path = tmp_path / "s.sqlite"
+    Store(path).close()
+    store = Store(path, max_page_count=12)
+    written = 0
+    with pytest.raises(StoreError, match="full"):
+        for k in range(1, 10000):
+            _cycle(store, "a", k * 1200)
+            written = k
+    assert written > 0
+    assert len(Store(path).readings("a", 0, 10**10)) == written
+
+
+def test_retention_prunes_old_rows(tmp_path: Path) -> None:
+    store = Store(tmp_path / "s.sqlite")
+    for k in range(1, 11):
+        _cycle(store, "a", k * 1200)
+    assert store.prune(6 * 1200) == 10
+    assert [r.time_s for r in store.readings("a", 0, 10**10)] == [6 * 1200 + 1200 * i
+                                                                  for i in range(5)]
+
+
+def test_a_newer_schema_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "s.sqlite"
+    store = Store(path)
+    store._db.execute("UPDATE meta SET value = '99' WHERE key = 'schema'")
+    store.close()
+    with pytest.raises(StoreError, match="schema version 99"):
+        Store(path)
