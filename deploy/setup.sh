@@ -2,14 +2,29 @@
 # Installs everything icnn-mpc needs on a Debian or Ubuntu machine (or image), idempotently:
 #   - the mosquitto MQTT broker (Debian package; the tests and the demo start their own instance),
 #   - a virtual environment in .venv with the pinned packages of constraints.txt.
-# Usage: deploy/setup.sh [--dev]   (--dev adds the test and lint tools)
+# This is the one install path: `make test`, `make quickstart` and the container image
+# (Dockerfile) all run it.
+#
+# Usage: deploy/setup.sh [--dev] [--no-broker]
+#   --dev        add the test and lint tools (the "dev" extra)
+#   --no-broker  skip mosquitto (the container image: the broker is a container of its own)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-extras=""
-if [ "${1:-}" = "--dev" ]; then extras="[dev]"; fi
+usage() { sed -n 's/^# \{0,1\}//; /^Usage:/,/^  --no-broker/p' "$0"; }
 
-if ! command -v mosquitto >/dev/null 2>&1 && [ ! -x /usr/sbin/mosquitto ]; then
+extras=""
+broker=yes
+for arg in "$@"; do
+  case "$arg" in
+    --dev) extras="[dev]" ;;
+    --no-broker) broker=no ;;
+    -h|--help) usage; exit 0 ;;
+    *) echo "setup: unknown option '$arg'" >&2; usage >&2; exit 2 ;;
+  esac
+done
+
+if [ "$broker" = yes ] && ! command -v mosquitto >/dev/null 2>&1 && [ ! -x /usr/sbin/mosquitto ]; then
   sudo_cmd=""
   if [ "$(id -u)" != 0 ]; then sudo_cmd="sudo"; fi
   echo "setup: installing mosquitto" >&2
