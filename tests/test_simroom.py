@@ -13,6 +13,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
@@ -27,7 +28,9 @@ from models.errors import ConfigError, DataError
 from models.room.disturbances import DisturbanceProcess, Disturbances, SensorFaults
 from models.room.plant import Room, RoomParameters
 from models.signals import SENSOR_NAMES
-from service.cli import main
+from secure_broker import SecureBroker, make_tls_files, start_secure_broker
+from service.cli import CommandError, main
+from service.cli.sim_room import PASSWORD_FILE_VARIABLE, PASSWORD_VARIABLE, mqtt_password
 from service.clock import SimClock
 from service.simroom.device import SimRoomDevice, SimRoomSettings
 from service.topics import (
@@ -315,12 +318,16 @@ class Recorder:
 
     broker: Broker
     base: str
+    username: str | None = None
+    password: str | None = None
     messages: list[tuple[str, bytes, bool]] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def __post_init__(self) -> None:
         self.client = mqtt.Client(callback_api_version=CallbackAPIVersion.VERSION2,
                                   protocol=mqtt.MQTTv5)
+        if self.username is not None:
+            self.client.username_pw_set(self.username, self.password)
         subscribed = threading.Event()
         self.client.on_message = self._on_message
         self.client.on_subscribe = lambda *args: subscribed.set()
@@ -520,3 +527,172 @@ def test_sim_room_command_reports_an_unreachable_broker(
     rc = main(["sim-room", "--port", str(port), "--warmup-days", "0"])
     assert rc == 2
     assert f"127.0.0.1:{port}" in capsys.readouterr().err
+
+
+# -- broker authentication and TLS ------------------------------------------------------------
+
+
+def test_the_broker_password_comes_from_the_environment_or_a_file(tmp_path: Path) -> None:
+    secret = tmp_path / "mqtt_simroom_password"
+    assert mqtt_password({}) is None
+    assert mqtt_password({PASSWORD_VARIABLE: "s3cret-value"}) == "s3cret-value"
+    assert mqtt_password({PASSWORD_VARIABLE: ""}) is None  # compose's empty default
+    for content in (b"s3cret-value", b"s3cret-value\n", b"s3cret-value\r\n"):
+        secret.write_bytes(content)
+        assert mqtt_password({PASSWORD_FILE_VARIABLE: str(secret)}) == "s3cret-value"
+    secret.write_bytes(b"two words\n")
+    assert mqtt_password({PASSWORD_FILE_VARIABLE: str(secret)}) == "two words"
+    both = {PASSWORD_VARIABLE: "s3cret-value", PASSWORD_FILE_VARIABLE: str(secret)}
+    for environ, message in [
+        (both, "only one of ICNN_MPC_MQTT_PASSWORD and ICNN_MPC_MQTT_PASSWORD_FILE"),
+        ({PASSWORD_FILE_VARIABLE: str(tmp_path / "absent")}, "cannot read .*absent"),
+    ]:
+        with pytest.raises(CommandError, match=message) as caught:
+            mqtt_password(environ)
+        assert "s3cret" not in str(caught.value)
+    for content, message in [(b"", "is empty"), (b"\n", "is empty"),
+                             (b"\xff\xfe", "not UTF-8")]:
+        secret.write_bytes(content)
+        with pytest.raises(CommandError, match=f"{PASSWORD_FILE_VARIABLE}: .*{message}"):
+            mqtt_password({PASSWORD_FILE_VARIABLE: str(secret)})
+
+
+def test_settings_keep_the_password_out_of_their_repr(tmp_path: Path) -> None:
+    settings = SimRoomSettings(username="simroom", password="s3cret-value")
+    assert "simroom" in repr(settings) and "s3cret" not in repr(settings)
+    ca_file = tmp_path / "ca.crt"
+    for kwargs, message in [
+        ({"password": "s3cret-value"}, "password needs a username"),
+        ({"username": ""}, "username must not be empty"),
+        ({"ca_file": ca_file}, "ca_file is only used with tls"),
+        ({"tls": True, "ca_file": ca_file}, "ca_file .*ca.crt is not a file"),
+    ]:
+        with pytest.raises(ConfigError, match=message):
+            SimRoomSettings(**kwargs)  # type: ignore[arg-type]
+
+
+def test_sim_room_wants_a_username_with_a_password(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str],
+) -> None:
+    monkeypatch.setenv(PASSWORD_VARIABLE, "s3cret-value")
+    monkeypatch.delenv(PASSWORD_FILE_VARIABLE, raising=False)
+    assert main(["sim-room", "--warmup-days", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "no --username" in err and "s3cret" not in err and len(err.splitlines()) == 1
+
+
+@pytest.fixture(scope="module")
+def site_broker(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SecureBroker]:
+    """A broker with the site's password authentication and ACL (deploy/mosquitto/), and a
+    second listener with TLS."""
+    with start_secure_broker(tmp_path_factory.mktemp("site-broker"), with_tls=True) as broker:
+        yield broker
+
+
+@contextmanager
+def _device_running(device: SimRoomDevice) -> Iterator[None]:
+    stop = threading.Event()
+    errors: list[BaseException] = []
+
+    def target() -> None:
+        try:
+            device.run(stop)
+        except BaseException as exc:  # surfaced in the test
+            errors.append(exc)
+
+    thread = threading.Thread(target=target, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join(10.0)
+    assert not thread.is_alive()
+    assert not errors, errors
+
+
+@pytest.mark.broker
+@pytest.mark.parametrize("tls", [False, True], ids=["plain", "tls"])
+def test_the_device_logs_in_and_obeys_the_controller(site_broker: SecureBroker,
+                                                     tls: bool) -> None:
+    base = f"test/simroom/login-{'tls' if tls else 'plain'}"
+    controller = Recorder(site_broker, base, "controller", site_broker.passwords["controller"])
+    assert site_broker.tls is not None and site_broker.tls_port is not None
+    settings = SimRoomSettings(
+        host=site_broker.host, port=site_broker.tls_port if tls else site_broker.port, base=base,
+        username="simroom", password=site_broker.passwords["simroom"], tls=tls,
+        ca_file=site_broker.tls.ca_file if tls else None, warmup_days=0.0)
+    clock = SimClock(start_s=T0, speed=SPEED, anchor_wall_s=time.time())
+    device = SimRoomDevice(settings, clock)
+    try:
+        with _device_running(device):
+            # the controller user reads what the simroom user may publish
+            _wait(lambda: all(controller.sensor(n) for n in SENSOR_NAMES), 10.0, "sensors")
+            _wait(lambda: any(t.endswith("/forecast/weather") for t, _, _ in controller.messages),
+                  5.0, "the forecast")
+            # and the simroom user receives the controller's command
+            now = clock.now_s()
+            controller.publish(valve_command_payload(0.0, 1200, "mpc", 1, now, now + 7200))
+            _wait(lambda: device.counters().commands_accepted == 1, 5.0, "the command")
+    finally:
+        controller.close()
+
+
+@pytest.mark.broker
+def test_sim_room_logs_in_with_a_password_file(site_broker: SecureBroker) -> None:
+    """The command as the compose file runs it: --username, the password in a secret file."""
+    base = "test/simroom/cli-login"
+    recorder = Recorder(site_broker, base, "controller", site_broker.passwords["controller"])
+    password_file = site_broker.secrets_dir / "mqtt_simroom_password"
+    env = {k: v for k, v in os.environ.items() if k != PASSWORD_VARIABLE}
+    process = subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "sim-room", "--host", site_broker.host,
+         "--port", str(site_broker.port), "--base", base, "--username", "simroom",
+         "--speed", "600", "--clock-start", "2021-07-01T10:00:00Z", "--warmup-days", "0"],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        env={**env, "PYTHONPATH": str(REPO), PASSWORD_FILE_VARIABLE: str(password_file)},
+    )
+    try:
+        _wait(lambda: len(recorder.sensor("room_temperature")) >= 1, 20.0, "a sensor message")
+        process.send_signal(signal.SIGTERM)
+        output, _ = process.communicate(timeout=10)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+        recorder.close()
+    assert process.returncode == 0, output.decode()
+    assert site_broker.passwords["simroom"].encode() not in output
+
+
+@pytest.mark.broker
+def test_sim_room_reports_a_refused_login_in_one_line(
+    site_broker: SecureBroker, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    monkeypatch.delenv(PASSWORD_VARIABLE, raising=False)
+    monkeypatch.delenv(PASSWORD_FILE_VARIABLE, raising=False)
+    plain = ["sim-room", "--host", site_broker.host, "--port", str(site_broker.port),
+             "--warmup-days", "0"]
+    wrong = site_broker.passwords["simroom"] + "x"
+    other_ca = make_tls_files(tmp_path / "other-ca").ca_file
+    junk_ca = tmp_path / "junk.crt"
+    junk_ca.write_text("not a certificate\n")
+    cases = [
+        (plain, None, f"{site_broker.host}:{site_broker.port} refused the connection without "
+         "a username: Not authorized"),
+        ([*plain, "--username", "simroom"], wrong, "refused the connection as 'simroom'"),
+        (["sim-room", "--host", site_broker.host, "--port", str(site_broker.tls_port),
+          "--ca-file", str(other_ca), "--warmup-days", "0"], None, "certificate verify failed"),
+        ([*plain, "--ca-file", str(junk_ca)], None, "ca_file"),
+    ]
+    for argv, password, message in cases:
+        if password is not None:
+            monkeypatch.setenv(PASSWORD_VARIABLE, password)
+        started = time.monotonic()
+        assert main(argv) == 2
+        assert time.monotonic() - started < 5.0  # not the 10 s connect timeout
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and message in err, err
+        assert wrong not in err
+        monkeypatch.delenv(PASSWORD_VARIABLE, raising=False)

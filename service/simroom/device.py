@@ -27,6 +27,8 @@ from __future__ import annotations
 
 import logging
 import math
+import socket
+import ssl
 import threading
 import uuid
 from dataclasses import dataclass, field
@@ -72,11 +74,21 @@ _DECIMALS = {"room_temperature": 4, "neighbor_temperature": 4, "ambient_temperat
 
 @dataclass(frozen=True)
 class SimRoomSettings:
-    """Where the device connects and how often it speaks."""
+    """Where the device connects, as whom, and how often it speaks.
+
+    ``username`` and ``password`` log in to a broker with password authentication (the
+    ``simroom`` user of ``deploy/mosquitto/acl``); the password is left out of ``repr``. With
+    ``tls`` the connection is encrypted and the broker's certificate verified against
+    ``ca_file`` (default: the system's certificate authorities) and the host name.
+    """
 
     host: str = "127.0.0.1"
     port: int = 1883
     base: str = "icnn-mpc/nest/umar"
+    username: str | None = None
+    password: str | None = field(default=None, repr=False)
+    tls: bool = False
+    ca_file: Path | None = None
     publish_interval_s: int = 60
     forecast_interval_s: int = 1200
     forecast_horizon_s: int = 25 * 3600
@@ -92,6 +104,15 @@ class SimRoomSettings:
         Topics(self.base)
         if not 0 < self.port < 65536:
             raise ConfigError(f"sim-room: port must be in 1..65535, got {self.port}")
+        if self.username is not None and not self.username:
+            raise ConfigError("sim-room: username must not be empty")
+        if self.password is not None and self.username is None:
+            raise ConfigError("sim-room: a broker password needs a username")
+        if self.ca_file is not None:
+            if not self.tls:
+                raise ConfigError("sim-room: ca_file is only used with tls")
+            if not self.ca_file.is_file():
+                raise ConfigError(f"sim-room: ca_file {self.ca_file} is not a file")
         for key in ("publish_interval_s", "forecast_interval_s", "forecast_step_s"):
             value = getattr(self, key)
             if value <= 0 or value % STEP_S:
@@ -221,6 +242,8 @@ class SimRoomDevice:
         self._held: _HeldCommand | None = None
         self._counters = DeviceCounters()
         self._connected = threading.Event()
+        self._answered = threading.Event()  # the broker's first CONNACK, accepted or not
+        self._refused: str | None = None
 
     def counters(self) -> DeviceCounters:
         """A copy of the counters."""
@@ -233,7 +256,11 @@ class SimRoomDevice:
                     properties: Any) -> None:
         if reason.is_failure:
             log.error("broker refused the connection: %s", reason)
+            if not self._answered.is_set():
+                self._refused = str(reason)
+            self._answered.set()
             return
+        self._answered.set()
         client.subscribe(self.topics.valve_command, qos=VALVE_COMMAND_QOS)
         self._connected.set()
         log.info("connected to %s:%d, base %s", self.settings.host, self.settings.port,
@@ -300,23 +327,31 @@ class SimRoomDevice:
         Raises
         ------
         ConnectionError
-            The broker cannot be reached within ``connect_timeout_s``.
+            The broker cannot be reached within ``connect_timeout_s``, or it refuses the
+            first connection (wrong credentials, TLS failure).
         """
         s = self.settings
         t = int(self.clock.now_s() // STEP_S) * STEP_S
         events = DisturbanceProcess(self._disturbances, s.seed)
         room = self._warm_up(t, events)
         faults = SensorFaults(self._disturbances, s.seed, s.publish_interval_s)
-        client = self._client()
+        tls = self._tls_context() if s.tls else None
+        client = self._client(tls)
         try:
+            if tls is not None:
+                self._check_tls(tls)
             client.connect(s.host, s.port, keepalive=s.keepalive_s)
         except OSError as exc:
             raise ConnectionError(f"cannot reach the MQTT broker at {s.host}:{s.port}: "
                                   f"{exc}") from exc
         client.loop_start()
         try:
-            if not self._connected.wait(s.connect_timeout_s):
+            if not self._answered.wait(s.connect_timeout_s):
                 raise ConnectionError(f"no answer from the MQTT broker at {s.host}:{s.port}")
+            if self._refused is not None:
+                who = f" as {s.username!r}" if s.username is not None else " without a username"
+                raise ConnectionError(f"the MQTT broker at {s.host}:{s.port} refused the "
+                                      f"connection{who}: {self._refused}")
             log.info("sim-room running: %s; weather %s", self.clock.describe(),
                      self.weather.description)
             self._publish_forecast(client, t - t % s.forecast_step_s)
@@ -326,7 +361,24 @@ class SimRoomDevice:
             client.loop_stop()
             log.info("sim-room stopped: %s", self.counters())
 
-    def _client(self) -> mqtt.Client:
+    def _tls_context(self) -> ssl.SSLContext:
+        """Verifies the broker's certificate (against ``ca_file`` or the system's CAs) and its
+        host name."""
+        ca_file = self.settings.ca_file
+        try:
+            return ssl.create_default_context(cafile=str(ca_file) if ca_file else None)
+        except (OSError, ssl.SSLError) as exc:
+            raise ConfigError(f"sim-room: ca_file {ca_file}: {exc}") from None
+
+    def _check_tls(self, context: ssl.SSLContext) -> None:
+        """One TLS handshake of our own before paho's, whose failure paho would report with the
+        socket of the failed handshake left open."""
+        s = self.settings
+        with socket.create_connection((s.host, s.port), timeout=s.connect_timeout_s) as raw, \
+                context.wrap_socket(raw, server_hostname=s.host):
+            pass
+
+    def _client(self, tls: ssl.SSLContext | None) -> mqtt.Client:
         client_id = self.settings.client_id or f"icnn-mpc-sim-room-{uuid.uuid4().hex[:8]}"
         client = mqtt.Client(callback_api_version=CallbackAPIVersion.VERSION2,
                              client_id=client_id, protocol=mqtt.MQTTv5)
@@ -334,6 +386,11 @@ class SimRoomDevice:
         client.on_disconnect = self._on_disconnect
         client.on_message = self._on_message
         client.reconnect_delay_set(min_delay=1, max_delay=10)
+        s = self.settings
+        if s.username is not None:
+            client.username_pw_set(s.username, s.password)
+        if tls is not None:
+            client.tls_set_context(tls)
         return client
 
     def _warm_up(self, t: int, events: DisturbanceProcess) -> Room:
