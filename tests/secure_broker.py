@@ -125,6 +125,10 @@ def local_config(
     return "\n".join(lines) + "\n"
 
 
+def have_openssl() -> bool:
+    return _binary("openssl") is not None
+
+
 def make_tls_files(directory: Path) -> TlsFiles:
     """A throw-away CA and a server certificate for IP 127.0.0.1 (openssl; skips without it)."""
     openssl = _binary("openssl")
@@ -148,7 +152,11 @@ def make_tls_files(directory: Path) -> TlsFiles:
 
 @contextmanager
 def start_secure_broker(workdir: Path, *, with_tls: bool = False) -> Iterator[SecureBroker]:
-    """A broker with deploy/mosquitto/'s configuration; skips without mosquitto installed."""
+    """A broker with deploy/mosquitto/'s configuration; skips without mosquitto installed.
+
+    ``with_tls`` adds a TLS listener where openssl can make the certificates (``tls`` is None
+    otherwise).
+    """
     mosquitto = _binary("mosquitto")
     if mosquitto is None or _binary("mosquitto_passwd") is None:
         pytest.skip("mosquitto (with mosquitto_passwd) is not installed")
@@ -163,9 +171,9 @@ def start_secure_broker(workdir: Path, *, with_tls: bool = False) -> Iterator[Se
         path.name.removeprefix("mqtt_").removesuffix("_password"): path.read_text().strip()
         for path in secrets_dir.glob("mqtt_*_password")
     }
-    tls = make_tls_files(workdir / "tls") if with_tls else None
+    tls = make_tls_files(workdir / "tls") if with_tls and have_openssl() else None
     port = free_port()
-    tls_port = free_port() if with_tls else None
+    tls_port = free_port() if tls is not None else None
     config = workdir / "mosquitto.conf"
     deployed = (MOSQUITTO_DIR / "mosquitto.conf").read_text(encoding="utf-8")
     config.write_text(local_config(deployed, port, password_file, tls_port=tls_port, tls=tls),

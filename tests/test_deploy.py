@@ -578,3 +578,14 @@ def test_the_deployment_readme_names_what_it_deploys() -> None:
               CONFIG_IN_IMAGE, "/health", "mosquitto_passwd", "allow_anonymous false", "10001"]
     missing = [n for n in names if n not in readme]
     assert not missing, missing
+
+
+def test_the_readme_commands_run_in_the_image_parse() -> None:
+    """Every `docker compose run --rm controller ...` of deploy/README.md is a valid command
+    line of the image's entry point, icnn-mpc."""
+    readme = (DEPLOY / "README.md").read_text(encoding="utf-8").replace("\\\n", " ")
+    calls = re.findall(r"^docker compose run --rm controller (.+)$", readme, re.MULTILINE)
+    assert len(calls) >= 3
+    for call in calls:
+        argv = shlex.split(call)
+        build_parser(argv[0]).parse_args(argv)

@@ -617,11 +617,13 @@ def test_the_device_logs_in_and_obeys_the_controller(site_broker: SecureBroker,
                                                      tls: bool) -> None:
     base = f"test/simroom/login-{'tls' if tls else 'plain'}"
     controller = Recorder(site_broker, base, "controller", site_broker.passwords["controller"])
-    assert site_broker.tls is not None and site_broker.tls_port is not None
+    if tls and (site_broker.tls is None or site_broker.tls_port is None):
+        pytest.skip("openssl is not installed")
+    port = site_broker.tls_port if tls and site_broker.tls_port else site_broker.port
     settings = SimRoomSettings(
-        host=site_broker.host, port=site_broker.tls_port if tls else site_broker.port, base=base,
-        username="simroom", password=site_broker.passwords["simroom"], tls=tls,
-        ca_file=site_broker.tls.ca_file if tls else None, warmup_days=0.0)
+        host=site_broker.host, port=port, base=base, username="simroom",
+        password=site_broker.passwords["simroom"], tls=tls,
+        ca_file=site_broker.tls.ca_file if site_broker.tls and tls else None, warmup_days=0.0)
     clock = SimClock(start_s=T0, speed=SPEED, anchor_wall_s=time.time())
     device = SimRoomDevice(settings, clock)
     try:
@@ -675,17 +677,19 @@ def test_sim_room_reports_a_refused_login_in_one_line(
     plain = ["sim-room", "--host", site_broker.host, "--port", str(site_broker.port),
              "--warmup-days", "0"]
     wrong = site_broker.passwords["simroom"] + "x"
-    other_ca = make_tls_files(tmp_path / "other-ca").ca_file
     junk_ca = tmp_path / "junk.crt"
     junk_ca.write_text("not a certificate\n")
     cases = [
         (plain, None, f"{site_broker.host}:{site_broker.port} refused the connection without "
          "a username: Not authorized"),
         ([*plain, "--username", "simroom"], wrong, "refused the connection as 'simroom'"),
-        (["sim-room", "--host", site_broker.host, "--port", str(site_broker.tls_port),
-          "--ca-file", str(other_ca), "--warmup-days", "0"], None, "certificate verify failed"),
         ([*plain, "--ca-file", str(junk_ca)], None, "ca_file"),
     ]
+    if site_broker.tls_port is not None:  # a certificate from another CA
+        other_ca = make_tls_files(tmp_path / "other-ca").ca_file
+        cases.append((["sim-room", "--host", site_broker.host, "--port",
+                       str(site_broker.tls_port), "--ca-file", str(other_ca), "--warmup-days",
+                       "0"], None, "certificate verify failed"))
     for argv, password, message in cases:
         if password is not None:
             monkeypatch.setenv(PASSWORD_VARIABLE, password)
