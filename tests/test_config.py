@@ -114,3 +114,10 @@ def test_missing_and_binary_files_are_one_line(tmp_path: Path) -> None:
     binary.write_bytes(b"\xff\xfe\x00garbage")
     with pytest.raises(ConfigError, match="cannot read: UnicodeDecodeError"):
         load_settings(binary)
+
+
+def test_the_deploy_example_is_a_valid_configuration() -> None:
+    example = Path(__file__).resolve().parents[1] / "deploy" / "controller.example.toml"
+    settings = load_settings(example)
+    assert settings.rooms and settings.rooms[0].models == []
+    assert settings.store.path == Path("/var/lib/icnn-mpc/store.sqlite")
