@@ -1,0 +1,109 @@
+"""A site's runtime: start-up refuses bad artifacts in one line, a reload checks before it swaps,
+the nightly maintenance enforces retention, and several rooms share one process."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from models.errors import ConfigError
+from models.icnn.artifact import save
+from service.clock import SimClock
+from service.config import RoomSettings, Settings, StoreSettings
+from service.runtime import Runtime
+from service.store import GridRow
+
+from mpc_cases import random_network
+
+T0 = 1_625_140_800.0
+
+
+def _artifacts(tmp_path: Path, variant: str = "mpc") -> list[Path]:
+    rng = np.random.default_rng(0)
+    paths = []
+    for minutes in (20, 180):
+        path = tmp_path / f"m{minutes}-{variant}.json"
+        save(path, random_network("picnn", variant, minutes, rng))
+        paths.append(path)
+    return paths
+
+
+def _settings(tmp_path: Path, models: list[Path], rooms: int = 1) -> Settings:
+    return Settings(site="t", store=StoreSettings(path=tmp_path / "s.sqlite"),
+                    rooms=[RoomSettings(name=f"r{i}", models=models) for i in range(rooms)])
+
+
+def _create(settings: Settings) -> Runtime:
+    return Runtime.create(settings, SimClock(T0, 1.0, 0.0, wall_time=lambda: 0.0), connect=False)
+
+
+def test_bad_artifacts_stop_start_up_in_one_line(tmp_path: Path) -> None:
+    good = _artifacts(tmp_path)
+    corrupt = tmp_path / "corrupt.json"
+    corrupt.write_text('{"format": "icnn-mpc-model", "version": 1, "weights": [', "utf-8")
+    binary = tmp_path / "binary.json"
+    binary.write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00")
+    cases = [
+        ([corrupt, good[1]], "room r0: model"),
+        ([binary, good[1]], "room r0: model"),
+        ([tmp_path / "absent.json", good[1]], "room r0: model"),
+        (_artifacts(tmp_path, "amos"), "the exact MPC needs the 'mpc' variant"),
+        ([good[0], good[0]], "two models with a 20-minute step"),
+    ]
+    for models, message in cases:
+        with pytest.raises(ConfigError) as info:
+            _create(_settings(tmp_path, models))
+        assert message in str(info.value) and "\n" not in str(info.value), str(info.value)
+
+
+def test_a_reload_checks_the_new_artifact_before_it_swaps(tmp_path: Path) -> None:
+    paths = _artifacts(tmp_path)
+    runtime = _create(_settings(tmp_path, paths))
+    before = runtime.rooms["r0"].model
+    assert before is not None and before.horizon.n_steps == 5
+    paths[0].write_text("{ truncated", encoding="utf-8")
+    result = runtime.reload_models()
+    assert result["r0"].startswith("kept the loaded model: room r0: model")
+    assert runtime.rooms["r0"].model is before and runtime.reload_error is not None
+    save(paths[0], random_network("picnn", "mpc", 20, np.random.default_rng(5)))
+    assert runtime.reload_models() == {"r0": "reloaded"}
+    assert runtime.rooms["r0"].model is not before and runtime.reload_error is None
+    runtime.store.close()
+
+
+def test_maintenance_enforces_retention(tmp_path: Path) -> None:
+    settings = Settings(site="t", store=StoreSettings(path=tmp_path / "s.sqlite",
+                                                      retention_days=1.0),
+                        rooms=[RoomSettings(name="r0")])
+    runtime = _create(settings)
+    for k in range(1, 101):  # 100 periods, 33 h
+        runtime.store.record_cycle("r0", GridRow(int(T0) - 1200 * k, 24.0), None)
+    runtime.maintenance(int(T0), T0)
+    kept = runtime.store.readings("r0", 0, int(T0))
+    assert len(kept) == 72 and min(r.time_s for r in kept) >= T0 - 86400
+    runtime.store.close()
+
+
+def test_many_rooms_share_one_process_and_each_gets_its_command(tmp_path: Path) -> None:
+    class Recording:
+        def __init__(self) -> None:
+            self.topics: list[str] = []
+
+        def publish_command(self, topics: object, payload: bytes, expiry_s: int) -> bool:
+            self.topics.append(topics.valve_command)  # type: ignore[attr-defined]
+            return True
+
+        def publish_status(self, topics: object, payload: bytes) -> None:
+            pass
+
+    runtime = _create(_settings(tmp_path, [], rooms=12))
+    recording = Recording()
+    for room in runtime.rooms.values():
+        room.publisher = recording
+    runtime.run_cycle(int(T0), T0)
+    assert sorted(recording.topics) == sorted(f"icnn-mpc/t/r{i}/valve/command" for i in range(12))
+    runtime.run_cycle(int(T0), T0 + 5)  # the same instant again: nothing
+    assert len(recording.topics) == 12
+    runtime.store.close()
