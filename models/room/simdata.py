@@ -47,7 +47,7 @@ from models.room.plant import STEP_S, Room, RoomMode, RoomParameters, WeatherSam
 from models.room.thermostat import Thermostat
 from models.room.valve import ValveCommand
 from models.signals import SENSOR_NAMES, TABLE_COLUMNS
-from models.timebase import format_utc
+from models.timebase import BASE_PERIOD_S, format_utc
 from models.weather.files import read_weather
 from models.weather.series import WeatherSeries, resample, temperature_at, weather_for_period
 from models.weather.synthetic import synthetic_weather
@@ -68,7 +68,7 @@ class Excitation:
     fraction: float = 0.5
     hold_min_minutes: int = 20
     hold_max_minutes: int = 180
-    period_s: int = 1200
+    period_s: int = BASE_PERIOD_S
     p_extreme: float = 0.4
     safety_margin_k: float = 1.0
 

@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.errors import ConfigError, DataError
-from models.timebase import format_utc
+from models.timebase import BASE_PERIOD_S, format_utc
 from models.weather.series import WeatherSeries, resample, temperature_at
 
 _DAY_S = 86400
@@ -86,7 +86,7 @@ def perfect_forecast(
     weather: WeatherSeries,
     t0_s: int,
     horizon_s: int,
-    step_s: int = 1200,
+    step_s: int = BASE_PERIOD_S,
     *,
     error: ForecastError | None = None,
     seed: int | np.random.Generator | None = None,
@@ -128,7 +128,7 @@ def perfect_forecast(
 
 
 def persistence_forecast(
-    history: WeatherSeries, t0_s: int, horizon_s: int, step_s: int = 1200
+    history: WeatherSeries, t0_s: int, horizon_s: int, step_s: int = BASE_PERIOD_S
 ) -> WeatherForecast:
     """A forecast from the past only: temperature held, irradiance as 24 hours earlier.
 

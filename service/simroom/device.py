@@ -49,7 +49,7 @@ from models.room.plant import STEP_S, Room, RoomParameters, WeatherSample
 from models.room.thermostat import Thermostat
 from models.room.valve import ValveCommand
 from models.signals import SENSOR_NAMES
-from models.timebase import format_utc
+from models.timebase import BASE_PERIOD_S, format_utc
 from models.weather.files import read_weather
 from models.weather.forecast import ForecastError, perfect_forecast
 from models.weather.series import WeatherSeries, resample, weather_for_period
@@ -92,9 +92,9 @@ class SimRoomSettings:
     tls: bool = False
     ca_file: Path | None = None
     publish_interval_s: int = 60
-    forecast_interval_s: int = 1200
+    forecast_interval_s: int = BASE_PERIOD_S
     forecast_horizon_s: int = 25 * 3600
-    forecast_step_s: int = 1200
+    forecast_step_s: int = BASE_PERIOD_S
     forecast_error: ForecastError = field(default_factory=ForecastError)
     seed: int = 0
     warmup_days: float = 1.0
