@@ -35,7 +35,9 @@ from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import asdict, dataclass
+from datetime import datetime
 from typing import Any, Literal, Protocol
+from zoneinfo import ZoneInfo
 
 import numpy as np
 
@@ -108,6 +110,7 @@ class RoomController:
         self.name = settings.name
         self.settings = settings
         self.topics = settings.topics(site)
+        self.timezone = ZoneInfo(timezone)
         self.model = model
         self.store = store
         self.publisher = publisher
@@ -381,6 +384,24 @@ class RoomController:
         log.error("room %s: store failed in %s: %s", self.name, operation, exc)
 
     # -- what an operator sees -----------------------------------------------------------------
+    def energy_today(self, now_s: float) -> dict[str, Any]:
+        """Thermal energy of the panels since local midnight (the site's time zone), kWh.
+
+        The sum of the ``heat_energy`` of the 20-minute grid rows after midnight up to the last
+        cycle (each row holds the energy metered over the period that ends at it), split by
+        sign: ``cooling_kwh`` and ``heating_kwh`` are both >= 0. ``periods`` counts the rows
+        with a reading (0 where the gateway meters no energy).
+        """
+        midnight_s = local_midnight_s(now_s, self.timezone)
+        with self._lock:
+            values = [r.heat_energy for t, r in self._history.items()
+                      if midnight_s < t <= now_s and math.isfinite(r.heat_energy)]
+            last = max((t for t in self._history if midnight_s < t <= now_s), default=None)
+        return {"since_s": midnight_s, "until_s": last,
+                "cooling_kwh": round(sum(max(0.0, -e) for e in values), 6),
+                "heating_kwh": round(sum(max(0.0, e) for e in values), 6),
+                "periods": len(values)}
+
     def status(self, now_s: float, next_cycle_s: float | None) -> dict[str, Any]:
         with self._lock:
             ages = self.inputs.ages(now_s)
@@ -412,9 +433,15 @@ class RoomController:
                 "last_command": None if c is None else asdict(c),
                 "last_cycle_s": self.last_cycle_s,
                 "next_cycle_s": next_cycle_s,
+                "energy_today": self.energy_today(now_s),
                 "store_error": self.store_error,
                 "topics": {"base": self.topics.base, "valve_command": self.topics.valve_command,
                            "status": self.topics.controller_status,
                            "availability": self.availability_topic},
             }
 
+
+def local_midnight_s(now_s: float, timezone: ZoneInfo) -> int:
+    """The last local midnight at or before ``now_s`` in ``timezone``, UTC epoch seconds."""
+    local = datetime.fromtimestamp(now_s, timezone)
+    return int(local.replace(hour=0, minute=0, second=0, microsecond=0).timestamp())

@@ -49,6 +49,16 @@ class CommandPublic(_Schema):
     queued: bool
 
 
+class EnergyToday(_Schema):
+    """Panel energy since local midnight, from the 20-minute rows up to the last cycle."""
+
+    since: datetime = Field(description="local midnight in the site's time zone")
+    until: datetime | None = Field(description="the last 20-minute row counted")
+    cooling_kwh: float = Field(description="thermal energy removed, kWh (>= 0)")
+    heating_kwh: float = Field(description="thermal energy supplied, kWh (>= 0)")
+    periods: int = Field(description="20-minute rows with a heat_energy reading")
+
+
 class RoomStatus(_Schema):
     room: str
     mode: str
@@ -62,12 +72,14 @@ class RoomStatus(_Schema):
     last_command: CommandPublic | None
     last_cycle: datetime | None
     next_cycle: datetime | None
+    energy_today: EnergyToday
     store_error: str | None
     topics: dict[str, str]
 
 
 class StatusPublic(_Schema):
     site: str
+    timezone: str = Field(description="the site's time zone (comfort band, energy today)")
     now: datetime
     broker_connected: bool
     reload_error: str | None

@@ -7,13 +7,19 @@ from typing import Any
 from fastapi import APIRouter
 
 from service.api.deps import RuntimeDep, sim_datetime
-from service.api.schemas import CommandPublic, OverridePublic, RoomStatus, StatusPublic
+from service.api.schemas import (
+    CommandPublic,
+    EnergyToday,
+    OverridePublic,
+    RoomStatus,
+    StatusPublic,
+)
 
 router = APIRouter(tags=["status"])
 
 
 def room_status(raw: dict[str, Any]) -> RoomStatus:
-    o, c = raw["override"], raw["last_command"]
+    o, c, e = raw["override"], raw["last_command"], raw["energy_today"]
     return RoomStatus(
         room=raw["room"], mode=raw["mode"], reason=raw["reason"], degraded=raw["degraded"],
         supply_mode=raw["supply_mode"], model_loaded=raw["model_loaded"],
@@ -26,6 +32,9 @@ def room_status(raw: dict[str, Any]) -> RoomStatus:
             period_s=c["period_s"], seq=c["seq"], valid_until=sim_datetime(c["valid_until_s"]),
             queued=c["queued"]),
         last_cycle=sim_datetime(raw["last_cycle_s"]), next_cycle=sim_datetime(raw["next_cycle_s"]),
+        energy_today=EnergyToday(
+            since=sim_datetime(e["since_s"]), until=sim_datetime(e["until_s"]),
+            cooling_kwh=e["cooling_kwh"], heating_kwh=e["heating_kwh"], periods=e["periods"]),
         store_error=raw["store_error"], topics=raw["topics"],
     )
 
@@ -36,6 +45,7 @@ def status(runtime: RuntimeDep) -> StatusPublic:
     nxt = runtime.next_cycle_s()
     return StatusPublic(
         site=runtime.settings.site,
+        timezone=runtime.settings.timezone,
         now=sim_datetime(now),
         broker_connected=runtime.link is not None and runtime.link.connected,
         reload_error=runtime.reload_error,
