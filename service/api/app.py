@@ -11,7 +11,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
-from service.api.routes import health, history, metrics, rooms, status
+from service.api.routes import dashboard, health, history, metrics, rooms, status
 from service.api.security import AuthLimiter
 from service.runtime import Runtime
 
@@ -31,10 +31,10 @@ def create_app(runtime: Runtime, *, manage: bool = True) -> FastAPI:
 
     app = FastAPI(title="icnn-mpc", version="0.1.0", lifespan=lifespan,
                   description="Supervisory building MPC with input convex neural networks: "
-                  "status, override, history, metrics.")
+                  "status, override, history, metrics; the dashboard at /.")
     app.state.runtime = runtime
     app.state.token = runtime.settings.token()
     app.state.auth_limiter = AuthLimiter(runtime.settings.api.max_auth_failures_per_minute)
-    for module in (health, status, rooms, history, metrics):
+    for module in (health, status, rooms, history, metrics, dashboard):
         app.include_router(module.router)
     return app
