@@ -22,6 +22,7 @@ COMMANDS: dict[str, str] = {
     "sim-room": "sim_room",
     "serve": "serve",
     "export": "export",
+    "demo": "demo",
 }
 
 
