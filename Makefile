@@ -1,8 +1,15 @@
-# The two commands of the README. Each installs what it needs first (deploy/setup.sh).
-.PHONY: quickstart test lint setup
+# The commands of the README. Each installs what it needs first (deploy/setup.sh).
+.PHONY: demo quickstart test lint setup
 
 setup:
 	deploy/setup.sh
+
+# The main command: a simulated site on this machine (broker, simulated room at 60x, controller
+# with models trained on simulated data, dashboard); Ctrl-C stops it. Options go in DEMO_ARGS,
+# e.g. `make demo DEMO_ARGS="--speed 600"`; see `icnn-mpc demo --help`.
+DEMO_ARGS ?=
+demo: setup
+	.venv/bin/icnn-mpc demo $(DEMO_ARGS)
 
 # Main job (until the live demo exists): simulate a year of the UMAR room, train the 20-minute
 # and 180-minute PICNNs, and benchmark the MPC solvers on them. Results land in out/quickstart/.
