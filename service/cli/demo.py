@@ -72,6 +72,10 @@ STOP_GRACE_S = 15.0
 JITTER_WALL_S = 0.2
 
 
+class Stopped(Exception):
+    """SIGINT or SIGTERM arrived while the demo was starting: stop, with exit status 0."""
+
+
 def register(subparsers: Any) -> None:
     parser = subparsers.add_parser(
         "demo",
@@ -253,7 +257,7 @@ def train_models(directory: Path, children: Children, stop: threading.Event) -> 
         while child.proc.poll() is None:
             if stop.wait(0.2):
                 children.stop(child)
-                raise KeyboardInterrupt
+                raise Stopped
         if child.proc.returncode != 0:
             raise CommandError(f"{title} failed (status {child.proc.returncode}); see "
                                f"{child.log_path}:\n{child.tail()}")
@@ -337,7 +341,7 @@ def _wait(predicate: Callable[[], bool], child: Child, stop: threading.Event, ti
             raise CommandError(f"{child.name}: no {what} within {timeout_s:.0f} s; see "
                                f"{child.log_path}")
         if stop.wait(0.1):
-            raise KeyboardInterrupt
+            raise Stopped
 
 
 def _sim_time(iso: str | None) -> str:
@@ -401,7 +405,7 @@ def run(args: argparse.Namespace) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="icnn-mpc-demo-"))
     try:
         return _run(args, mosquitto, ports, out, tmp, children, stop, started_s)
-    except KeyboardInterrupt:
+    except Stopped:
         return 0
     finally:
         children.stop_all()
