@@ -266,11 +266,12 @@ class Page:
 
 
 @pytest.mark.slow
+@pytest.mark.skipif(_chromium() is None,
+                    reason="chromium and chromium-driver are not installed (deploy/setup.sh --dev)")
 def test_the_dashboard_in_chromium(mosquitto_broker: Broker, demo_models: list[Path],
                                    tmp_path: Path) -> None:
     found = _chromium()
-    if found is None:
-        pytest.skip("chromium and chromium-driver are not installed (deploy/setup.sh --dev)")
+    assert found is not None
     api_port = free_port()
     config = write_config(
         tmp_path / "controller.toml", broker_port=mosquitto_broker.port, api_port=api_port,

@@ -13,6 +13,7 @@ import socket
 import subprocess
 import sys
 import threading
+import urllib.request
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -155,6 +156,9 @@ def test_the_demo_reaches_the_mpc_and_ctrl_c_leaves_nothing(
                  "the first MPC command on the broker")
         first = next(c for c in recorder.commands() if c["mode"] == "mpc")
         assert 0.0 <= first["duty"] <= 1.0 and first["period_s"] == 1200
+        # the demo's day is a cooling day: the MPC has something to do
+        with urllib.request.urlopen(f"http://127.0.0.1:{api_port}/status", timeout=5) as r:
+            assert json.load(r)["rooms"]["umar"]["supply_mode"] == "cooling"
         children = _descendants(demo.proc.pid)
         names = {n for n in ("mosquitto", "sim-room", "serve")
                  if any(n in cmd for cmd in children.values())}

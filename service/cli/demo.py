@@ -97,7 +97,9 @@ def register(subparsers: Any) -> None:
                         "where free, else any free port)")
     parser.add_argument("--mqtt-port", type=int, default=None,
                         help="broker port on 127.0.0.1 (default: any free port)")
-    parser.add_argument("--seed", type=int, default=3,
+    # with seed 0 the synthetic weather from 1 July keeps the supply in cooling for days; a
+    # seed whose first night is cold starts in heating (the ambient running-mean rule)
+    parser.add_argument("--seed", type=int, default=0,
                         help="the simulated room's weather and noise (default: %(default)s)")
     parser.add_argument("--retrain", action="store_true",
                         help="train the models again even where a cache exists")
