@@ -11,8 +11,8 @@ DEMO_ARGS ?=
 demo: setup
 	.venv/bin/icnn-mpc demo $(DEMO_ARGS)
 
-# Main job (until the live demo exists): simulate a year of the UMAR room, train the 20-minute
-# and 180-minute PICNNs, and benchmark the MPC solvers on them. Results land in out/quickstart/.
+# The offline study of the core: simulate a year of the UMAR room, train the 20-minute and
+# 180-minute PICNNs, and benchmark the MPC solvers on them. Results land in out/quickstart/.
 quickstart: setup
 	.venv/bin/python -m service.cli.quickstart --out out/quickstart
 
