@@ -89,8 +89,21 @@ def refused(tmp_path: Path, doc: dict[str, Any] | str) -> str:
 
 def test_refuses_another_format_version(tmp_path: Path) -> None:
     doc = document(tmp_path)
-    doc["format_version"] = 2
-    assert "format_version 2" in refused(tmp_path, doc)
+    doc["format_version"] = 3
+    assert "format_version 3" in refused(tmp_path, doc)
+
+
+def test_files_of_format_version_1_still_load(tmp_path: Path) -> None:
+    """The paper's networks saved before the leak forms: no schema key, version 1."""
+    doc = document(tmp_path)
+    doc["format_version"] = 1
+    del doc["features"]["schema"]
+    path = tmp_path / "v1.json"
+    path.write_text(json.dumps(doc), encoding="utf-8")
+    loaded = artifact.load(path)
+    assert loaded.icnn.schema.name == "paper"
+    doc["variant"] = "stable"
+    assert "'variant'" in refused(tmp_path, doc)
 
 
 def test_refuses_a_different_feature_schema(tmp_path: Path) -> None:

@@ -167,7 +167,7 @@ def test_fit_checks_its_arguments_and_reports_progress() -> None:
 def test_evaluate_defines_the_horizons_of_each_sampling_time() -> None:
     grid = rc_grid(days=5)
     rng = np.random.default_rng(0)
-    for step, keys in ((20, {"one_step", "1h", "6h"}), (180, {"one_step", "6h"})):
+    for step, keys in ((20, {"one_step", "1h", "6h", "24h"}), (180, {"one_step", "6h", "24h"})):
         net = icnn.build(icnn.Architecture.paper("picnn", "amos", step), seed=1).to_numpy()
         metrics = training.evaluate(net, grid, rng.uniform(size=len(grid)) < 2)
         assert {k for k in metrics if not k.endswith("_count")} == keys

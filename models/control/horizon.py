@@ -2,9 +2,16 @@
 benchmarks.
 
 Horizon: the paper's 7 hours are 3 steps of the 20-minute model followed by 2 steps of the
-180-minute model (move blocking). Capacity: where a site does not state it, the largest heat the
-panels delivered in one 20-minute period of the data, in the mode's direction, so that the models
-are never asked to extrapolate beyond what they were trained on.
+180-minute model (move blocking). The paper needs the second model because its 20-minute networks
+drift within hours (no restoring force: a 6-hour rollout of 18 steps is an order of magnitude
+worse than 2 steps of the 180-minute model). A 20-minute model that stays accurate over the whole
+horizon (the stable leak forms, the linear baseline; ``cv`` reports its 6h and 24h errors) can
+carry the horizon alone: ``ONE_MODEL_STEPS`` (21 x 20 min = 7 h) or ``{20: 72}`` (24 h, for
+pre-cooling), one decision per 20 minutes.
+
+Capacity: where a site does not state it, the largest heat the panels delivered in one 20-minute
+period of the data, in the mode's direction, so that the models are never asked to extrapolate
+beyond what they were trained on.
 """
 
 from __future__ import annotations
@@ -15,11 +22,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.errors import ConfigError
-from models.icnn.network import ICNN
+from models.icnn.model import StepModel
 from models.icnn.rollout import Horizon
 
 #: steps per model sampling time (minutes) of the paper's horizon: 3 x 20 min + 2 x 180 min
 PAPER_STEPS: dict[int, int] = {20: 3, 180: 2}
+#: the paper's 7 hours with the 20-minute model alone: 21 steps of 20 minutes
+ONE_MODEL_STEPS: dict[int, int] = {20: 21}
 
 
 def parse_steps(text: str) -> dict[int, int]:
@@ -33,11 +42,15 @@ def parse_steps(text: str) -> dict[int, int]:
     return steps
 
 
-def build_horizon(models: Mapping[int, ICNN], steps: Mapping[int, int] | None = None) -> Horizon:
+def build_horizon(
+    models: Mapping[int, StepModel], steps: Mapping[int, int] | None = None
+) -> Horizon:
     """The horizon over ``models`` (sampling minutes -> network), shorter steps first.
 
     ``steps`` gives the number of steps per sampling time; by default the paper's counts
-    (:data:`PAPER_STEPS`, 3 for a sampling time it does not name).
+    (:data:`PAPER_STEPS`, 3 for a sampling time it does not name). Naming one sampling time
+    only gives a horizon of one model (:data:`ONE_MODEL_STEPS`, or e.g. ``{20: 72}``); the
+    other models are then not used.
     """
     chosen = dict(steps) if steps is not None else {m: PAPER_STEPS.get(m, 3) for m in models}
     missing = sorted(set(chosen) - set(models))

@@ -5,20 +5,28 @@ version, the feature schema, every shape and number, and the variant's weight co
 refuses with ``ArtifactError`` otherwise. Float64 numbers are written with ``repr``, which
 round-trips exactly: a loaded network predicts bit for bit what the saved one did.
 
-Layout (format_version 1)::
+Layout (format_version 2)::
 
     {
-      "format": "icnn-mpc-model", "format_version": 1,
+      "format": "icnn-mpc-model", "format_version": 2,
       "arch": "picnn", "variant": "mpc", "step_minutes": 20, "hidden": [9, 9, 9, 9],
-      "features": {"names": [... 11 names ...], "convex_index": [...], "context_index": [...]},
+      "features": {"schema": "paper", "names": [... 11 names ...], "convex_index": [...],
+                   "context_index": [...]},
       "scaling": {"input_mean": [...], "input_std": [...], "output_scale_k": .., "beta_k": ..},
       "weights": {"wz": [layer 0, .., layer L], "wy": [...], ...},   # nested lists, row-major
+      "leak": {"targets": ["ambient", "neighbor", ..], "coefficients": [..], "slope_cap": 0.5},
       "training": {...}, "metrics": {...}, "created_at": "2026-07-01T12:00:00Z"
     }
 
-``features`` is the schema of ``models.icnn.features`` (names and the PICNN's convex / context
-split); an FICNN takes every feature as a convex input. Weight names and shapes are those of
-``models.icnn.network.FicnnLayers`` / ``PicnnLayers``.
+``features`` is the schema of ``models.icnn.schema`` (its name, the names and the PICNN's
+convex / context split); an FICNN takes every feature as a convex input. Weight names and shapes
+are those of ``models.icnn.network.FicnnLayers`` / ``PicnnLayers``. ``leak`` is present for the
+leak forms only ("leak", "stable", "mass"; ``slope_cap`` null for "leak"). The linear baseline
+(``"arch": "armax", "variant": "physics"``) has no hidden, scaling, weights or leak, but
+``"coefficients": {"ambient": .., "neighbor": .., ..}`` (``models.icnn.armax.TERMS``).
+
+Files of format_version 1 (the paper's four networks, written before the leak forms) load as
+they are: their schema is "paper".
 """
 
 from __future__ import annotations
@@ -36,11 +44,21 @@ from typing import Any
 import numpy as np
 
 from models.errors import ArtifactError
+from models.icnn import armax
 from models.icnn import features as ft
-from models.icnn.network import ICNN, FicnnLayers, PicnnLayers
+from models.icnn.armax import ArxModel
+from models.icnn.leak import Leak, leak_targets
+from models.icnn.network import ICNN, LEAK_VARIANTS, FicnnLayers, PicnnLayers
+from models.icnn.schema import PAPER, FeatureSchema, schema_for
 
 FORMAT = "icnn-mpc-model"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: versions this software reads
+READABLE_VERSIONS = (1, 2)
+NETWORK_VARIANTS = ("mpc", "amos", "leak", "stable", "mass")
+
+#: every model an artifact holds
+Model = ICNN | ArxModel
 
 Shape = tuple[int, ...]
 
@@ -58,7 +76,7 @@ class ModelMetadata:
 class LoadedModel:
     """A network read from an artifact, and its metadata."""
 
-    icnn: ICNN
+    icnn: Model
     metadata: ModelMetadata
     path: str
 
@@ -82,19 +100,21 @@ def _jsonable(value: Any) -> Any:
     return str(value)
 
 
-def expected_shapes(arch: str, hidden: tuple[int, ...]) -> dict[str, list[Shape]]:
+def expected_shapes(
+    arch: str, hidden: tuple[int, ...], schema: FeatureSchema = PAPER
+) -> dict[str, list[Shape]]:
     """Weight name -> shape of each layer's array, for ``arch`` with these hidden widths."""
     widths = (*hidden, 1)
     z_in = (0, *hidden)
     depth = len(widths)
     if arch == "ficnn":
-        n_y = ft.N_FEATURES
+        n_y = schema.n_features
         return {
             "wz": [(widths[i], z_in[i]) for i in range(depth)],
             "wy": [(widths[i], n_y) for i in range(depth)],
             "b": [(widths[i],) for i in range(depth)],
         }
-    n_y, nv = len(ft.CONVEX_INDEX), len(ft.CONTEXT_INDEX)
+    n_y, nv = len(schema.convex_index), len(schema.context_index)
     vw = (nv, *hidden)
     return {
         "wt": [(vw[i + 1], vw[i]) for i in range(len(hidden))],
@@ -115,9 +135,38 @@ def hidden_of(model: ICNN) -> tuple[int, ...]:
     return tuple(int(b.shape[0]) for b in model.layers.b[:-1])
 
 
-def to_document(model: ICNN, metadata: ModelMetadata | None = None) -> dict[str, Any]:
+def _schema_document(schema: FeatureSchema) -> dict[str, Any]:
+    return {
+        "schema": schema.name,
+        "names": list(schema.names),
+        "convex_index": list(schema.convex_index),
+        "context_index": list(schema.context_index),
+    }
+
+
+def to_document(model: Model, metadata: ModelMetadata | None = None) -> dict[str, Any]:
     """The JSON document of ``model`` (see the module docstring)."""
     meta = metadata or ModelMetadata()
+    created = meta.created_at or datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+    doc: dict[str, Any] = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "arch": model.arch,
+        "variant": model.variant,
+        "step_minutes": int(model.step_minutes),
+        "features": _schema_document(model.schema),
+    }
+    if isinstance(model, ArxModel):
+        doc["coefficients"] = model.terms()
+    else:
+        doc.update(_network_document(model))
+    doc.update(
+        training=_jsonable(meta.training), metrics=_jsonable(meta.metrics), created_at=created
+    )
+    return doc
+
+
+def _network_document(model: ICNN) -> dict[str, Any]:
     layers = model.layers
     weights: dict[str, list[Any]] = {}
     for f in fields(layers):
@@ -126,19 +175,8 @@ def to_document(model: ICNN, metadata: ModelMetadata | None = None) -> dict[str,
             if not np.all(np.isfinite(a)):
                 raise ArtifactError(f"weight {f.name}[{i}] has a non-finite entry; not saved")
         weights[f.name] = [np.asarray(a, dtype=np.float64).tolist() for a in arrays]
-    created = meta.created_at or datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
-    return {
-        "format": FORMAT,
-        "format_version": FORMAT_VERSION,
-        "arch": model.arch,
-        "variant": model.variant,
-        "step_minutes": int(model.step_minutes),
+    doc: dict[str, Any] = {
         "hidden": list(hidden_of(model)),
-        "features": {
-            "names": list(ft.FEATURE_NAMES),
-            "convex_index": list(ft.CONVEX_INDEX),
-            "context_index": list(ft.CONTEXT_INDEX),
-        },
         "scaling": {
             "input_mean": model.input_mean.tolist(),
             "input_std": model.input_std.tolist(),
@@ -146,13 +184,17 @@ def to_document(model: ICNN, metadata: ModelMetadata | None = None) -> dict[str,
             "beta_k": float(model.beta_k),
         },
         "weights": weights,
-        "training": _jsonable(meta.training),
-        "metrics": _jsonable(meta.metrics),
-        "created_at": created,
     }
+    if model.leak is not None:
+        doc["leak"] = {
+            "targets": list(leak_targets(model.schema)),
+            "coefficients": np.asarray(model.leak.coefficients, dtype=np.float64).tolist(),
+            "slope_cap": model.leak.slope_cap,
+        }
+    return doc
 
 
-def save(path: str | Path, model: ICNN, metadata: ModelMetadata | None = None) -> Path:
+def save(path: str | Path, model: Model, metadata: ModelMetadata | None = None) -> Path:
     """Write ``model`` as a JSON artifact (atomically: a partial file never replaces a good one)."""
     out = Path(path)
     text = json.dumps(to_document(model, metadata), allow_nan=False, indent=1)
@@ -197,15 +239,15 @@ def _array(value: Any, shape: Shape, name: str) -> np.ndarray:
     return a
 
 
-def _check_schema(doc: Mapping[str, Any], where: str) -> None:
-    schema = _get(doc, "features", dict, where)
-    expected = {
-        "names": list(ft.FEATURE_NAMES),
-        "convex_index": list(ft.CONVEX_INDEX),
-        "context_index": list(ft.CONTEXT_INDEX),
+def _check_schema(doc: Mapping[str, Any], where: str, schema: FeatureSchema) -> None:
+    given = _get(doc, "features", dict, where)
+    expected: dict[str, Any] = {
+        "names": list(schema.names),
+        "convex_index": list(schema.convex_index),
+        "context_index": list(schema.context_index),
     }
     for key, want in expected.items():
-        got = schema.get(key)
+        got = given.get(key)
         if got != want:
             raise ArtifactError(
                 f"{where}: feature schema key {key!r} is {got!r}, but this software uses "
@@ -213,38 +255,82 @@ def _check_schema(doc: Mapping[str, Any], where: str) -> None:
             )
 
 
-def from_document(doc: Any, where: str = "artifact") -> tuple[ICNN, ModelMetadata]:
-    """Validate a parsed JSON document and build the network (see ``load``)."""
+def _schema_of(doc: Mapping[str, Any], version: int, step: int, where: str) -> FeatureSchema:
+    if version == 1:
+        return PAPER
+    name = _get(_get(doc, "features", dict, where), "schema", str, f"{where}: features")
+    try:
+        return schema_for(name, step)
+    except ArtifactError as exc:
+        raise ArtifactError(f"{where}: features: {exc}") from None
+
+
+def from_document(doc: Any, where: str = "artifact") -> tuple[Model, ModelMetadata]:
+    """Validate a parsed JSON document and build the model (see ``load``)."""
     if not isinstance(doc, dict):
         raise ArtifactError(f"{where}: expected a JSON object at the top level")
     if doc.get("format") != FORMAT:
         raise ArtifactError(f"{where}: key 'format' is {doc.get('format')!r}, expected {FORMAT!r}")
     version = doc.get("format_version")
-    if version != FORMAT_VERSION:
+    if version not in READABLE_VERSIONS or isinstance(version, bool):
         raise ArtifactError(
             f"{where}: format_version {version!r}; this software reads format_version "
-            f"{FORMAT_VERSION}"
+            f"{', '.join(str(v) for v in READABLE_VERSIONS)}"
         )
     arch = _get(doc, "arch", str, where)
     variant = _get(doc, "variant", str, where)
-    if arch not in ("ficnn", "picnn"):
-        raise ArtifactError(f"{where}: key 'arch' is {arch!r}, expected 'ficnn' or 'picnn'")
-    if variant not in ("mpc", "amos"):
-        raise ArtifactError(f"{where}: key 'variant' is {variant!r}, expected 'mpc' or 'amos'")
+    archs = ("ficnn", "picnn") if version == 1 else ("ficnn", "picnn", "armax")
+    variants = ("mpc", "amos") if version == 1 else NETWORK_VARIANTS
+    if arch not in archs:
+        raise ArtifactError(f"{where}: key 'arch' is {arch!r}, expected one of {archs}")
+    if arch == "armax":
+        if variant != "physics":
+            raise ArtifactError(f"{where}: key 'variant' is {variant!r}, expected 'physics'")
+    elif variant not in variants:
+        raise ArtifactError(f"{where}: key 'variant' is {variant!r}, expected one of {variants}")
     step = _get(doc, "step_minutes", int, where)
     try:
         ft.periods_of(step)
     except ValueError as exc:
         raise ArtifactError(f"{where}: key 'step_minutes': {exc}") from None
+    schema = _schema_of(doc, version, step, where)
+    _check_schema(doc, where, schema)
+    model: Model
+    try:
+        if arch == "armax":
+            terms = _get(doc, "coefficients", dict, where)
+            if not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                       for v in terms.values()):
+                raise ArtifactError("armax coefficients must be numbers")
+            model = armax.from_terms(step, terms)
+        else:
+            model = _network_from_document(doc, where, arch, variant, step, schema)
+    except ArtifactError as exc:
+        message = str(exc)
+        prefixed = message if message.startswith(where) else f"{where}: {message}"
+        raise ArtifactError(prefixed) from None
+    training = doc.get("training", {})
+    metrics = doc.get("metrics", {})
+    created = doc.get("created_at")
+    meta = ModelMetadata(
+        training=training if isinstance(training, dict) else {},
+        metrics=metrics if isinstance(metrics, dict) else {},
+        created_at=created if isinstance(created, str) else None,
+    )
+    return model, meta
+
+
+def _network_from_document(
+    doc: Mapping[str, Any], where: str, arch: str, variant: str, step: int, schema: FeatureSchema
+) -> ICNN:
     hidden_raw = _get(doc, "hidden", list, where)
     if not hidden_raw or not all(
         isinstance(n, int) and not isinstance(n, bool) and n > 0 for n in hidden_raw
     ):
         raise ArtifactError(f"{where}: key 'hidden' must be a list of positive integers")
     hidden = tuple(hidden_raw)
-    _check_schema(doc, where)
     scaling = _get(doc, "scaling", dict, where)
-    n = ft.N_FEATURES
+    n = schema.n_features
     mean = _array(
         _get(scaling, "input_mean", list, f"{where}: scaling"), (n,), f"{where}: input_mean"
     )
@@ -254,7 +340,7 @@ def from_document(doc: Any, where: str = "artifact") -> tuple[ICNN, ModelMetadat
     if not (math.isfinite(scale) and math.isfinite(beta)):
         raise ArtifactError(f"{where}: scaling: output_scale_k and beta_k must be finite")
     weights = _get(doc, "weights", dict, where)
-    shapes = expected_shapes(arch, hidden)
+    shapes = expected_shapes(arch, hidden, schema)
     extra = sorted(set(weights) - set(shapes))
     if extra:
         raise ArtifactError(f"{where}: unexpected weights {extra} for arch {arch!r}")
@@ -272,32 +358,50 @@ def from_document(doc: Any, where: str = "artifact") -> tuple[ICNN, ModelMetadat
     layer_obj: FicnnLayers | PicnnLayers = (
         FicnnLayers(**arrays) if arch == "ficnn" else PicnnLayers(**arrays)
     )
-    convex = tuple(range(n)) if arch == "ficnn" else ft.CONVEX_INDEX
-    context = () if arch == "ficnn" else ft.CONTEXT_INDEX
-    try:
-        model = ICNN(
-            arch="ficnn" if arch == "ficnn" else "picnn",
-            variant="mpc" if variant == "mpc" else "amos",
-            step_minutes=step,
-            convex_index=convex,
-            context_index=context,
-            input_mean=mean,
-            input_std=std,
-            output_scale_k=scale,
-            beta_k=beta,
-            layers=layer_obj,
-        )
-    except ArtifactError as exc:
-        raise ArtifactError(f"{where}: {exc}") from None
-    training = doc.get("training", {})
-    metrics = doc.get("metrics", {})
-    created = doc.get("created_at")
-    meta = ModelMetadata(
-        training=training if isinstance(training, dict) else {},
-        metrics=metrics if isinstance(metrics, dict) else {},
-        created_at=created if isinstance(created, str) else None,
+    convex = tuple(range(n)) if arch == "ficnn" else schema.convex_index
+    context = () if arch == "ficnn" else schema.context_index
+    return ICNN(
+        arch="ficnn" if arch == "ficnn" else "picnn",
+        variant=_variant(variant),
+        step_minutes=step,
+        convex_index=convex,
+        context_index=context,
+        input_mean=mean,
+        input_std=std,
+        output_scale_k=scale,
+        beta_k=beta,
+        layers=layer_obj,
+        schema=schema,
+        leak=_leak_of(doc, where, variant, schema),
     )
-    return model, meta
+
+
+def _variant(text: str) -> Any:
+    if text not in NETWORK_VARIANTS:  # pragma: no cover - checked by the caller
+        raise ArtifactError(f"unknown variant {text!r}")
+    return text
+
+
+def _leak_of(
+    doc: Mapping[str, Any], where: str, variant: str, schema: FeatureSchema
+) -> Leak | None:
+    if variant not in LEAK_VARIANTS:
+        if "leak" in doc:
+            raise ArtifactError(f"{where}: key 'leak' belongs to the leak forms, not {variant!r}")
+        return None
+    leak = _get(doc, "leak", dict, where)
+    targets = _get(leak, "targets", list, f"{where}: leak")
+    if targets != list(leak_targets(schema)):
+        raise ArtifactError(
+            f"{where}: leak targets {targets!r}, expected {list(leak_targets(schema))!r}"
+        )
+    coefficients = _array(
+        _get(leak, "coefficients", list, f"{where}: leak"), (len(targets),), f"{where}: leak"
+    )
+    cap = leak.get("slope_cap")
+    if cap is not None and (isinstance(cap, bool) or not isinstance(cap, (int, float))):
+        raise ArtifactError(f"{where}: leak: slope_cap must be a number or null")
+    return Leak(coefficients=np.array(coefficients), slope_cap=None if cap is None else float(cap))
 
 
 def load(path: str | Path) -> LoadedModel:

@@ -194,7 +194,8 @@ class TrainingSamples:
 
     features : shape (N, 11) in FEATURE_NAMES order; target_k : shape (N,), dT over the step in K;
     start_index : shape (N,), base-grid index j of each sample's step start;
-    n_candidates, n_dropped : grid positions considered, and dropped for a missing value.
+    n_candidates, n_dropped : grid positions considered, and dropped for a missing value;
+    history_periods : base periods of history a sample reads (None: eq. 9's 3 steps).
     """
 
     features: Array
@@ -203,6 +204,7 @@ class TrainingSamples:
     step_minutes: int
     n_candidates: int
     n_dropped: int
+    history_periods: int | None = None
 
 
 def training_samples(grid: BaseGrid, step_minutes: int, stride: int = 1) -> TrainingSamples:

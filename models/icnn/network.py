@@ -24,10 +24,18 @@ Variants:
 
 Inputs are scaled before the network: ``x_scaled = (x - input_mean) / input_std`` with
 ``input_std > 0``; a positive scaling keeps convexity and monotonicity.
+
+The leak forms (``models.icnn.leak``) are PICNNs over a levels schema (``models.icnn.schema``)
+with a linear leak added to the prediction, ``dT = leak_row @ x + f(x)``:
+  "leak"   Wz, Wy >= 0 and ReLU gates as "mpc"; leak to ambient and neighbour.
+  "stable" as "leak" with sigmoid gates and f's temperature slope capped below the leak:
+           the free response decays from every state, by construction.
+  "mass"   "stable" over the ``levels-mass`` schema, with a leak to the mass temperatures too.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -36,10 +44,21 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.errors import ArtifactError
+from models.icnn.leak import Leak, temperature_columns, temperature_slope_bound
+from models.icnn.schema import PAPER, FeatureSchema
 
 Array = NDArray[np.float64]
 Arch = Literal["ficnn", "picnn"]
-Variant = Literal["mpc", "amos"]
+Variant = Literal["mpc", "amos", "leak", "stable", "mass"]
+#: the variants with a leak term, over a levels schema
+LEAK_VARIANTS: tuple[Variant, ...] = ("leak", "stable", "mass")
+#: the variants whose gates are sigmoids (bounded by 1), so that f's slope can be capped
+BOUNDED_GATE_VARIANTS: tuple[Variant, ...] = ("stable", "mass")
+
+
+def _sigmoid(x: Array) -> Array:
+    out: Array = 0.5 * (1.0 + np.tanh(0.5 * x))  # no overflow warning for large |x|
+    return out
 
 
 @dataclass(frozen=True)
@@ -80,10 +99,13 @@ def _relu(x: Array) -> Array:
 class AffineStack:
     """The network with its context fixed: a max-affine composition in the raw feature vector x.
 
-    ``z_{i+1} = relu(a[i] @ z_i + b[i] @ x + c[i])`` for i = 0 .. L, ``dT = output_scale_k *
-    z_{L+1} - beta_k``. ``a[0]`` has shape (n_1, 0), ``b[i]`` (n_{i+1}, n_features) acts on the
-    *unscaled* feature vector (scaling folded in; zero columns for context features of a PICNN).
-    For variant "mpc" every ``a[i]`` and ``b[i]`` is non-negative.
+    ``z_{i+1} = relu(a[i] @ z_i + b[i] @ x + c[i])`` for i = 0 .. L, ``dT = linear @ x +
+    output_scale_k * z_{L+1} - beta_k``. ``a[0]`` has shape (n_1, 0), ``b[i]`` (n_{i+1},
+    n_features) acts on the *unscaled* feature vector (scaling folded in; zero columns for
+    context features of a PICNN). For the variants convex along rollouts every ``a[i]`` and
+    ``b[i]`` is non-negative. ``linear`` (n_features,) is the leak row of the leak forms, or the
+    whole model of a linear one (then there are no layers: ``dT = linear @ x - beta_k``); None
+    means zero.
     """
 
     a: tuple[Array, ...]
@@ -91,13 +113,20 @@ class AffineStack:
     c: tuple[Array, ...]
     output_scale_k: float
     beta_k: float
+    linear: Array | None = None
+
+    def _linear_part(self, x: Array) -> Array | float:
+        return 0.0 if self.linear is None else x @ self.linear
 
     def predict(self, x: Array) -> Array:
         """dT in K for features ``x`` of shape (..., n_features); returns shape (...)."""
+        if not self.a:
+            out: Array = np.asarray(self._linear_part(x) - self.beta_k)
+            return out
         z = np.zeros((*x.shape[:-1], 0))
         for a, b, c in zip(self.a, self.b, self.c, strict=True):
             z = _relu(z @ a.T + x @ b.T + c)
-        return self.output_scale_k * z[..., 0] - self.beta_k
+        return self._linear_part(x) + self.output_scale_k * z[..., 0] - self.beta_k
 
     def value_and_gradient(self, x: Array) -> tuple[float, Array]:
         """dT in K at one feature vector ``x`` (n_features,) and a (sub)gradient d dT / dx.
@@ -105,6 +134,9 @@ class AffineStack:
         At a kink of a ReLU the derivative of the active-side (positive argument) is used; any
         choice is a valid subgradient of the convex function.
         """
+        lin = np.zeros(x.shape[0]) if self.linear is None else self.linear
+        if not self.a:
+            return float(lin @ x - self.beta_k), lin.copy()
         z = np.zeros(0)
         jac = np.zeros((0, x.shape[0]))
         for a, b, c in zip(self.a, self.b, self.c, strict=True):
@@ -112,7 +144,8 @@ class AffineStack:
             active = (pre > 0.0).astype(np.float64)
             jac = active[:, None] * (a @ jac + b)
             z = active * pre
-        return float(self.output_scale_k * z[0] - self.beta_k), self.output_scale_k * jac[0]
+        value = float(lin @ x + self.output_scale_k * z[0] - self.beta_k)
+        return value, lin + self.output_scale_k * jac[0]
 
 
 @dataclass(frozen=True)
@@ -129,6 +162,8 @@ class ICNN:
     input_mean, input_std : shape (n_features,), feature units; ``input_std > 0``
     output_scale_k, beta_k : the output is ``output_scale_k * max(a_L, 0) - beta_k`` in K
     layers : the weights
+    schema : the feature set (``models.icnn.schema``); the paper's eq. 9 unless a leak form
+    leak : the leak terms of the leak forms (None for the paper's variants)
     """
 
     arch: Arch
@@ -141,11 +176,18 @@ class ICNN:
     output_scale_k: float
     beta_k: float
     layers: FicnnLayers | PicnnLayers
+    schema: FeatureSchema = PAPER
+    leak: Leak | None = None
 
     def __post_init__(self) -> None:
         n = self.input_mean.shape[0]
         if self.input_std.shape != (n,) or np.any(~(self.input_std > 0)):
             raise ArtifactError(f"input_std must have shape ({n},) and be positive")
+        if n != self.schema.n_features:
+            raise ArtifactError(
+                f"schema {self.schema.name!r} has {self.schema.n_features} features, "
+                f"the scaling {n}"
+            )
         if sorted(self.convex_index + self.context_index) != list(range(n)):
             raise ArtifactError("convex_index and context_index must partition the features")
         if not (self.output_scale_k > 0):
@@ -156,26 +198,85 @@ class ICNN:
             raise ArtifactError("arch 'picnn' needs PicnnLayers")
         if self.arch == "ficnn" and self.context_index:
             raise ArtifactError("an FICNN has no context inputs")
+        self._check_form()
         violation = self.constraint_violation()
         if violation > 0.0:
             raise ArtifactError(
                 f"{self.arch}-{self.variant} weights violate the convexity constraints by "
                 f"{violation:.3g} (negative entries where non-negative ones are required)"
             )
+        self._check_slope_cap()
+
+    def _check_form(self) -> None:
+        """The variant, the schema and the leak must belong together."""
+        name = f"{self.arch}-{self.variant}"
+        if self.variant in LEAK_VARIANTS:
+            wanted = "levels-mass" if self.variant == "mass" else "levels"
+            if self.arch != "picnn" or self.schema.name != wanted or self.leak is None:
+                raise ArtifactError(
+                    f"{name}: a leak form is a PICNN over the {wanted!r} schema with leak terms"
+                )
+            if (self.variant in BOUNDED_GATE_VARIANTS) != (self.leak.slope_cap is not None):
+                raise ArtifactError(f"{name}: the stable variants, and only they, cap the slope")
+            if self.convex_index != self.schema.convex_index:
+                raise ArtifactError(
+                    f"{name}: convex inputs differ from schema {self.schema.name!r}"
+                )
+            self.leak.linear_row(self.schema)  # checks the number of coefficients
+        elif self.schema.name != "paper" or self.leak is not None:
+            raise ArtifactError(f"{name}: the paper's variants read the 'paper' schema, no leak")
+
+    def _check_slope_cap(self) -> None:
+        if self.leak is None or self.leak.slope_cap is None:
+            return
+        bound = self.temperature_slope_bound()
+        cap = self.leak.slope_cap * self.leak.restoring
+        if bound > cap * (1.0 + 1e-9) + 1e-15:
+            raise ArtifactError(
+                f"{self.arch}-{self.variant}: f's temperature slope bound {bound:.6g} exceeds "
+                f"slope_cap * (a + b) = {cap:.6g}; the free response would not be guaranteed "
+                "to decay"
+            )
+
+    def temperature_slope_bound(self) -> float:
+        """Bound on f's total slope in the room temperatures (``leak.temperature_slope_bound``);
+        only meaningful for the stable variants (gates in (0, 1))."""
+        return temperature_slope_bound(
+            self.layers.wz,
+            self.layers.wy,
+            self.convex_index,
+            self.input_std,
+            self.schema,
+            self.output_scale_k,
+        )
 
     @property
     def n_features(self) -> int:
         return int(self.input_mean.shape[0])
 
     @property
+    def name(self) -> str:
+        """``"<arch>-<variant>"``, e.g. ``"picnn-mpc"``."""
+        return f"{self.arch}-{self.variant}"
+
+    @property
     def rollout_convex(self) -> bool:
         """True when predictions are convex and non-decreasing in y along multi-step rollouts."""
-        return self.variant == "mpc"
+        return self.variant != "amos"
+
+    @property
+    def stable_by_construction(self) -> bool:
+        """True when the free response decays from every state (the capped leak forms)."""
+        return self.leak is not None and self.leak.slope_cap is not None
+
+    def leak_row(self) -> Array | None:
+        """The leak as a row over the features (``dT`` gets ``leak_row @ x``), or None."""
+        return None if self.leak is None else self.leak.linear_row(self.schema)
 
     def constraint_violation(self) -> float:
         """Largest negative entry (as a positive number) among the weights required >= 0."""
         required = list(self.layers.wz)
-        if self.variant == "mpc":
+        if self.variant != "amos":
             required += list(self.layers.wy)
         worst = [float(-w.min()) for w in required if w.size]
         return max([0.0, *worst])
@@ -196,16 +297,20 @@ class ICNN:
                 z = _relu(z @ wz.T + y @ wy.T + b)
         else:
             z = self._picnn_forward(xs[:, list(self.context_index)], y)
-        return self.output_scale_k * z[:, 0] - self.beta_k
+        out: Array = self.output_scale_k * z[:, 0] - self.beta_k
+        row = self.leak_row()
+        return out if row is None else out + x @ row
 
     def _gates(self, v: Array, i: int) -> tuple[Array, Array]:
         """(gz, gy) of layer i for context activations v (batch, nv_i)."""
         p = self.layers
         assert isinstance(p, PicnnLayers)
-        gz = _relu(v @ p.wzv[i].T + p.bz[i])
+        gz_pre = v @ p.wzv[i].T + p.bz[i]
         gy_pre = v @ p.wyv[i].T + p.by[i]
-        gy = _relu(gy_pre) if self.variant == "mpc" else gy_pre
-        return gz, gy
+        if self.variant in BOUNDED_GATE_VARIANTS:
+            return _sigmoid(gz_pre), _sigmoid(gy_pre)
+        gy = gy_pre if self.variant == "amos" else _relu(gy_pre)
+        return _relu(gz_pre), gy
 
     def _picnn_forward(self, v: Array, y: Array) -> Array:
         p = self.layers
@@ -262,6 +367,7 @@ class ICNN:
             c=tuple(c_list),
             output_scale_k=self.output_scale_k,
             beta_k=self.beta_k,
+            linear=self.leak_row(),
         )
 
 
@@ -278,11 +384,14 @@ def random_icnn(
     input_std: Array,
     output_scale_k: float = 0.1,
     beta_k: float = 0.8,
+    schema: FeatureSchema = PAPER,
+    leak: Leak | None = None,
 ) -> ICNN:
     """A network with random weights that satisfy the variant's constraints (tests, benchmarks).
 
     Weights required non-negative are drawn from |N(0, s)|, the others from N(0, s), with s the
-    inverse square root of the fan-in.
+    inverse square root of the fan-in. For a stable variant the temperature columns of ``Wy``
+    are scaled down onto the slope cap where the draw exceeds it.
     """
 
     def draw(shape: tuple[int, ...], non_negative: bool) -> Array:
@@ -290,7 +399,7 @@ def random_icnn(
         w = rng.normal(0.0, scale, size=shape)
         return np.abs(w) if non_negative else w
 
-    mpc = variant == "mpc"
+    mpc = variant != "amos"
     widths = [*hidden, 1]
     if arch == "ficnn":
         n_y = len(input_mean)
@@ -322,6 +431,15 @@ def random_icnn(
             cols["b"].append(draw((n,), False))
             prev = n
         layers = PicnnLayers(**{k: tuple(v) for k, v in cols.items()})
+        if leak is not None and leak.slope_cap is not None:
+            layers = cap_temperature_slope(
+                layers,
+                tuple(convex_index),
+                np.asarray(input_std, dtype=np.float64),
+                schema,
+                output_scale_k,
+                leak.slope_cap * leak.restoring,
+            )
     return ICNN(
         arch=arch,
         variant=variant,
@@ -333,4 +451,31 @@ def random_icnn(
         output_scale_k=output_scale_k,
         beta_k=beta_k,
         layers=layers,
+        schema=schema,
+        leak=leak,
     )
+
+
+def cap_temperature_slope(
+    layers: PicnnLayers,
+    convex_index: tuple[int, ...],
+    input_std: Array,
+    schema: FeatureSchema,
+    output_scale_k: float,
+    cap: float,
+) -> PicnnLayers:
+    """``layers`` with the temperature columns of every Wy scaled so that the slope bound is at
+    most ``cap`` (``leak.temperature_slope_bound`` is homogeneous of degree one in them)."""
+    bound = temperature_slope_bound(
+        layers.wz, layers.wy, convex_index, input_std, schema, output_scale_k
+    )
+    if bound <= cap:
+        return layers
+    factor = cap / bound * (1.0 - 1e-12)
+    cols = temperature_columns(convex_index, schema)
+    wy = []
+    for w in layers.wy:
+        scaled = w.copy()
+        scaled[:, cols] *= factor
+        wy.append(scaled)
+    return dataclasses.replace(layers, wy=tuple(wy))

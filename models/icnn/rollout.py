@@ -8,7 +8,10 @@ rollout predicts the room temperature at the end of every step.
 The features of step s are affine in the earlier predictions dT_0 .. dT_{s-1} and in the step
 energies q_0 .. q_{S-1}. ``feature_expressions`` returns exactly those affine maps; the numeric
 rollout evaluates them, and the MPC's exact solver builds its constraints from the same maps, so
-training validation, the controller and the optimiser share one code path.
+training validation, the controller and the optimiser share one code path
+(``models.icnn.stepping``, whose loop and the schemas' feature code also run the multi-step
+training in torch). The features of a step are those of its model's schema
+(``models.icnn.schema``); the steps of one horizon share one feature set.
 """
 
 from __future__ import annotations
@@ -20,8 +23,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.icnn import features as ft
+from models.icnn import stepping
 from models.icnn.features import BaseGrid
-from models.icnn.network import ICNN
+from models.icnn.model import StepModel
 from models.timebase import BASE_PERIOD_S
 
 Array = NDArray[np.float64]
@@ -33,7 +37,7 @@ class HorizonStep:
 
     start_period: int
     periods: int
-    model: ICNN
+    model: StepModel
 
     @property
     def end_period(self) -> int:
@@ -47,7 +51,7 @@ class Horizon:
     steps: tuple[HorizonStep, ...]
 
     @classmethod
-    def from_segments(cls, segments: Sequence[tuple[ICNN, int]]) -> Horizon:
+    def from_segments(cls, segments: Sequence[tuple[StepModel, int]]) -> Horizon:
         """Horizon from (model, number of steps) pairs, e.g. ``[(m20, 3), (m180, 2)]``."""
         steps: list[HorizonStep] = []
         start = 0
@@ -63,16 +67,20 @@ class Horizon:
         return cls(tuple(steps))
 
     def __post_init__(self) -> None:
-        ends = {0} | {s.end_period for s in self.steps}
-        for s in self.steps:
-            for i in range(ft.HISTORY_PERIODS_PER_STEP + 1):
-                j = s.start_period - i * s.periods
-                if j > 0 and j not in ends:
-                    raise ValueError(
-                        f"step starting at period {s.start_period} ({s.model.step_minutes} min) "
-                        f"needs the room temperature at period {j}, which no step predicts; "
-                        "order the horizon so that longer steps follow shorter ones"
-                    )
+        stepping.check_order(self.specs)
+        names = {s.model.schema.names for s in self.steps}
+        if len(names) > 1:
+            raise ValueError(
+                "the models of one horizon must share one feature set; got "
+                + " and ".join(sorted({s.model.schema.name for s in self.steps}))
+            )
+
+    @property
+    def specs(self) -> tuple[stepping.StepSpec, ...]:
+        """The steps as ``stepping`` walks them."""
+        return tuple(
+            stepping.StepSpec(s.start_period, s.periods, s.model.schema) for s in self.steps
+        )
 
     @property
     def n_steps(self) -> int:
@@ -81,8 +89,7 @@ class Horizon:
     @property
     def history_periods(self) -> int:
         """Base periods of room temperature and irradiance history needed before t0."""
-        need = [ft.HISTORY_PERIODS_PER_STEP * s.periods - s.start_period for s in self.steps]
-        return max(0, *need)
+        return stepping.history_periods(self.specs)
 
     @property
     def forecast_periods(self) -> int:
@@ -164,48 +171,34 @@ class RolloutWindow:
 
 
 def feature_expressions(horizon: Horizon, window: RolloutWindow) -> Array:
-    """Features of every step as affine expressions; shape (B, S, 11, 1 + 2 S).
+    """Features of every step as affine expressions; shape (B, S, F, 1 + 2 S).
 
     Basis columns: 0 is the constant, ``1 + r`` the predicted change dT_r of step r (K),
-    ``1 + S + r`` the heat q_r delivered in step r (kWh). Step s depends on dT_r only for r < s,
-    and every coefficient on a convex feature is non-negative.
+    ``1 + S + r`` the heat q_r delivered in step r (kWh). Step s depends on dT_r only for r < s.
+    Every convex feature of the paper's schema has non-negative coefficients on the dT_r; those
+    of the levels schemas are non-negative in the temperatures (see ``models.icnn.schema``).
     """
     window.check(horizon)
     n_steps = horizon.n_steps
     k = 1 + 2 * n_steps
-    h = horizon.history_periods
     b = window.batch
-    temp_at: dict[int, Array] = {}
-    for j in range(-h, 1):
-        e = np.zeros((b, k))
-        e[:, 0] = window.room_history_c[:, h + j]
-        temp_at[j] = e
-    room_minus_neighbor = np.zeros((b, k))
-    room_minus_neighbor[:, 0] = window.room_history_c[:, h] - window.neighbor_c
-    out = np.zeros((b, n_steps, ft.N_FEATURES, k))
-    for s, step in enumerate(horizon.steps):
-        j, m = step.start_period, step.periods
-        temps = np.stack([temp_at[j - i * m] for i in range(4)], axis=1)
-        solar = np.stack(
-            [
-                window.solar_w_m2[:, h + j - i * m : h + j - (i - 1) * m].mean(axis=1)
-                for i in range(3)
-            ],
-            axis=-1,
-        )
-        heat = np.zeros((b, k))
-        heat[:, 1 + n_steps + s] = 1.0
-        out[:, s] = ft.feature_expressions(
-            time_s=(window.start_s + j * BASE_PERIOD_S).astype(np.float64),
-            temperature=temps,
-            ambient_c=window.ambient_c[:, h + j],
-            solar_w_m2=solar,
-            room_minus_neighbor=room_minus_neighbor,
-            heat_energy=heat,
-        )
-        end = temp_at[j].copy()
-        end[:, 1 + s] += 1.0
-        temp_at[step.end_period] = end
+    specs = horizon.specs
+    history = np.zeros((b, window.room_history_c.shape[1], k))
+    history[..., 0] = window.room_history_c
+    heat = np.zeros((b, n_steps, k))
+    heat[:, np.arange(n_steps), 1 + n_steps + np.arange(n_steps)] = 1.0
+    known = stepping.known_columns(
+        specs, window.start_s, window.ambient_c, window.solar_w_m2, window.neighbor_c
+    )
+    out = np.zeros((b, n_steps, specs[0].schema.n_features, k))
+
+    def advance(s: int, features: Array) -> Array:
+        out[:, s] = features
+        change = np.zeros((b, k))
+        change[:, 1 + s] = 1.0
+        return change
+
+    stepping.run_steps(specs, known, history, heat, advance)
     return out
 
 

@@ -4,7 +4,8 @@ The equations are exactly those of ``models.icnn.network`` (read its docstring):
 ``dT = output_scale_k * max(a_L, 0) - beta_k`` in K, inputs scaled ``(x - input_mean) /
 input_std``, PICNN gates ``gz = relu`` and ``gy = relu`` ("mpc") or identity ("amos"), ``Wz >= 0``
 always and ``Wy >= 0`` for "mpc". ``to_numpy`` returns that ``network.ICNN``; ``from_numpy`` is
-the inverse.
+the inverse. The leak forms ("leak", "stable", "mass") are PICNNs with ``Wy >= 0`` too, sigmoid
+gates for "stable" and "mass", and a leak term: ``models.icnn.torch_leak``.
 
 Every module is an *ensemble* of E independent members: each weight has a leading member axis
 and the layers are batched matrix products, so the repeats of the cross-validation study train
@@ -43,11 +44,21 @@ from numpy.typing import NDArray
 from torch import Tensor, nn
 
 from models.icnn import features as ft
-from models.icnn.network import ICNN, Arch, FicnnLayers, PicnnLayers, Variant
+from models.icnn.leak import DEFAULT_SLOPE_CAP, Leak
+from models.icnn.network import (
+    BOUNDED_GATE_VARIANTS,
+    ICNN,
+    LEAK_VARIANTS,
+    Arch,
+    FicnnLayers,
+    PicnnLayers,
+    Variant,
+)
+from models.icnn.schema import LEVELS, PAPER, FeatureSchema, levels_mass
 
 DTYPE = torch.float64
 ARCHS: tuple[Arch, ...] = ("ficnn", "picnn")
-VARIANTS: tuple[Variant, ...] = ("mpc", "amos")
+VARIANTS: tuple[Variant, ...] = ("mpc", "amos", "leak", "stable", "mass")
 
 #: Paper Table 1 per sampling time: (hidden widths, beta in K, epochs)
 TABLE_1: dict[int, tuple[tuple[int, ...], float, int]] = {
@@ -65,6 +76,7 @@ class Architecture:
     hidden : widths of the hidden layers (the output layer of width 1 comes after them)
     beta_k : offset of the shifted-ReLU output, K (the prediction is >= -beta_k)
     epochs : passes over the training samples
+    slope_cap : the stable variants' cap on f's temperature slope, share of the leak a + b
     """
 
     arch: Arch
@@ -73,12 +85,15 @@ class Architecture:
     hidden: tuple[int, ...]
     beta_k: float
     epochs: int
+    slope_cap: float = DEFAULT_SLOPE_CAP
 
     def __post_init__(self) -> None:
         if self.arch not in ARCHS:
             raise ValueError(f"arch must be one of {ARCHS}, got {self.arch!r}")
         if self.variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
+        if self.variant in LEAK_VARIANTS and self.arch != "picnn":
+            raise ValueError(f"variant {self.variant!r} is a PICNN form, not {self.arch!r}")
         ft.periods_of(self.step_minutes)
         if not self.hidden or any(int(n) < 1 for n in self.hidden):
             raise ValueError(f"hidden widths must be positive integers, got {self.hidden}")
@@ -86,11 +101,20 @@ class Architecture:
             raise ValueError(f"beta_k must be finite and >= 0, got {self.beta_k}")
         if int(self.epochs) < 1:
             raise ValueError(f"epochs must be >= 1, got {self.epochs}")
+        if not 0.0 <= self.slope_cap < 1.0:
+            raise ValueError(f"slope_cap must be in [0, 1), got {self.slope_cap}")
 
     @property
     def name(self) -> str:
         """``"<arch>-<variant>"``, e.g. ``"picnn-mpc"``."""
         return f"{self.arch}-{self.variant}"
+
+    @property
+    def schema(self) -> FeatureSchema:
+        """The feature set: eq. 9 for the paper's variants, lagged levels for the leak forms."""
+        if self.variant == "mass":
+            return levels_mass(self.step_minutes)
+        return LEVELS if self.variant in LEAK_VARIANTS else PAPER
 
     @classmethod
     def paper(
@@ -170,7 +194,8 @@ class IcnnEnsemble(nn.Module):
             raise ValueError(f"members must be >= 1, got {members}")
         self.architecture = architecture
         self.members = int(members)
-        n = ft.N_FEATURES
+        self.schema = architecture.schema
+        n = self.schema.n_features
         mean = _as_member_array(
             np.zeros(n) if input_mean is None else input_mean, self.members, n, "input_mean"
         )
@@ -183,9 +208,11 @@ class IcnnEnsemble(nn.Module):
         if not (np.all(np.isfinite(scale)) and np.all(scale > 0)):
             raise ValueError(f"output_scale_k must be finite and positive, got {scale}")
         self.convex_index: tuple[int, ...] = (
-            tuple(range(n)) if self.arch == "ficnn" else ft.CONVEX_INDEX
+            tuple(range(n)) if self.arch == "ficnn" else self.schema.convex_index
         )
-        self.context_index: tuple[int, ...] = () if self.arch == "ficnn" else ft.CONTEXT_INDEX
+        self.context_index: tuple[int, ...] = (
+            () if self.arch == "ficnn" else self.schema.context_index
+        )
         self.input_mean: Tensor
         self.input_std: Tensor
         self.output_scale_k: Tensor
@@ -215,7 +242,13 @@ class IcnnEnsemble(nn.Module):
 
     @property
     def mpc(self) -> bool:
-        return self.architecture.variant == "mpc"
+        """True when Wy must be non-negative (every variant but "amos")."""
+        return self.architecture.variant != "amos"
+
+    @property
+    def bounded_gates(self) -> bool:
+        """True when the PICNN gates are sigmoids (the stable variants)."""
+        return self.architecture.variant in BOUNDED_GATE_VARIANTS
 
     def _draw(
         self,
@@ -277,12 +310,13 @@ class IcnnEnsemble(nn.Module):
 
     # -- evaluation -----------------------------------------------------------------------------
     def _scaled(self, features: Tensor) -> Tensor:
-        """Scaled inputs (E, B, 11), reordered: convex inputs y first, then the context."""
+        """Scaled inputs (E, B, F), reordered: convex inputs y first, then the context."""
+        n = self.schema.n_features
         x = features if features.dim() == 3 else features.expand(self.members, -1, -1)
-        if x.dim() != 3 or x.shape[0] != self.members or x.shape[2] != ft.N_FEATURES:
+        if x.dim() != 3 or x.shape[0] != self.members or x.shape[2] != n:
             raise ValueError(
-                f"expected features of shape (B, {ft.N_FEATURES}) or "
-                f"({self.members}, B, {ft.N_FEATURES}), got {tuple(features.shape)}"
+                f"expected features of shape (B, {n}) or "
+                f"({self.members}, B, {n}), got {tuple(features.shape)}"
             )
         xs = (x - self.input_mean[:, None, :]) / self.input_std[:, None, :]
         return torch.index_select(xs, 2, self._order)
@@ -328,7 +362,13 @@ class IcnnEnsemble(nn.Module):
             output_scale_k=float(self.output_scale_k[member]),
             beta_k=float(self.architecture.beta_k),
             layers=self._layers(member),
+            schema=self.schema,
+            leak=self._leak(member),
         )
+
+    def _leak(self, member: int) -> Leak | None:
+        """The leak terms of one member (the leak forms only)."""
+        return None
 
     def _split_main(self, member: int) -> tuple[tuple[Array, ...], tuple[Array, ...]]:
         """(wz, wy) per layer for one member, numpy."""
@@ -465,12 +505,15 @@ class PICNN(IcnnEnsemble):
     def output_preactivation(self, features: Tensor) -> Tensor:
         xs = self._scaled(features)
         y, v = torch.split(xs, [self.n_convex, len(self.context_index)], dim=2)
-        mpc = self.mpc
+        mpc, bounded = self.mpc, self.bounded_gates
         pre = y
         layers = zip(self.ctx_w, self.ctx_b, self.main_w, self._plan, strict=True)
         for i, (cw, cb, mw, (n_gz, n_gy, n_v, n_c)) in enumerate(layers):
             out = torch.baddbmm(cb, v, cw)
-            if mpc:
+            if bounded:
+                act, v_pre, c = torch.split(out, [n_gz + n_gy, n_v, n_c], dim=2)
+                gates, v_next = torch.sigmoid(act), torch.relu(v_pre)
+            elif mpc:
                 act, c = torch.split(out, [n_gz + n_gy + n_v, n_c], dim=2)
                 gates, v_next = torch.split(torch.relu(act), [n_gz + n_gy, n_v], dim=2)
             else:
@@ -535,6 +578,7 @@ def _layers_of(model: ICNN, kind: type[_L]) -> _L:
 def _architecture_of(model: ICNN, epochs: int = 1) -> Architecture:
     """The architecture of a numpy network (``epochs`` is not stored in it)."""
     hidden = tuple(int(b.shape[0]) for b in model.layers.b[:-1])
+    cap = None if model.leak is None else model.leak.slope_cap
     return Architecture(
         arch=model.arch,
         variant=model.variant,
@@ -542,14 +586,17 @@ def _architecture_of(model: ICNN, epochs: int = 1) -> Architecture:
         hidden=hidden,
         beta_k=model.beta_k,
         epochs=epochs,
+        slope_cap=DEFAULT_SLOPE_CAP if cap is None else cap,
     )
 
 
 def _check_same(icnns: Sequence[ICNN], arch: Arch) -> ICNN:
     if not icnns:
         raise ValueError("from_numpy needs at least one network")
-    expected_convex = tuple(range(ft.N_FEATURES)) if arch == "ficnn" else ft.CONVEX_INDEX
     ref = _architecture_of(icnns[0])
+    expected_convex = (
+        tuple(range(ft.N_FEATURES)) if arch == "ficnn" else ref.schema.convex_index
+    )
     for k, m in enumerate(icnns):
         if m.arch != arch:
             raise ValueError(f"network {k}: expected arch {arch!r}, got {m.arch!r}")
@@ -572,8 +619,13 @@ def build(
     output_scale_k: Array | float = 0.1,
     seed: int = 0,
 ) -> FICNN | PICNN:
-    """A freshly initialised FICNN or PICNN ensemble of ``members`` for ``architecture``."""
+    """A freshly initialised FICNN or PICNN ensemble of ``members`` for ``architecture``
+    (a ``torch_leak.LeakPICNN`` for the leak forms)."""
     cls: type[FICNN] | type[PICNN] = FICNN if architecture.arch == "ficnn" else PICNN
+    if architecture.variant in LEAK_VARIANTS:
+        from models.icnn.torch_leak import LeakPICNN  # it builds on this module
+
+        cls = LeakPICNN
     return cls(
         architecture,
         members=members,
@@ -589,4 +641,8 @@ def from_numpy(icnns: ICNN | Sequence[ICNN]) -> FICNN | PICNN:
     models = [icnns] if isinstance(icnns, ICNN) else list(icnns)
     if not models:
         raise ValueError("from_numpy needs at least one network")
+    if models[0].variant in LEAK_VARIANTS:
+        from models.icnn.torch_leak import LeakPICNN  # it builds on this module
+
+        return LeakPICNN.from_numpy(models)
     return FICNN.from_numpy(models) if models[0].arch == "ficnn" else PICNN.from_numpy(models)

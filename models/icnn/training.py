@@ -11,7 +11,9 @@ measured heat and weather (a perfect forecast):
 * ``one_step``: over one step of the model (its own sampling time);
 * ``1h``: at the end of a 1-hour rollout, 3 steps of a 20-minute model;
 * ``6h``: at the end of a 6-hour rollout, 2 steps of a 180-minute model (or 18 of a
-  20-minute one).
+  20-minute one);
+* ``24h``: at the end of a 24-hour rollout, 72 steps of a 20-minute model (or 8 of a
+  180-minute one).
 
 A metric is defined for a model when its step divides the horizon. Only samples and rollouts
 whose whole window (history, horizon and target) lies inside the evaluation mask count, and
@@ -32,8 +34,8 @@ from numpy.typing import NDArray
 from models.icnn import features as ft
 from models.icnn import torch_icnn as icnn
 from models.icnn.features import BaseGrid, TrainingSamples
+from models.icnn.model import StepModel
 from models.icnn.network import ICNN, Arch, Variant
-from models.icnn.rollout import Horizon, multi_step_mse, valid_starts
 
 log = logging.getLogger(__name__)
 
@@ -41,7 +43,7 @@ Array = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
 #: Multi-step metrics: label -> horizon in minutes.
-HORIZONS_MIN: dict[str, int] = {"1h": 60, "6h": 360}
+HORIZONS_MIN: dict[str, int] = {"1h": 60, "6h": 360, "24h": 1440}
 #: Rows used to calibrate the output bias before training.
 CALIBRATION_ROWS = 4096
 
@@ -122,7 +124,7 @@ def scaling_of(features: Array, target_k: Array) -> tuple[Array, Array, float]:
     return mean, std, scale if scale > 1e-9 else 1.0
 
 
-def _padded_permutation(
+def padded_permutation(
     rng: np.random.Generator, rows: NDArray[np.int64], n: int
 ) -> NDArray[np.int64]:
     """A random order of ``rows`` extended to length ``n`` by rows drawn again at random."""
@@ -146,7 +148,7 @@ def train_ensemble(
 
     Parameters
     ----------
-    features : shape (N, 11), raw features (``models.icnn.features`` order)
+    features : shape (N, F), raw features in the order of ``architecture.schema``
     target_k : shape (N,), dT over one step, K
     member_rows : E integer arrays of row indices into ``features``
 
@@ -158,9 +160,10 @@ def train_ensemble(
     cfg = config or TrainingConfig()
     x = np.asarray(features, dtype=np.float64)
     t = np.asarray(target_k, dtype=np.float64)
-    if x.ndim != 2 or x.shape[1] != ft.N_FEATURES or t.shape != (x.shape[0],):
+    n_features = architecture.schema.n_features
+    if x.ndim != 2 or x.shape[1] != n_features or t.shape != (x.shape[0],):
         raise ValueError(
-            f"expected features (N, {ft.N_FEATURES}) and target (N,), got {x.shape}, {t.shape}"
+            f"expected features (N, {n_features}) and target (N,), got {x.shape}, {t.shape}"
         )
     rows = [np.asarray(r, dtype=np.int64) for r in member_rows]
     if not rows or any(r.size == 0 for r in rows):
@@ -181,7 +184,7 @@ def train_ensemble(
     rng = np.random.default_rng(cfg.seed)
     x_t, t_t = torch.from_numpy(x), torch.from_numpy(t)
     calib = np.stack(
-        [_padded_permutation(rng, r, CALIBRATION_ROWS)[:CALIBRATION_ROWS] for r in rows]
+        [padded_permutation(rng, r, CALIBRATION_ROWS)[:CALIBRATION_ROWS] for r in rows]
     )
     module.calibrate_output_(x_t[calib], t_t[calib])
     inv_scale = 1.0 / module.output_scale_k.detach().clone()
@@ -192,7 +195,7 @@ def train_ensemble(
     epochs = int(architecture.epochs)
     history = np.zeros((epochs, members))
     for epoch in range(epochs):
-        order = torch.from_numpy(np.stack([_padded_permutation(rng, r, n_max) for r in rows]))
+        order = torch.from_numpy(np.stack([padded_permutation(rng, r, n_max) for r in rows]))
         running = torch.zeros(members, dtype=icnn.DTYPE)
         for k in range(steps):
             idx = order[:, k * bs : (k + 1) * bs]
@@ -247,6 +250,8 @@ def sample_window(step_minutes: int) -> tuple[int, int]:
 def rows_inside(samples: TrainingSamples, mask: BoolArray) -> NDArray[np.int64]:
     """Indices of the samples whose whole window lies inside ``mask`` (base-grid booleans)."""
     before, after = sample_window(samples.step_minutes)
+    if samples.history_periods is not None:
+        before = samples.history_periods
     return np.flatnonzero(window_inside(mask, samples.start_index, before, after))
 
 
@@ -275,7 +280,7 @@ def _subsample(starts: NDArray[np.int64], max_starts: int | None) -> NDArray[np.
 
 
 def multi_step_metric(
-    model: ICNN,
+    model: StepModel,
     grid: BaseGrid,
     horizon_minutes: int,
     mask: BoolArray | None = None,
@@ -284,27 +289,28 @@ def multi_step_metric(
 ) -> tuple[float | None, int]:
     """MSE (K^2) at the end of a rollout of ``horizon_minutes`` and the number of rollouts.
 
-    Rollouts start at every valid grid index whose window (history .. horizon end) lies inside
-    ``mask``; with ``max_starts``, at most that many, evenly spaced. None when there is none or
-    the model's step does not divide the horizon.
+    Rollouts start at every grid index whose window (history .. horizon end) holds every value
+    and lies inside ``mask``; with ``max_starts``, at most that many, evenly spaced. None when
+    there is none or the model's step does not divide the horizon.
     """
+    from models.icnn import multistep  # it builds on this module
+
     steps = horizon_steps(model.step_minutes, horizon_minutes)
     if steps is None:
         return None, 0
-    horizon = Horizon.from_segments([(model, steps)])
-    starts = valid_starts(grid, horizon)
-    if mask is not None:
-        inside = window_inside(mask, starts, horizon.history_periods, horizon.forecast_periods)
-        starts = starts[inside]
-    starts = _subsample(starts, max_starts)
-    if starts.size == 0:
+    samples = multistep.rollout_samples(grid, model.step_minutes, model.schema, steps)
+    rows = np.arange(samples.size) if mask is None else multistep.samples_inside(samples, mask)
+    rows = _subsample(rows, max_starts)
+    if rows.size == 0:
         return None, 0
-    mse, count = multi_step_mse(grid, horizon, starts)
-    return mse, count
+    chosen = samples.subset(rows)
+    predicted = multistep.simulate(chosen, model.predict)
+    err = predicted[:, -1] - chosen.target_c[:, -1]
+    return float(np.mean(err**2)), int(rows.size)
 
 
 def one_step_metric(
-    model: ICNN, samples: TrainingSamples, rows: NDArray[np.int64]
+    model: StepModel, samples: TrainingSamples, rows: NDArray[np.int64]
 ) -> tuple[float | None, int]:
     """One-step MSE (K^2) of ``model`` on ``samples`` rows ``rows``, and the count."""
     if rows.size == 0:
@@ -313,8 +319,27 @@ def one_step_metric(
     return float(np.mean((pred - samples.target_k[rows]) ** 2)), int(rows.size)
 
 
+def one_step_samples(grid: BaseGrid, model: StepModel) -> TrainingSamples:
+    """One-step samples in the model's schema (eq. 9 for the paper's, levels otherwise)."""
+    if model.schema.name == "paper":
+        return ft.training_samples(grid, model.step_minutes)
+    from models.icnn import multistep  # it builds on this module
+
+    one = multistep.rollout_samples(grid, model.step_minutes, model.schema, 1)
+    x, t = one.first_step()
+    return TrainingSamples(
+        features=x,
+        target_k=t,
+        start_index=one.start_index,
+        step_minutes=model.step_minutes,
+        n_candidates=one.n_candidates,
+        n_dropped=one.n_dropped,
+        history_periods=one.window[0],
+    )
+
+
 def evaluate(
-    model: ICNN,
+    model: StepModel,
     grid: BaseGrid,
     mask: BoolArray | None = None,
     *,
@@ -323,12 +348,12 @@ def evaluate(
     """Validation metrics of one model on ``grid`` restricted to ``mask`` (see module docstring).
 
     Keys: ``one_step`` and ``one_step_count``, and for each defined horizon label (``1h``,
-    ``6h``) the MSE and ``<label>_count``; MSE in K^2, None where there is no sample.
+    ``6h``, ``24h``) the MSE and ``<label>_count``; MSE in K^2, None where there is no sample.
     """
     m = np.ones(len(grid), dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
     if m.shape != (len(grid),):
         raise ValueError(f"mask: expected shape ({len(grid)},), got {m.shape}")
-    samples = ft.training_samples(grid, model.step_minutes)
+    samples = one_step_samples(grid, model)
     out: dict[str, float | int | None] = {}
     out["one_step"], out["one_step_count"] = one_step_metric(
         model, samples, rows_inside(samples, m)

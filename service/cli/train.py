@@ -1,8 +1,10 @@
-"""``icnn-mpc train``: fit one ICNN to a measurement table and write its JSON artifact.
+"""``icnn-mpc train``: fit one model to a measurement table and write its JSON artifact.
 
-The last ``--validation-fraction`` of the time range is held out: training samples lie wholly
-before it, validation samples and rollouts wholly inside it. Progress (epoch, loss) goes to
-stderr; a JSON summary of the run to stdout.
+The models are those of ``models.icnn.forms``: the paper's FICNN / PICNN ("mpc", "amos"), the
+leak forms (PICNN "leak", "stable", "mass", trained on K-step rollouts) and the linear baseline
+(``--arch armax``). The last ``--validation-fraction`` of the time range is held out: training
+samples lie wholly before it, validation samples and rollouts wholly inside it. Progress (epoch,
+loss) goes to stderr; a JSON summary of the run to stdout.
 """
 
 from __future__ import annotations
@@ -17,8 +19,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from models.icnn import artifact, dataset, training
-from models.icnn import features as ft
+from models.icnn import artifact, dataset, forms, training
+from models.icnn.leak import DEFAULT_SLOPE_CAP
 from models.timebase import format_utc
 from service.cli import CommandError
 
@@ -36,16 +38,38 @@ def _widths(text: str) -> tuple[int, ...]:
 def register(subparsers: Any) -> None:
     parser = subparsers.add_parser(
         "train",
-        help="fit one ICNN to a measurement table",
+        help="fit one model (ICNN or the linear baseline) to a measurement table",
         description=(
             "Fit an FICNN or PICNN ('mpc' variant: convex over multi-step rollouts; 'amos': "
-            "convex for one step) with the paper's Table 1 defaults, validate it on the last "
-            "part of the data and write the model artifact (JSON)."
+            "convex for one step; PICNN 'leak', 'stable', 'mass': convex along rollouts with "
+            "a leak term, 'stable' and 'mass' with a free response that decays by "
+            "construction) with the paper's Table 1 defaults, or the physics-informed linear "
+            "baseline (--arch armax); validate it on the last part of the data and write the "
+            "model artifact (JSON)."
         ),
     )
     parser.add_argument("--data", required=True, type=Path, help="measurement table (CSV)")
-    parser.add_argument("--arch", required=True, choices=("ficnn", "picnn"))
-    parser.add_argument("--variant", required=True, choices=("mpc", "amos"))
+    parser.add_argument("--arch", required=True, choices=("ficnn", "picnn", "armax"))
+    parser.add_argument(
+        "--variant",
+        default=None,
+        choices=("mpc", "amos", "leak", "stable", "mass", "physics"),
+        help="required for ficnn and picnn; armax is 'physics'",
+    )
+    parser.add_argument(
+        "--rollout-steps",
+        type=int,
+        default=None,
+        help="K of the K-step rollout loss (default: 6 for 20-minute and 2 for 180-minute "
+        "leak forms, 1 (one-step, the paper's) for mpc and amos)",
+    )
+    parser.add_argument(
+        "--slope-cap",
+        type=float,
+        default=DEFAULT_SLOPE_CAP,
+        help="stable, mass: cap on the network's temperature slope as a share of the leak "
+        "(default: %(default)s)",
+    )
     parser.add_argument("--step-minutes", required=True, type=int, choices=(20, 180))
     parser.add_argument("--out", required=True, type=Path, help="model artifact to write (JSON)")
     parser.add_argument(
@@ -73,9 +97,14 @@ def register(subparsers: Any) -> None:
         default=0.25,
         help="last share of the time range held out (default: %(default)s)",
     )
-    parser.add_argument("--lr", type=float, default=3e-3, help="Adam step (default: %(default)s)")
     parser.add_argument(
-        "--batch-size", type=int, default=64, help="mini-batch size (default: %(default)s)"
+        "--lr", type=float, default=None, help="Adam step (default: 3e-3, 1e-2 on rollouts)"
+    )
+    parser.add_argument(
+        "--batch-size",
+        type=int,
+        default=None,
+        help="mini-batch size (default: 64, 256 on rollouts)",
     )
     parser.add_argument(
         "--max-gap-minutes",
@@ -92,6 +121,18 @@ def register(subparsers: Any) -> None:
     parser.set_defaults(handler=run)
 
 
+def _form(args: argparse.Namespace) -> str:
+    variant = args.variant if args.variant is not None else (
+        "physics" if args.arch == "armax" else None
+    )
+    if variant is None:
+        raise CommandError(f"--variant is required for --arch {args.arch}")
+    try:
+        return forms.form_name(args.arch, variant)
+    except ValueError as exc:
+        raise CommandError(f"--arch {args.arch} --variant {variant}: {exc}") from None
+
+
 def run(args: argparse.Namespace) -> int:
     if not 0.0 <= args.validation_fraction < 1.0:
         raise CommandError(
@@ -99,23 +140,26 @@ def run(args: argparse.Namespace) -> int:
         )
     if args.epochs is not None and args.epochs < 1:
         raise CommandError(f"--epochs must be >= 1, got {args.epochs}")
+    name = _form(args)
+    try:
+        settings = forms.FitSettings(
+            epochs=args.epochs,
+            hidden=args.hidden,
+            beta_k=args.beta,
+            lr=args.lr,
+            batch_size=args.batch_size,
+            seed=args.seed,
+            rollout_steps=args.rollout_steps,
+            slope_cap=args.slope_cap,
+        )
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
     torch.set_num_threads(max(1, args.threads))
     wall = time.perf_counter()
     data = dataset.load_base_grid(args.data, max_gap_minutes=args.max_gap_minutes)
     grid = data.grid
-    samples = ft.training_samples(grid, args.step_minutes)
     train_mask, val_mask = training.time_split(len(grid), args.validation_fraction)
-    rows = training.rows_inside(samples, train_mask)
-    if rows.size == 0:
-        raise CommandError(
-            f"{args.data}: no complete {args.step_minutes}-minute training sample "
-            f"({samples.n_dropped} of {samples.n_candidates} dropped for missing values)"
-        )
-    print(
-        f"train: {rows.size} samples of {args.step_minutes} min from {args.data} "
-        f"({samples.n_dropped} dropped for missing values)",
-        file=sys.stderr,
-    )
+    print(f"train: {name}, {args.step_minutes} min, from {args.data}", file=sys.stderr)
 
     def progress(report: training.EpochReport) -> None:
         print(
@@ -126,31 +170,28 @@ def run(args: argparse.Namespace) -> int:
         )
 
     try:
-        result = training.fit(
-            samples,
-            args.arch,
-            args.variant,
+        result = forms.train_model(
+            name,
+            grid,
             args.step_minutes,
-            epochs=args.epochs,
-            hidden=args.hidden,
-            beta_k=args.beta,
-            lr=args.lr,
-            batch_size=args.batch_size,
-            seed=args.seed,
-            rows=rows,
+            train_mask,
+            settings,
+            validation_mask=val_mask if args.validation_fraction > 0 else None,
             progress=progress,
-            validation=(grid, val_mask) if args.validation_fraction > 0 else None,
         )
     except ValueError as exc:
-        raise CommandError(str(exc)) from exc
+        raise CommandError(f"{args.data}: {exc}") from exc
+    samples = training.one_step_samples(grid, result.model)
+    rows = training.rows_inside(samples, train_mask)
     start_index = samples.start_index[rows]
     time_s = grid.time_s
+    arch = result.architecture
     summary_training = {
         "data": data.summary.to_dict(),
         "time_range": [
             format_utc(time_s[start_index.min()]), format_utc(time_s[start_index.max()])
         ],
-        "samples": int(rows.size),
+        "samples": int(result.metrics["n_train"] or 0),
         "candidates": int(samples.n_candidates),
         "dropped": int(samples.n_dropped),
         "validation_fraction": args.validation_fraction,
@@ -159,7 +200,8 @@ def run(args: argparse.Namespace) -> int:
             if val_mask.any()
             else None
         ),
-        "epochs": result.architecture.epochs,
+        "rollout_steps": result.rollout_steps,
+        "epochs": None if arch is None else arch.epochs,
         "lr": args.lr,
         "batch_size": args.batch_size,
         "seed": args.seed,
@@ -168,22 +210,21 @@ def run(args: argparse.Namespace) -> int:
     }
     path = artifact.save(
         args.out,
-        result.icnn,
+        result.model,
         artifact.ModelMetadata(training=summary_training, metrics=result.metrics),
     )
-    out = {
+    out: dict[str, Any] = {
         "model": str(path),
-        "network": result.architecture.name,
+        "network": name,
         "step_minutes": args.step_minutes,
-        "hidden": list(result.architecture.hidden),
-        "beta_k": result.architecture.beta_k,
-        "epochs": result.architecture.epochs,
-        "samples": int(rows.size),
+        "hidden": None if arch is None else list(arch.hidden),
+        "beta_k": None if arch is None else arch.beta_k,
+        "epochs": None if arch is None else arch.epochs,
+        "rollout_steps": result.rollout_steps,
+        "samples": summary_training["samples"],
         "dropped": int(samples.n_dropped),
         "metrics_k2": result.metrics,
         "seconds": round(time.perf_counter() - wall, 3),
     }
     print(json.dumps(out, indent=1))
     return 0
-
-

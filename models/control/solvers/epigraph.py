@@ -2,7 +2,11 @@
 
 Upper comfort bounds (design note, fact 1). With ReLU activations and the "mpc" constraints
 (every A_i, B_i >= 0 and every feature coefficient on earlier predictions >= 0), the rollout is a
-composition of max-affine maps with non-negative weights. Replacing each ``z = relu(a)`` by the
+composition of max-affine maps with non-negative weights. The leak forms and the linear baseline
+add a linear term to each step's change; written over the network outputs
+(``models.icnn.output_basis``) their rollouts keep non-negative coefficients on every auxiliary,
+which the QP checks when it is built (a linear model has no auxiliary at all). Replacing each
+``z = relu(a)`` by the
 two linear constraints ``z >= a``, ``z >= 0`` gives a convex QP in (u, eps, z) whose feasible
 points all satisfy ``z >= true activation`` (by induction over layers and steps, because every
 weight that multiplies a z is non-negative). Hence the relaxed temperature bounds the true one from
@@ -44,9 +48,12 @@ from models.control.mpc import (
     solution_from_plan,
 )
 from models.control.solvers.qp import QP, QPBackend, QPResult, certificate
+from models.icnn.output_basis import exactness_violation, output_basis
 
 Array = NDArray[np.float64]
 
+#: Relative negative coefficient on an auxiliary above which the relaxation is refused.
+EXACTNESS_TOLERANCE = 1e-9
 #: Lower-bound violation on the true rollout below which it counts as met, K.
 LOWER_BOUND_TOLERANCE_K = 1e-7
 MAX_CCP_ITERATIONS = 30
@@ -68,8 +75,8 @@ class EpigraphQP:
         for step in problem.horizon.steps:
             if not step.model.rollout_convex:
                 raise ValueError(
-                    f"the exact solver needs 'mpc' networks (convex along rollouts); got "
-                    f"{step.model.arch}-{step.model.variant}"
+                    "the exact solver needs models convex along rollouts ('mpc' networks, "
+                    f"the leak forms, armax); got {step.model.name}"
                 )
         self.problem = problem
         n_steps = problem.n_steps
@@ -78,14 +85,16 @@ class EpigraphQP:
         # Offsets of every step's layer outputs z_{s,i+1}; the last layer (width 1) is w_s.
         offset = 2 * n_steps
         self.layer_offsets: list[list[int]] = []
-        self.w_index = np.zeros(n_steps, dtype=np.int64)
+        # the output unit w_s of each step (-1: a linear model's step has none)
+        self.w_index = np.full(n_steps, -1, dtype=np.int64)
         for s, stack in enumerate(problem.stacks):
             offs = []
             for c in stack.c:
                 offs.append(offset)
                 offset += c.shape[0]
             self.layer_offsets.append(offs)
-            self.w_index[s] = offs[-1]
+            if offs:
+                self.w_index[s] = offs[-1]
         self.n = offset
         self._base = self._assemble()
         self._z_bounds = self._activation_bounds()
@@ -103,7 +112,7 @@ class EpigraphQP:
                 z = np.maximum(a @ z + b @ feats + c, 0.0)
                 off = self.layer_offsets[s][i]
                 values[off : off + z.size] = z
-            delta[s] = stack.output_scale_k * z[0] - stack.beta_k
+            delta[s] = float(stack.predict(feats))
         return values
 
     def _activation_bounds(self) -> tuple[Array, Array, NDArray[np.bool_]]:
@@ -126,17 +135,27 @@ class EpigraphQP:
         return low_g, high_g, keep
 
     def _assemble(self) -> tuple[sp.csc_matrix, Array, Array]:
-        """Epigraph rows and upper comfort rows: (A, l, u)."""
+        """Epigraph rows and upper comfort rows: (A, l, u).
+
+        Features and temperatures are written over (1, w, q) (``output_basis``), w the output
+        units; the relaxation is refused unless every auxiliary enters every later row with a
+        non-negative coefficient (then it is exact, see the module docstring).
+        """
         pb = self.problem
         n_steps = pb.n_steps
         periods = pb.step_periods
-        sigma = np.array([st.output_scale_k for st in pb.stacks])
-        beta = np.array([st.beta_k for st in pb.stacks])
-        rows: list[Array] = []
-        lows: list[Array] = []
+        basis = output_basis(pb.expressions, pb.stacks, pb.initial_temperature_c)
+        violation = exactness_violation(basis, pb.stacks)
+        if violation > EXACTNESS_TOLERANCE:
+            raise ValueError(
+                f"the epigraph QP would not be exact: an auxiliary reaches a later row with a "
+                f"negative coefficient ({violation:.3g} relative)"
+            )
+        has = basis.has_output
+        w_cols = self.w_index[has]
+        rows: list[Array] = [np.zeros((0, self.n))]
+        lows: list[Array] = [np.zeros(0)]
         for s, stack in enumerate(pb.stacks):
-            e = pb.expressions[s]
-            c0, d_delta, d_heat = e[:, 0], e[:, 1 : 1 + n_steps], e[:, 1 + n_steps :]
             for i, (a, b, c) in enumerate(zip(stack.a, stack.b, stack.c, strict=True)):
                 width = c.shape[0]
                 block = np.zeros((width, self.n))
@@ -145,19 +164,18 @@ class EpigraphQP:
                 if i > 0:
                     prev = self.layer_offsets[s][i - 1]
                     block[:, prev : prev + a.shape[1]] -= a
-                bd = b @ d_delta  # (width, S) on the predicted changes
-                block[:, self.w_index] -= bd * sigma[None, :]
-                block[:, self.u_slice] -= (b @ d_heat) * periods[None, :]
+                block[:, w_cols] -= (b @ basis.features_w[s])[:, has]
+                block[:, self.u_slice] -= (b @ basis.features_q[s]) * periods[None, :]
                 rows.append(block)
-                lows.append(b @ c0 - bd @ beta + c)
+                lows.append(b @ basis.features_const[s] + c)
         epi = np.vstack(rows)
         epi_low = np.concatenate(lows)
-        # T_s = T0 + sum_{r<=s} (sigma_r w_r - beta_r) <= upper_s + eps_s
+        # T_s = T_const + T_w w + T_q q <= upper_s + eps_s
         upper = np.zeros((n_steps, self.n))
-        for s in range(n_steps):
-            upper[s, self.w_index[: s + 1]] = sigma[: s + 1]
-            upper[s, n_steps + s] = -1.0
-        upper_rhs = pb.upper_c - BAND_MARGIN_K - pb.initial_temperature_c + np.cumsum(beta)
+        upper[:, w_cols] = basis.temperature_w[:, has]
+        upper[:, self.u_slice] = basis.temperature_q * periods[None, :]
+        upper[np.arange(n_steps), n_steps + np.arange(n_steps)] = -1.0
+        upper_rhs = pb.upper_c - BAND_MARGIN_K - basis.temperature_const
         a = np.vstack([epi, upper])
         low = np.concatenate([epi_low, np.full(n_steps, -np.inf)])
         high = np.concatenate([np.full(epi.shape[0], np.inf), upper_rhs])
