@@ -1,0 +1,134 @@
+"""The exact solver on the leak forms and the linear baseline: exact against brute force.
+
+The epigraph QP is built over the network outputs (``output_basis``); with the leak forms every
+auxiliary still reaches later rows with non-negative coefficients, so the relaxation is exact:
+the certified optimum is the best point of a dense grid of the input box, evaluated on the true
+rollout. A one-model horizon (21 and 72 steps of 20 minutes) solves the same way.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+
+import numpy as np
+import pytest
+
+from models.control.horizon import ONE_MODEL_STEPS, build_horizon
+from models.control.mpc import MPCProblem, MPCSettings, SolveStatus
+from models.control.solvers import solve
+from models.icnn.output_basis import exactness_violation, output_basis
+from models.icnn.rollout import Horizon, RolloutWindow
+
+from form_cases import FORMS, random_form, random_window, simulate
+from mpc_cases import banded_problem, random_network
+
+COOLING = MPCSettings(mode="cooling", time_limit_s=30.0, max_heat_kwh=0.2)
+HEATING = MPCSettings(mode="heating", time_limit_s=30.0, max_heat_kwh=0.2)
+
+
+def grid_search(problem: MPCProblem, points: int) -> tuple[float, float]:
+    """(best cost, cost change to a neighbouring grid point) over a grid of the input box,
+    each point judged on the true rollout (the shared loop) with its minimal slack."""
+    u_min, u_max = problem.settings.input_bounds_kwh
+    n = problem.n_steps
+    axis = np.linspace(u_min, u_max, points)
+    mesh = np.stack(np.meshgrid(*([axis] * n), indexing="ij"), axis=-1).reshape(-1, n)
+    w = problem.window
+    b = mesh.shape[0]
+    batch = RolloutWindow(
+        start_s=np.repeat(w.start_s, b),
+        room_history_c=np.repeat(w.room_history_c, b, axis=0),
+        neighbor_c=np.repeat(w.neighbor_c, b),
+        ambient_c=np.repeat(w.ambient_c, b, axis=0),
+        solar_w_m2=np.repeat(w.solar_w_m2, b, axis=0),
+    )
+    t = simulate(problem.horizon, batch, mesh * problem.step_periods[None, :])
+    slack = np.maximum(t - problem.upper_c, 0.0)
+    if problem.settings.enforce_lower_bound:
+        slack = np.maximum(slack, problem.lower_c - t)
+    st = problem.settings
+    stage = st.input_weight * mesh**2 + st.slack_weight * slack**2 + st.slack_linear_weight * slack
+    cost = np.sum(problem.step_periods * stage, axis=1)
+    best = int(np.argmin(cost))
+    grid = cost.reshape([points] * n)
+    idx = np.unravel_index(best, grid.shape)
+    around = []
+    for offs in itertools.product((-1, 0, 1), repeat=n):
+        j = tuple(int(i) + o for i, o in zip(idx, offs, strict=True))
+        if all(0 <= k < points for k in j):
+            around.append(grid[j])
+    return float(cost[best]), float(max(around) - cost[best])
+
+
+@pytest.mark.parametrize("steps", [2, 3])
+@pytest.mark.parametrize("variant", FORMS)
+def test_epigraph_qp_is_exact_against_brute_force(variant: str, steps: int) -> None:
+    for seed in range(3):
+        rng = np.random.default_rng(10 * seed + steps)
+        hz = Horizon.from_segments([(random_form(variant, rng), steps)])
+        problem, _, _ = banded_problem(
+            hz, random_window(hz, rng), upper_fraction=0.5, lower_fraction=None, settings=COOLING
+        )
+        sol = solve(problem, "clarabel")
+        assert sol.status == SolveStatus.OPTIMAL, sol.message
+        np.testing.assert_array_equal(sol.room_temperature_c, problem.rollout(sol.u_kwh))
+        assert sol.band_violation_k(problem) <= 1e-7
+        best, tolerance = grid_search(problem, 201 if steps == 2 else 41)
+        # The QP keeps BAND_MARGIN_K = 1e-8 K inside the band; where the best grid point lies
+        # exactly on the bound (a model near-linear in the heat), that costs ~1e-7 relative.
+        scale = 1e-6 * max(1.0, abs(best))
+        assert sol.cost <= best + scale, (sol.cost, best)
+        assert best - sol.cost <= tolerance + scale
+        # the certificate's relaxed objective is the true cost of the plan: no gap
+        assert sol.certificate is not None
+        assert abs(sol.certificate.primal_objective - sol.cost) <= 1e-6 * max(1.0, sol.cost)
+
+
+@pytest.mark.parametrize("variant", FORMS)
+def test_lower_bound_is_met_by_the_sequential_method(variant: str) -> None:
+    rng = np.random.default_rng(31)
+    hz = Horizon.from_segments([(random_form(variant, rng), 2)])
+    problem, _, _ = banded_problem(
+        hz, random_window(hz, rng), upper_fraction=None, lower_fraction=0.5, settings=HEATING
+    )
+    sol = solve(problem, "clarabel")
+    assert sol.has_plan and sol.band_violation_k(problem) <= 1e-7
+    best, tolerance = grid_search(problem, 201)
+    assert abs(sol.cost - best) <= tolerance + 1e-6 * max(1.0, best)
+    if variant == "armax":  # linear: the lower bound is convex too, the first subproblem exact
+        assert sol.cost <= best + 1e-6 * max(1.0, best)
+
+
+@pytest.mark.parametrize("steps", [ONE_MODEL_STEPS[20], 72])
+def test_one_model_horizon_solves_exactly(steps: int) -> None:
+    rng = np.random.default_rng(steps)
+    model = random_form("mass", rng)
+    hz = build_horizon({20: model}, {20: steps})
+    assert hz.n_steps == steps and hz.forecast_periods == steps
+    problem, _, _ = banded_problem(
+        hz, random_window(hz, rng), upper_fraction=0.5, lower_fraction=None, settings=COOLING
+    )
+    sol = solve(problem, "clarabel")
+    assert sol.status == SolveStatus.OPTIMAL, sol.message
+    assert sol.band_violation_k(problem) <= 1e-7
+    assert 0.0 <= sol.duty(COOLING) <= 1.0
+    # no feasible direction improves it: the optimum with the first move held differently costs more
+    for du in (0.02, -0.02):
+        u = sol.u_kwh.copy()
+        u[0] = np.clip(u[0] + du, -0.2, 0.0)
+        assert problem.evaluate(u)[2] >= sol.cost - 1e-9 * max(1.0, sol.cost)
+
+
+def test_a_negative_coefficient_on_an_auxiliary_is_refused() -> None:
+    """A leak on the paper's lagged differences would make the relaxation inexact: refused."""
+    rng = np.random.default_rng(2)
+    model = random_network("picnn", "mpc", 20, rng)
+    hz = Horizon.from_segments([(model, 3)])
+    problem = MPCProblem(hz, random_window(hz, rng), np.full(3, 0.0), np.full(3, 50.0), COOLING)
+    stacks = problem.stacks
+    assert exactness_violation(output_basis(problem.expressions, stacks, 23.0), stacks) == 0.0
+    row = np.zeros(model.n_features)
+    row[model.schema.index("room_minus_ambient")] = -0.3  # a leak fed back through delta_k
+    leaky = [dataclasses.replace(st, linear=row) for st in stacks]
+    assert exactness_violation(output_basis(problem.expressions, leaky, 23.0), leaky) > 1e-3
