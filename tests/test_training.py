@@ -184,16 +184,21 @@ def test_cross_validate_shapes_its_result() -> None:
     seen: set[str] = set()
     result = crossval.cross_validate(grid, settings, lambda r: seen.add(r.label))
     doc = result.to_json()
-    assert set(doc["networks"]) == set(crossval.NETWORKS) and len(seen) == 8
-    for metrics in doc["networks"].values():
-        assert set(metrics) == {"1h", "6h"}
+    # the paper's four at two sampling times, the three leak forms at 20 minutes (armax: no
+    # epochs to report)
+    assert set(doc["networks"]) == set(crossval.NETWORKS) and len(seen) == 11
+    for name, metrics in doc["networks"].items():
+        paper = name in crossval.forms.PAPER_FORMS
+        assert set(metrics) == ({"1h", "6h", "24h", "24h_180"} if paper else {"1h", "6h", "24h"})
         for v in metrics.values():
             assert set(v) == {"median", "iqr", "min", "max", "runs"} and len(v["runs"]) == 2
             assert v["min"] <= v["median"] <= v["max"] and v["iqr"] >= 0
     assert doc["folds"]["kind"] == "equal-length"
     assert all(len(s["validation"]) == 3 and len(s["training"]) == 9 for s in doc["splits"])
     assert doc["evaluation"]["1h"] == {"step_minutes": 20, "steps": 3, "max_starts": None}
+    assert doc["evaluation_by_network"]["picnn-stable"]["24h"] == {"step_minutes": 20, "steps": 72}
     assert doc["training"]["epochs"] == {"20min": 1, "180min": 2}
+    assert doc["training"]["rollout_steps"]["picnn-mass"] == {"20min": 6}
     assert all(c > 0 for v in doc["rollouts"].values() for cs in v.values() for c in cs)
     json.dumps(doc, allow_nan=False)
 
@@ -239,7 +244,8 @@ def test_cv_command_writes_json_and_plot(
     err = capsys.readouterr().err
     assert "12 folds of equal length" in err
     doc = json.loads((tmp_path / "cv" / "cv.json").read_text())
-    assert set(doc["networks"]["picnn-mpc"]) == {"1h", "6h"}
+    assert set(doc["networks"]["picnn-mpc"]) == {"1h", "6h", "24h", "24h_180"}
+    assert set(doc["networks"]["armax"]) == {"1h", "6h", "24h"}
     png = (tmp_path / "cv" / "cv.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -1,18 +1,31 @@
-"""The paper's cross-validation study (section 3.2, Figure 5) of the four networks.
+"""The paper's cross-validation study (section 3.2, Figure 5), of the paper's four networks and
+of the leak forms and the linear baseline next to them.
 
 Folds: 12 calendar months (UTC) of the data; with more than 12 months the 12 consecutive
 months with the most data are used, with fewer the data are cut into 12 folds of equal length
 (``Folds.kind`` says which). Each repeat draws 3 validation folds at random (the same draw for
 every network, so the networks are compared on the same splits) and trains on the other 9.
 
-For every network (ficnn-mpc, ficnn-amos, picnn-mpc, picnn-amos) and repeat, a 20-minute model
-gives the "1h" MSE (3 steps) and a 180-minute model the "6h" MSE (2 steps), both in K^2 of the
-room temperature at the end of the horizon, over every rollout of the validation folds (none is
-subsampled unless ``max_eval_starts`` is set). Training samples lie wholly inside training
-folds and validation rollouts wholly inside validation folds.
+For every network and repeat the MSE in K^2 of the room temperature at the end of the horizon,
+over every rollout of the validation folds (none is subsampled unless ``max_eval_starts`` is
+set), driven by the measured heat and weather:
 
-Speed: the repeats of one network and sampling time are one ensemble (``train_ensemble``),
-trained in one loop; the eight ensembles are spread over ``workers`` processes.
+=========  ===========================================  =========================================
+metric     paper's networks (picnn/ficnn, mpc/amos)      leak forms, armax
+=========  ===========================================  =========================================
+1h         20-minute model, 3 steps                      20-minute model, 3 steps
+6h         180-minute model, 2 steps (the paper's)       20-minute model, 18 steps
+24h        20-minute model, 72 steps                     20-minute model, 72 steps
+24h_180    180-minute model, 8 steps                     --
+=========  ===========================================  =========================================
+
+The 24-hour figures use one model alone: the horizon the leak forms are made for, where the
+paper's 20-minute networks drift. Training samples lie wholly inside training folds and
+validation rollouts wholly inside validation folds; every form is trained as ``forms`` trains it
+(one-step loss for the paper's, K-step rollouts for the leak forms, least squares for armax).
+
+Speed: the repeats of one network and sampling time are one ensemble, trained in one loop; the
+ensembles are spread over ``workers`` processes.
 """
 
 from __future__ import annotations
@@ -30,35 +43,38 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from models.icnn import features as ft
+from models.icnn import forms
 from models.icnn import torch_icnn as icnn
 from models.icnn.features import BaseGrid
-from models.icnn.network import Arch, Variant
 from models.icnn.training import (
-    HORIZONS_MIN,
     BoolArray,
     EpochReport,
     ProgressCallback,
-    TrainingConfig,
     multi_step_metric,
     one_step_metric,
+    one_step_samples,
     rows_inside,
-    train_ensemble,
 )
 from models.timebase import format_utc
 
 log = logging.getLogger(__name__)
 
-#: network name -> (arch, variant), in the order of the paper's Figure 5
-NETWORK_PARTS: dict[str, tuple[Arch, Variant]] = {
-    "picnn-mpc": ("picnn", "mpc"),
-    "picnn-amos": ("picnn", "amos"),
-    "ficnn-mpc": ("ficnn", "mpc"),
-    "ficnn-amos": ("ficnn", "amos"),
+#: the paper's networks in the order of its Figure 5, then the leak forms and the baseline
+NETWORKS: tuple[str, ...] = (*forms.PAPER_FORMS, *forms.LEAK_FORMS, "armax")
+#: metric label -> (horizon minutes, sampling time of the model evaluated for it), per family
+PAPER_METRICS: dict[str, tuple[int, int]] = {
+    "1h": (60, 20),
+    "6h": (360, 180),
+    "24h": (1440, 20),
+    "24h_180": (1440, 180),
 }
-NETWORKS: tuple[str, ...] = tuple(NETWORK_PARTS)
-#: metric label -> sampling time of the model that is evaluated for it
-METRIC_STEP_MINUTES: dict[str, int] = {"1h": 20, "6h": 180}
+ONE_MODEL_METRICS: dict[str, tuple[int, int]] = {"1h": (60, 20), "6h": (360, 20), "24h": (1440, 20)}
+METRIC_ORDER: tuple[str, ...] = ("1h", "6h", "24h", "24h_180")
+
+
+def metrics_of(network: str) -> dict[str, tuple[int, int]]:
+    """The metrics of a network: label -> (horizon minutes, model sampling time)."""
+    return PAPER_METRICS if network in forms.PAPER_FORMS else ONE_MODEL_METRICS
 
 
 @dataclass(frozen=True)
@@ -131,8 +147,9 @@ class CvSettings:
     epochs_scale multiplies the Table 1 epochs (at least 1 epoch); workers is the number of
     processes that train ensembles side by side (started with "spawn": a script that calls
     ``cross_validate`` with workers > 1 needs the ``if __name__ == "__main__":`` guard);
-    max_eval_starts caps the validation rollouts per model (evenly spaced), None for all.
-    Results do not depend on workers.
+    max_eval_starts caps the validation rollouts per model (evenly spaced), None for all;
+    rollout_steps overrides K of the leak forms' training loss. Results do not depend on
+    workers.
     """
 
     repeats: int = 10
@@ -145,6 +162,7 @@ class CvSettings:
     networks: tuple[str, ...] = NETWORKS
     workers: int = 1
     max_eval_starts: int | None = None
+    rollout_steps: int | None = None
 
     def __post_init__(self) -> None:
         if int(self.repeats) < 1:
@@ -164,15 +182,26 @@ class CvSettings:
     def epochs(self, step_minutes: int) -> int:
         return max(1, round(icnn.TABLE_1[step_minutes][2] * self.epochs_scale))
 
+    def fit_settings(self, network: str, step_minutes: int, seed: int) -> forms.FitSettings:
+        """How ``network`` is trained in the study (one-step: the lr and batch size given)."""
+        one_step = network in forms.PAPER_FORMS and self.rollout_steps is None
+        return forms.FitSettings(
+            epochs=self.epochs(step_minutes),
+            lr=self.lr if one_step else None,
+            batch_size=self.batch_size if one_step else None,
+            seed=seed,
+            rollout_steps=None if network in forms.PAPER_FORMS else self.rollout_steps,
+        )
+
 
 @dataclass(frozen=True)
 class _Job:
     """One ensemble: a network at one sampling time, one member per repeat."""
 
     network: str
-    metric: str
-    architecture: icnn.Architecture
-    config: TrainingConfig
+    step_minutes: int
+    metrics: tuple[str, ...]
+    settings: forms.FitSettings
     grid: BaseGrid
     train_masks: tuple[BoolArray, ...]
     validation_masks: tuple[BoolArray, ...]
@@ -180,26 +209,24 @@ class _Job:
 
     @property
     def label(self) -> str:
-        return f"{self.network} {self.architecture.step_minutes}-min"
+        return f"{self.network} {self.step_minutes}-min"
 
 
 @dataclass(frozen=True)
 class _JobResult:
     network: str
-    metric: str
-    runs: tuple[float | None, ...]
+    step_minutes: int
+    runs: dict[str, tuple[float | None, ...]]
     one_step: tuple[float | None, ...]
     n_train: tuple[int, ...]
-    n_rollouts: tuple[int, ...]
+    n_rollouts: dict[str, tuple[int, ...]]
+    rollout_steps: int
     seconds: float
 
 
 def _run_job(job: _Job, events: Any = None, progress: ProgressCallback | None = None) -> _JobResult:
     """Train the ensemble of one job and evaluate every member on its validation folds."""
     start = time.perf_counter()
-    step = job.architecture.step_minutes
-    samples = ft.training_samples(job.grid, step)
-    rows = [rows_inside(samples, m) for m in job.train_masks]
 
     def report(event: EpochReport) -> None:
         if events is not None:
@@ -207,30 +234,30 @@ def _run_job(job: _Job, events: Any = None, progress: ProgressCallback | None = 
         if progress is not None:
             progress(event)
 
-    fit = train_ensemble(
-        job.architecture,
-        samples.features,
-        samples.target_k,
-        rows,
-        config=job.config,
-        progress=report,
-        label=job.label,
+    fit = forms.fit_members(
+        job.network, job.grid, job.step_minutes, job.train_masks, job.settings, report
     )
-    runs, one, counts = [], [], []
-    for model, mask in zip(fit.icnns, job.validation_masks, strict=True):
-        mse, count = multi_step_metric(
-            model, job.grid, HORIZONS_MIN[job.metric], mask, max_starts=job.max_eval_starts
-        )
-        runs.append(mse)
-        counts.append(count)
+    table = metrics_of(job.network)
+    runs: dict[str, list[float | None]] = {m: [] for m in job.metrics}
+    counts: dict[str, list[int]] = {m: [] for m in job.metrics}
+    one = []
+    samples = one_step_samples(job.grid, fit.models[0])
+    for model, mask in zip(fit.models, job.validation_masks, strict=True):
+        for metric in job.metrics:
+            mse, count = multi_step_metric(
+                model, job.grid, table[metric][0], mask, max_starts=job.max_eval_starts
+            )
+            runs[metric].append(mse)
+            counts[metric].append(count)
         one.append(one_step_metric(model, samples, rows_inside(samples, mask))[0])
     return _JobResult(
         network=job.network,
-        metric=job.metric,
-        runs=tuple(runs),
+        step_minutes=job.step_minutes,
+        runs={m: tuple(v) for m, v in runs.items()},
         one_step=tuple(one),
-        n_train=tuple(int(r.size) for r in rows),
-        n_rollouts=tuple(counts),
+        n_train=fit.n_train,
+        n_rollouts={m: tuple(v) for m, v in counts.items()},
+        rollout_steps=fit.rollout_steps,
         seconds=time.perf_counter() - start,
     )
 
@@ -257,7 +284,10 @@ def stats(values: Sequence[float | None]) -> dict[str, Any]:
 
 @dataclass(frozen=True)
 class CvResult:
-    """Outcome of the study: per network and metric one MSE (K^2) per repeat."""
+    """Outcome of the study: per network and metric one MSE (K^2) per repeat.
+
+    one_step, n_train and rollout_steps are per network and sampling time ("20min", "180min").
+    """
 
     settings: CvSettings
     folds: dict[str, Any]
@@ -266,20 +296,22 @@ class CvResult:
     one_step: dict[str, dict[str, tuple[float | None, ...]]]
     n_train: dict[str, dict[str, tuple[int, ...]]]
     n_rollouts: dict[str, dict[str, tuple[int, ...]]]
+    rollout_steps: dict[str, dict[str, int]]
     durations_s: dict[str, float]
 
     def to_json(self) -> dict[str, Any]:
         """The ``cv.json`` document of the design notes, with folds, splits and durations."""
         s = self.settings
         labels = self.folds["labels"]
+        steps_used = sorted({st for n in self.runs for _, st in metrics_of(n).values()})
         return {
             "networks": {
                 name: {metric: stats(v) for metric, v in metrics.items()}
                 for name, metrics in self.runs.items()
             },
             "one_step": {
-                name: {f"{METRIC_STEP_MINUTES[m]}min": stats(v) for m, v in metrics.items()}
-                for name, metrics in self.one_step.items()
+                name: {step: stats(v) for step, v in by_step.items()}
+                for name, by_step in self.one_step.items()
             },
             "unit": "K^2",
             "repeats": s.repeats,
@@ -295,23 +327,28 @@ class CvResult:
             "evaluation": {
                 metric: {
                     "step_minutes": step,
-                    "steps": HORIZONS_MIN[metric] // step,
+                    "steps": minutes // step,
                     "max_starts": s.max_eval_starts,
                 }
-                for metric, step in METRIC_STEP_MINUTES.items()
+                for metric, (minutes, step) in PAPER_METRICS.items()
+            },
+            "evaluation_by_network": {
+                name: {
+                    metric: {"step_minutes": step, "steps": minutes // step}
+                    for metric, (minutes, step) in metrics_of(name).items()
+                }
+                for name in self.runs
             },
             "training": {
-                "epochs": {f"{step}min": s.epochs(step) for step in METRIC_STEP_MINUTES.values()},
-                "hidden": {
-                    f"{step}min": list(icnn.TABLE_1[step][0])
-                    for step in METRIC_STEP_MINUTES.values()
-                },
-                "beta_k": {
-                    f"{step}min": icnn.TABLE_1[step][1] for step in METRIC_STEP_MINUTES.values()
-                },
+                "epochs": {f"{step}min": s.epochs(step) for step in steps_used},
+                "hidden": {f"{step}min": list(icnn.TABLE_1[step][0]) for step in steps_used},
+                "beta_k": {f"{step}min": icnn.TABLE_1[step][1] for step in steps_used},
                 "lr": s.lr,
                 "batch_size": s.batch_size,
+                "rollout_lr": forms.ROLLOUT_LR,
+                "rollout_batch_size": forms.ROLLOUT_BATCH_SIZE,
                 "epochs_scale": s.epochs_scale,
+                "rollout_steps": self.rollout_steps,
                 "samples": self.n_train,
             },
             "rollouts": self.n_rollouts,
@@ -326,29 +363,33 @@ def _jobs(
     train_masks = tuple(folds.mask([k for k in every if k not in s]) for s in splits)
     validation_masks = tuple(folds.mask(s) for s in splits)
     jobs = []
-    # longest first, so that parallel workers finish together
-    for metric in ("6h", "1h"):
-        step = METRIC_STEP_MINUTES[metric]
-        for k, name in enumerate(settings.networks):
-            arch, variant = NETWORK_PARTS[name]
-            architecture = icnn.Architecture.paper(
-                arch, variant, step, epochs=settings.epochs(step)
-            )
-            seed = settings.seed * 1000 + 10 * k + (1 if metric == "6h" else 0)
-            config = TrainingConfig(lr=settings.lr, batch_size=settings.batch_size, seed=seed)
+    for k, name in enumerate(settings.networks):
+        by_step: dict[int, list[str]] = {}
+        for metric, (_, step) in metrics_of(name).items():
+            by_step.setdefault(step, []).append(metric)
+        for step, metrics in by_step.items():
+            seed = settings.seed * 1000 + 10 * k + (1 if step == 180 else 0)
             jobs.append(
                 _Job(
                     name,
-                    metric,
-                    architecture,
-                    config,
+                    step,
+                    tuple(metrics),
+                    settings.fit_settings(name, step, seed),
                     grid,
                     train_masks,
                     validation_masks,
                     settings.max_eval_starts,
                 )
             )
-    jobs.sort(key=lambda j: (j.metric != "6h", j.architecture.arch != "picnn"))
+    # the slowest first (rollout training, then the 20-minute PICNNs), so workers end together
+    jobs.sort(
+        key=lambda j: (
+            j.network not in forms.LEAK_FORMS,
+            j.network == "armax",
+            j.step_minutes != 20,
+            not j.network.startswith("picnn"),
+        )
+    )
     return jobs
 
 
@@ -400,19 +441,19 @@ def cross_validate(
     one: dict[str, dict[str, tuple[float | None, ...]]] = {n: {} for n in s.networks}
     n_train: dict[str, dict[str, tuple[int, ...]]] = {n: {} for n in s.networks}
     n_roll: dict[str, dict[str, tuple[int, ...]]] = {n: {} for n in s.networks}
+    k_steps: dict[str, dict[str, int]] = {n: {} for n in s.networks}
     durations: dict[str, float] = {}
     for r in results:
-        runs[r.network][r.metric] = r.runs
-        one[r.network][r.metric] = r.one_step
-        n_train[r.network][r.metric] = r.n_train
-        n_roll[r.network][r.metric] = r.n_rollouts
-        durations[f"{r.network} {METRIC_STEP_MINUTES[r.metric]}min"] = r.seconds
-    order = ("1h", "6h")
+        step = f"{r.step_minutes}min"
+        runs[r.network].update(r.runs)
+        n_roll[r.network].update(r.n_rollouts)
+        one[r.network][step] = r.one_step
+        n_train[r.network][step] = r.n_train
+        k_steps[r.network][step] = r.rollout_steps
+        durations[f"{r.network} {step}"] = r.seconds
     for name in s.networks:
-        runs[name] = {m: runs[name][m] for m in order if m in runs[name]}
-        one[name] = {m: one[name][m] for m in order if m in one[name]}
-        n_train[name] = {m: n_train[name][m] for m in order if m in n_train[name]}
-        n_roll[name] = {m: n_roll[name][m] for m in order if m in n_roll[name]}
+        runs[name] = {m: runs[name][m] for m in METRIC_ORDER if m in runs[name]}
+        n_roll[name] = {m: n_roll[name][m] for m in METRIC_ORDER if m in n_roll[name]}
     durations["total"] = time.perf_counter() - start
     return CvResult(
         settings=s,
@@ -422,5 +463,6 @@ def cross_validate(
         one_step=one,
         n_train=n_train,
         n_rollouts=n_roll,
+        rollout_steps=k_steps,
         durations_s=durations,
     )

@@ -1,7 +1,9 @@
-"""``icnn-mpc cv``: the paper's cross-validation study of the four networks (Figure 5).
+"""``icnn-mpc cv``: the paper's cross-validation study (Figure 5), with the leak forms and the
+linear baseline next to the paper's four networks.
 
-Writes ``DIR/cv.json`` (MSE in K^2 per network for 1-hour and 6-hour predictions: median, IQR,
-min, max and every run) and ``DIR/cv.png`` (box plots, left 1 h, right 6 h).
+Writes ``DIR/cv.json`` (MSE in K^2 per network for 1-hour, 6-hour and 24-hour predictions:
+median, IQR, min, max and every run; see ``models.icnn.crossval`` for which model predicts
+which horizon) and ``DIR/cv.png`` (box plots, one panel per horizon, log scale).
 """
 
 from __future__ import annotations
@@ -24,18 +26,46 @@ LABELS = {
     "picnn-amos": "PICNN$_{Amos}$",
     "ficnn-mpc": "FICNN$_{MPC}$",
     "ficnn-amos": "FICNN$_{Amos}$",
+    "picnn-leak": "leak",
+    "picnn-stable": "stable",
+    "picnn-mass": "mass",
+    "armax": "ARX",
 }
+
+
+def _networks(text: str) -> tuple[str, ...]:
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    unknown = [n for n in names if n not in crossval.NETWORKS]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(
+            f"unknown network(s) {unknown}; choose from {', '.join(crossval.NETWORKS)}"
+        )
+    return names
 
 
 def register(subparsers: Any) -> None:
     parser = subparsers.add_parser(
         "cv",
-        help="cross-validate the four networks (paper Figure 5)",
+        help="cross-validate the networks and the linear baseline (paper Figure 5)",
         description=(
             "Cut the data into 12 one-month folds, train on 9 random folds and validate on the "
-            "other 3, repeatedly, for FICNN and PICNN in the 'mpc' and 'amos' variants: a "
-            "20-minute model for 1-hour and a 180-minute model for 6-hour predictions."
+            "other 3, repeatedly, for FICNN and PICNN in the 'mpc' and 'amos' variants (a "
+            "20-minute model for 1-hour and 24-hour, a 180-minute model for 6-hour "
+            "predictions), and for the leak forms and the linear baseline (one 20-minute "
+            "model for every horizon)."
         ),
+    )
+    parser.add_argument(
+        "--networks",
+        type=_networks,
+        default=crossval.NETWORKS,
+        help=f"comma-separated subset of {','.join(crossval.NETWORKS)} (default: all)",
+    )
+    parser.add_argument(
+        "--rollout-steps",
+        type=int,
+        default=None,
+        help="K of the leak forms' rollout loss (default: 6 for 20 minutes)",
     )
     parser.add_argument("--data", required=True, type=Path, help="measurement table (CSV)")
     parser.add_argument(
@@ -87,6 +117,8 @@ def run(args: argparse.Namespace) -> int:
             batch_size=args.batch_size,
             workers=args.workers,
             max_eval_starts=args.max_eval_starts,
+            networks=args.networks,
+            rollout_steps=args.rollout_steps,
         )
     except ValueError as exc:
         raise CommandError(str(exc)) from exc
@@ -141,20 +173,31 @@ def run(args: argparse.Namespace) -> int:
 
 
 def plot(doc: dict[str, Any], path: Path) -> None:
-    """Box plots of the runs like the paper's Figure 5 (whiskers at min and max)."""
+    """Box plots of the runs like the paper's Figure 5 (whiskers at min and max), one panel per
+    horizon, log scale (the paper's networks and the leak forms differ by orders of magnitude)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(9.0, 3.8), layout="constrained")
+    panels = [("1h", "1 hour"), ("6h", "6 hours"), ("24h", "24 hours, 20-minute model")]
+    fig = Figure(figsize=(4.2 * len(panels), 4.2), layout="constrained")
     FigureCanvasAgg(fig)
-    axes = fig.subplots(1, 2)
-    names = list(doc["networks"])
-    for ax, metric, title in zip(
-        axes, ("1h", "6h"), ("1 hour prediction", "6 hour prediction"), strict=True
-    ):
-        data = [[r for r in doc["networks"][n][metric]["runs"] if r is not None] for n in names]
-        ax.boxplot(data, whis=(0, 100), tick_labels=[LABELS.get(n, n) for n in names])
-        ax.set_title(title)
+    axes = fig.subplots(1, len(panels))
+    for ax, (metric, title) in zip(axes, panels, strict=True):
+        names = [n for n in doc["networks"] if metric in doc["networks"][n]]
+        data = [
+            [r for r in doc["networks"][n][metric]["runs"] if r is not None and r > 0]
+            for n in names
+        ]
+        keep = [i for i, d in enumerate(data) if d]
+        if keep:
+            ax.boxplot(
+                [data[i] for i in keep],
+                whis=(0, 100),
+                tick_labels=[LABELS.get(names[i], names[i]) for i in keep],
+            )
+            ax.set_yscale("log")
+        ax.set_title(f"{title} prediction")
         ax.set_ylabel("MSE [K$^2$]")
+        ax.tick_params(axis="x", labelrotation=45)
         ax.grid(axis="y", alpha=0.3)
     fig.savefig(path, dpi=120, format="png")
