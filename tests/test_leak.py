@@ -18,7 +18,7 @@ import pytest
 import torch
 
 from models.errors import ArtifactError
-from models.icnn import artifact, stepping
+from models.icnn import armax, artifact, multistep, stability, stepping
 from models.icnn import torch_icnn as icnn
 from models.icnn.armax import ArxModel
 from models.icnn.leak import Leak
@@ -143,31 +143,12 @@ def test_mpc_jacobian_in_the_heat_matches_autograd(variant: str) -> None:
 # -- stability by construction ---------------------------------------------------------------------
 def one_step_jacobian(model: StepModel, rng: np.random.Generator) -> np.ndarray:
     """d T_{k+1} / d (T_k .. T_{k-lags+1}) at a random state and context, shape (lags,)."""
-    schema = model.schema
-    lags = schema.lags
-    basis = np.zeros((lags, lags + 1))
-    basis[:, 0] = 23.0 + rng.normal(0, 2.0, lags)
-    basis[np.arange(lags), 1 + np.arange(lags)] = 1.0
+    lags = model.schema.lags
     known = np.array(
         [*rng.uniform(0, 800, 3), *np.sin([1.0, 2.0]), rng.uniform(-5, 35), rng.uniform(18, 28)]
     )
-    room0 = basis[0].copy()
-    heat = np.zeros(lags + 1)
-    heat[0] = rng.uniform(-0.2, 0.0)
-    expr = schema.expressions(known, basis, room0, heat)  # (F, 1 + lags)
-    stack = model.affine_stack(expr[:, 0])
-    _, grad = stack.value_and_gradient(expr[:, 0])
-    row = grad @ expr[:, 1:]
-    row[0] += 1.0
-    return row
-
-
-def spectral_radius(first_row: np.ndarray) -> float:
-    n = first_row.size
-    companion = np.zeros((n, n))
-    companion[0] = first_row
-    companion[np.arange(1, n), np.arange(n - 1)] = 1.0
-    return float(np.abs(np.linalg.eigvals(companion)).max())
+    temps = 23.0 + rng.normal(0, 2.0, lags)
+    return stability.one_step_jacobian(model, known, temps, float(temps[0]), rng.uniform(-0.2, 0))
 
 
 @pytest.mark.parametrize("variant", STABLE)
@@ -178,7 +159,7 @@ def test_linearisation_has_spectral_radius_below_one_at_random_states(variant: s
         row = one_step_jacobian(model, rng)
         assert row.min() >= -1e-12  # a non-negative companion matrix ...
         assert row.sum() < 1.0 - 1e-6  # ... whose row sums below one
-        assert spectral_radius(row) < 1.0
+        assert stability.spectral_radius(row) < 1.0
 
 
 def test_the_paper_mpc_network_has_no_restoring_force() -> None:
@@ -186,7 +167,7 @@ def test_the_paper_mpc_network_has_no_restoring_force() -> None:
     model = random_network("picnn", "mpc", 20, rng)
     for _ in range(20):
         row = one_step_jacobian(model, rng)
-        assert row.sum() >= 1.0 - 1e-12 and spectral_radius(row) >= 1.0 - 1e-9
+        assert row.sum() >= 1.0 - 1e-12 and stability.spectral_radius(row) >= 1.0 - 1e-9
 
 
 @pytest.mark.parametrize("variant", ("stable", "mass"))
@@ -283,3 +264,25 @@ def test_torch_numpy_and_artifact_agree(variant: str, tmp_path: Path) -> None:
     back = icnn.from_numpy([module.to_numpy(e) for e in range(2)])
     with torch.no_grad():
         np.testing.assert_allclose(back(torch.from_numpy(x)).numpy(), out, atol=1e-12)
+
+
+def test_perturbation_of_a_linear_room_halves_when_the_analytic_decay_says() -> None:
+    """Only an ambient pull a: the gap after k steps is 5 K (1 - a)^k exactly."""
+    from rc_cases import rc_grid
+
+    a = 0.05
+    coefficients = np.zeros(len(armax.TERMS))
+    coefficients[0] = a
+    model = ArxModel(20, coefficients)
+    grid = rc_grid(days=6)
+    samples = multistep.rollout_samples(grid, 20, model.schema, 72)
+    rows = np.arange(0, samples.size, 50)
+    response = stability.perturbation_response(model, samples, rows, delta_k=5.0)
+    k = np.arange(1, 73)
+    expected = np.broadcast_to(5.0 * (1 - a) ** k[None, :], response.gap_k.shape)
+    np.testing.assert_allclose(response.gap_k, expected, rtol=1e-9)
+    steps = int(np.ceil(np.log(0.5) / np.log(1 - a)))  # first step at or below half
+    np.testing.assert_allclose(response.halving_h, steps / 3.0, rtol=1e-12)
+    one = multistep.rollout_samples(grid, 20, model.schema, 1)
+    radii = stability.spectral_radii(model, one, rows)
+    np.testing.assert_allclose(radii, 1 - a, rtol=1e-9)

@@ -58,6 +58,10 @@ LEAK_FORMS: tuple[str, ...] = ("picnn-leak", "picnn-stable", "picnn-mass")
 #: about 25 s on one core; batches of 64 at lr 3e-3 take four times as long for the same error)
 ROLLOUT_BATCH_SIZE = 256
 ROLLOUT_LR = 1e-2
+#: rollout training takes at least this many Adam steps: with a week of data (500 windows, two
+#: batches) Table 1's 20 epochs would be 40 steps, far from converged; on a year 20 epochs are
+#: already about 1,500 steps, so this only adds epochs where data are scarce
+MIN_ROLLOUT_OPTIMISER_STEPS = 1500
 
 
 def form_name(arch: str, variant: str) -> str:
@@ -177,12 +181,17 @@ def fit_members(
     _check_rows(rows, name, step_minutes)
     x1, t1 = rollouts.first_step()
     scalings = [training.scaling_of(x1[r], t1[r]) for r in rows]
+    batch_size = ROLLOUT_BATCH_SIZE if s.batch_size is None else s.batch_size
+    if s.epochs is None:
+        batches = -(-max(r.size for r in rows) // batch_size)
+        epochs = max(architecture.epochs, -(-MIN_ROLLOUT_OPTIMISER_STEPS // batches))
+        architecture = dataclasses.replace(architecture, epochs=epochs)
     fit = multistep.train_rollout_ensemble(
         architecture,
         rollouts,
         rows,
         lr=ROLLOUT_LR if s.lr is None else s.lr,
-        batch_size=ROLLOUT_BATCH_SIZE if s.batch_size is None else s.batch_size,
+        batch_size=batch_size,
         seed=s.seed,
         scalings=scalings,
         progress=progress,
