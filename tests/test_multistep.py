@@ -126,3 +126,12 @@ def test_the_stable_forms_learn_the_rc_room_over_six_hours(name: str) -> None:
         persistence,
     )
     assert result.model.stable_by_construction
+
+
+def test_the_paper_forms_train_on_rollouts_too() -> None:
+    grid = rc_grid(days=8)
+    train, val = training.time_split(len(grid), 0.25)
+    settings = forms.FitSettings(epochs=1, rollout_steps=3, hidden=(4,))
+    result = forms.train_model("picnn-mpc", grid, 20, train, settings, validation_mask=val)
+    assert result.rollout_steps == 3 and result.model.schema.name == "paper"
+    assert result.metrics["1h"] is not None and not result.model.stable_by_construction
