@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from models.icnn.features import BaseGrid
+from models.timebase import BASE_PERIOD_S
 
 START_S = 1735689600  # 2025-01-01T00:00:00Z
 DAY = 72  # base periods per day
@@ -43,3 +46,22 @@ def rc_grid(days: int = 40, seed: int = 0, noise_k: float = 0.005) -> BaseGrid:
             + rng.normal(0, noise_k)
         )
     return BaseGrid(START_S, room, d["neighbor"], d["ambient"], d["solar"], d["heat"])
+
+
+def measurement_csv(grid: BaseGrid, path: Path) -> Path:
+    """The grid as a 20-minute measurement table (row k ends at t_k)."""
+    lines = [",".join(("timestamp", *ft_columns()))]
+    for k in range(1, len(grid)):
+        stamp = str(np.datetime64(int(grid.start_s + k * BASE_PERIOD_S), "s")) + "Z"
+        lines.append(
+            f"{stamp},{grid.room_temperature_c[k]:.17g},{grid.neighbor_temperature_c[k]:.17g},"
+            f"{grid.ambient_temperature_c[k]:.17g},{grid.solar_irradiance_w_m2[k - 1]:.17g},"
+            f"{grid.heat_energy_kwh[k - 1]:.17g}"
+        )
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path
+
+
+def ft_columns() -> tuple[str, ...]:
+    return ("room_temperature", "neighbor_temperature", "ambient_temperature",
+            "solar_irradiance", "heat_energy")  # fmt: skip

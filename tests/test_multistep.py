@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -11,7 +14,7 @@ from models.icnn import features as ft
 from models.icnn import torch_icnn as icnn
 from models.icnn.schema import LEVELS, PAPER, levels_mass
 
-from rc_cases import rc_grid
+from rc_cases import measurement_csv, rc_grid
 
 
 @pytest.fixture(autouse=True)
@@ -135,3 +138,29 @@ def test_the_paper_forms_train_on_rollouts_too() -> None:
     result = forms.train_model("picnn-mpc", grid, 20, train, settings, validation_mask=val)
     assert result.rollout_steps == 3 and result.model.schema.name == "paper"
     assert result.metrics["1h"] is not None and not result.model.stable_by_construction
+
+
+@pytest.mark.parametrize(
+    ("arch", "variant"), [("armax", None), ("picnn", "mass"), ("picnn", "stable")]
+)
+def test_train_command_takes_the_new_forms(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], arch: str, variant: str | None
+) -> None:
+    from models.icnn import artifact
+    from service import cli
+
+    data = measurement_csv(rc_grid(days=8), tmp_path / "m.csv")
+    out = tmp_path / "model.json"
+    argv = ["train", "--data", str(data), "--arch", arch, "--step-minutes", "20"]
+    argv += ["--out", str(out), "--epochs", "1", "--hidden", "3", "--rollout-steps", "2"]
+    if variant:
+        argv += ["--variant", variant]
+    assert cli.main(argv) == 0
+    summary = json.loads(capsys.readouterr().out)
+    loaded = artifact.load(out).icnn
+    assert loaded.name == summary["network"] and loaded.stable_by_construction
+    assert {"1h", "6h", "24h", "train_one_step"} <= set(summary["metrics_k2"])
+    # a variant that belongs to another arch is one line and status 2
+    bad = ["train", "--data", str(data), "--arch", "ficnn", "--variant", "mass"]
+    assert cli.main([*bad, "--step-minutes", "20", "--out", str(out)]) == 2
+    assert "ficnn" in capsys.readouterr().err

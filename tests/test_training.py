@@ -13,10 +13,9 @@ from models.icnn import artifact, crossval, training
 from models.icnn import features as ft
 from models.icnn import torch_icnn as icnn
 from models.icnn.features import BaseGrid
-from models.timebase import BASE_PERIOD_S
 from service import cli
 
-from rc_cases import DAY, START_S, disturbances, rc_grid
+from rc_cases import DAY, START_S, disturbances, measurement_csv, rc_grid
 
 
 @pytest.fixture(autouse=True)
@@ -157,25 +156,6 @@ def test_calendar_month_folds_and_equal_length_fallback() -> None:
     assert folds.kind == "equal-length" and len(folds.labels) == 12
     sizes = np.bincount(folds.fold_of[folds.fold_of >= 0])
     assert sizes.max() - sizes.min() <= 1
-
-
-def measurement_csv(grid: BaseGrid, path: Path) -> Path:
-    """The grid as a 20-minute measurement table (row k ends at t_k)."""
-    lines = [",".join(("timestamp", *ft_columns()))]
-    for k in range(1, len(grid)):
-        stamp = str(np.datetime64(int(grid.start_s + k * BASE_PERIOD_S), "s")) + "Z"
-        lines.append(
-            f"{stamp},{grid.room_temperature_c[k]:.17g},{grid.neighbor_temperature_c[k]:.17g},"
-            f"{grid.ambient_temperature_c[k]:.17g},{grid.solar_irradiance_w_m2[k - 1]:.17g},"
-            f"{grid.heat_energy_kwh[k - 1]:.17g}"
-        )
-    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
-    return path
-
-
-def ft_columns() -> tuple[str, ...]:
-    return ("room_temperature", "neighbor_temperature", "ambient_temperature",
-            "solar_irradiance", "heat_energy")  # fmt: skip
 
 
 def test_cross_validate_shapes_its_result() -> None:
