@@ -208,3 +208,48 @@ def test_horizon_needs_short_steps_before_long_ones() -> None:
         rollout.Horizon.from_segments([(m180, 1), (m20, 3)])
     h = rollout.Horizon.from_segments([(m20, 3), (m180, 2)])
     assert h.forecast_periods == 3 + 18 and h.history_periods == 27 - 3
+
+
+def test_rollout_equals_the_affine_expressions_evaluated() -> None:
+    """The numeric rollout and the MPC's affine feature expressions are one model."""
+    rng = np.random.default_rng(6)
+    grid = random_grid(rng, 600)
+    m20, m180 = model("picnn", 20, rng), model("picnn", 180, rng)
+    horizon = rollout.Horizon.from_segments([(m20, 6), (m180, 3)])
+    starts = rollout.valid_starts(grid, horizon)[:25]
+    window = rollout.RolloutWindow.from_grid(grid, horizon, starts)
+    heat = -np.abs(rng.normal(0.2, 0.2, (starts.size, horizon.n_steps)))
+    result = rollout.rollout(horizon, window, heat)
+    expr = rollout.feature_expressions(horizon, window)
+    n = horizon.n_steps
+    delta = np.zeros((starts.size, n))
+    for s, step in enumerate(horizon.steps):
+        e = expr[:, s]
+        x = e[..., 0] + np.einsum("bfr,br->bf", e[..., 1 : 1 + n], delta)
+        x += np.einsum("bfr,br->bf", e[..., 1 + n :], heat)
+        delta[:, s] = step.model.predict(x)
+    np.testing.assert_allclose(result.delta_k, delta, rtol=1e-12, atol=1e-12)
+
+
+def test_long_rollouts_need_memory_linear_in_the_steps() -> None:
+    """1000 rollouts of 504 steps (a week of 20 minutes): once 41.7 GiB, now a few MB."""
+    import tracemalloc
+
+    rng = np.random.default_rng(7)
+    steps, batch = 504, 1000
+    grid = random_grid(rng, steps + 10)
+    horizon = rollout.Horizon.from_segments([(model("picnn", 20, rng), steps)])
+    starts = np.full(batch, horizon.history_periods)
+    window = rollout.RolloutWindow.from_grid(grid, horizon, starts)
+    heat = np.zeros((batch, steps))
+    tracemalloc.start()
+    try:
+        result = rollout.rollout(horizon, window, heat)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert result.room_temperature_c.shape == (batch, steps)
+    assert np.all(np.isfinite(result.room_temperature_c))
+    assert peak < 64 * 2**20, f"peak {peak / 2**20:.0f} MiB"
+    with pytest.raises(ValueError, match="use rollout"):
+        rollout.feature_expressions(horizon, window)

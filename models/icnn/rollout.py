@@ -163,18 +163,33 @@ class RolloutWindow:
         )
 
 
+#: Largest array ``feature_expressions`` builds, bytes; beyond it the caller gets a clear error.
+MAX_EXPRESSION_BYTES = 1 << 30
+
+
 def feature_expressions(horizon: Horizon, window: RolloutWindow) -> Array:
     """Features of every step as affine expressions; shape (B, S, 11, 1 + 2 S).
 
     Basis columns: 0 is the constant, ``1 + r`` the predicted change dT_r of step r (K),
     ``1 + S + r`` the heat q_r delivered in step r (kWh). Step s depends on dT_r only for r < s,
     and every coefficient on a convex feature is non-negative.
+
+    The array grows as B * S^2: it is meant for the MPC's short horizons. Numeric rollouts of
+    any length go through ``rollout``, which needs memory linear in S. Raises ValueError when the
+    array would exceed MAX_EXPRESSION_BYTES.
     """
     window.check(horizon)
     n_steps = horizon.n_steps
     k = 1 + 2 * n_steps
-    h = horizon.history_periods
     b = window.batch
+    size = b * n_steps * ft.N_FEATURES * k * 8
+    if size > MAX_EXPRESSION_BYTES:
+        raise ValueError(
+            f"feature expressions of {b} rollouts over {n_steps} steps need {size / 2**30:.1f} "
+            f"GiB (B * S^2 growth), above {MAX_EXPRESSION_BYTES / 2**30:.0f} GiB; use rollout() "
+            "for numeric predictions, or fewer steps or rollouts"
+        )
+    h = horizon.history_periods
     temp_at: dict[int, Array] = {}
     for j in range(-h, 1):
         e = np.zeros((b, k))
@@ -184,29 +199,39 @@ def feature_expressions(horizon: Horizon, window: RolloutWindow) -> Array:
     room_minus_neighbor[:, 0] = window.room_history_c[:, h] - window.neighbor_c
     out = np.zeros((b, n_steps, ft.N_FEATURES, k))
     for s, step in enumerate(horizon.steps):
-        j, m = step.start_period, step.periods
-        temps = np.stack([temp_at[j - i * m] for i in range(4)], axis=1)
-        solar = np.stack(
-            [
-                window.solar_w_m2[:, h + j - i * m : h + j - (i - 1) * m].mean(axis=1)
-                for i in range(3)
-            ],
-            axis=-1,
-        )
         heat = np.zeros((b, k))
         heat[:, 1 + n_steps + s] = 1.0
-        out[:, s] = ft.feature_expressions(
-            time_s=(window.start_s + j * BASE_PERIOD_S).astype(np.float64),
-            temperature=temps,
-            ambient_c=window.ambient_c[:, h + j],
-            solar_w_m2=solar,
-            room_minus_neighbor=room_minus_neighbor,
-            heat_energy=heat,
-        )
-        end = temp_at[j].copy()
+        out[:, s] = _step_features(window, h, step, temp_at, room_minus_neighbor, heat)
+        end = temp_at[step.start_period].copy()
         end[:, 1 + s] += 1.0
         temp_at[step.end_period] = end
     return out
+
+
+def _step_features(
+    window: RolloutWindow,
+    h: int,
+    step: HorizonStep,
+    temp_at: dict[int, Array],
+    room_minus_neighbor: Array,
+    heat: Array,
+) -> Array:
+    """Features (B, 11, K) of one step from room temperatures at base periods (each (B, K))."""
+    j, m = step.start_period, step.periods
+    temps = np.stack([temp_at[j - i * m] for i in range(4)], axis=1)
+    solar = np.stack(
+        [window.solar_w_m2[:, h + j - i * m : h + j - (i - 1) * m].mean(axis=1) for i in range(3)],
+        axis=-1,
+    )
+    features: Array = ft.feature_expressions(
+        time_s=(window.start_s + j * BASE_PERIOD_S).astype(np.float64),
+        temperature=temps,
+        ambient_c=window.ambient_c[:, h + j],
+        solar_w_m2=solar,
+        room_minus_neighbor=room_minus_neighbor,
+        heat_energy=heat,
+    )
+    return features
 
 
 @dataclass(frozen=True)
@@ -235,17 +260,16 @@ def rollout(horizon: Horizon, window: RolloutWindow, heat_energy_kwh: Array) -> 
         raise ValueError(
             f"heat_energy_kwh: expected shape {(window.batch, horizon.n_steps)}, got {q.shape}"
         )
-    expr = feature_expressions(horizon, window)
+    # Numerically, step by step: memory O(B * S), not the O(B * S^2) of feature_expressions.
     n_steps = horizon.n_steps
+    h = horizon.history_periods
+    temp_at = {j: window.room_history_c[:, h + j, None] for j in range(-h, 1)}
+    room_minus_neighbor = (window.room_history_c[:, h] - window.neighbor_c)[:, None]
     delta = np.zeros((window.batch, n_steps))
     for s, step in enumerate(horizon.steps):
-        e = expr[:, s]
-        x = (
-            e[..., 0]
-            + np.einsum("bfr,br->bf", e[..., 1 : 1 + n_steps], delta)
-            + np.einsum("bfr,br->bf", e[..., 1 + n_steps :], q)
-        )
+        x = _step_features(window, h, step, temp_at, room_minus_neighbor, q[:, s, None])[..., 0]
         delta[:, s] = step.model.predict(x)
+        temp_at[step.end_period] = temp_at[step.start_period] + delta[:, s, None]
     temperature = window.room_history_c[:, -1:] + np.cumsum(delta, axis=1)
     return RolloutResult(
         room_temperature_c=temperature,
