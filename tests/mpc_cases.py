@@ -94,3 +94,54 @@ def simulated_table(path: Path, start: str, days: int, seed: int) -> Path:
     argv = ["simulate-data", "--out", str(path), "--start", start, "--days", str(days)]
     assert main([*argv, "--seed", str(seed), "--resolution-minutes", "20"]) == 0
     return path
+
+
+def problem_document(problem: MPCProblem) -> dict[str, object]:
+    """An MPC problem as JSON-able data: its networks (artifact documents), state and band."""
+    from dataclasses import asdict
+
+    from models.icnn.artifact import to_document
+
+    networks: dict[str, object] = {}
+    for step in problem.horizon.steps:
+        networks.setdefault(str(step.model.step_minutes), to_document(step.model))
+    w = problem.window
+    return {
+        "networks": networks,
+        "steps": [step.model.step_minutes for step in problem.horizon.steps],
+        "window": {
+            "start_s": w.start_s.tolist(),
+            "room_history_c": w.room_history_c.tolist(),
+            "neighbor_c": w.neighbor_c.tolist(),
+            "ambient_c": w.ambient_c.tolist(),
+            "solar_w_m2": w.solar_w_m2.tolist(),
+        },
+        "lower_c": problem.lower_c.tolist(),
+        "upper_c": problem.upper_c.tolist(),
+        "settings": asdict(problem.settings),
+    }
+
+
+def problem_from_document(doc: dict) -> MPCProblem:  # type: ignore[type-arg]
+    """The problem ``problem_document`` wrote."""
+    import itertools
+
+    from models.icnn.artifact import from_document
+
+    nets = {int(k): from_document(v)[0] for k, v in doc["networks"].items()}
+    segments = [(nets[m], len(list(g))) for m, g in itertools.groupby(doc["steps"])]
+    w = doc["window"]
+    win = RolloutWindow(
+        start_s=np.array(w["start_s"], dtype=np.int64),
+        room_history_c=np.array(w["room_history_c"]),
+        neighbor_c=np.array(w["neighbor_c"]),
+        ambient_c=np.array(w["ambient_c"]),
+        solar_w_m2=np.array(w["solar_w_m2"]),
+    )
+    return MPCProblem(
+        Horizon.from_segments(segments),
+        win,
+        np.array(doc["lower_c"]),
+        np.array(doc["upper_c"]),
+        MPCSettings(**doc["settings"]),
+    )

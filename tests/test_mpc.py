@@ -16,7 +16,7 @@ from mpc_cases import T0_S, banded_problem, horizon, random_network, simulated_t
 
 COOLING = MPCSettings(mode="cooling", time_limit_s=30.0)
 HEATING = MPCSettings(mode="heating", time_limit_s=30.0)
-EXACT = ("clarabel",)
+EXACT = ("daqp", "clarabel")
 
 
 def grid_search(problem: MPCProblem, points: int) -> tuple[float, float, np.ndarray]:
@@ -92,21 +92,24 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize("solver", EXACT)
 @pytest.mark.parametrize(("arch", "settings", "bounds", "n20"), CASES)
-def test_exact_solver_matches_dense_grid_search(solver, arch, settings, bounds, n20) -> None:
+def test_exact_solver_matches_dense_grid_search(arch, settings, bounds, n20) -> None:
     for seed in range(3):
         problem, _, _ = small_problem(arch, settings, seed, n20, **bounds)
-        sol = solve(problem, solver)
-        check_plan(problem, sol)
         best, tolerance, _ = grid_search(problem, 301 if n20 == 2 else 61)
         scale = 1e-9 * max(1.0, abs(best))
-        # Within the grid's resolution of the best grid point ...
-        assert abs(best - sol.cost) <= tolerance + scale, (sol.cost, best, tolerance)
-        if sol.status == SolveStatus.OPTIMAL:
-            # ... and, where the solver certifies global optimality (no lower bound active), at
-            # least as good as every grid point.
+        for solver in EXACT:
+            sol = solve(problem, solver)
+            check_plan(problem, sol)
+            # Proven optimal, lower bounds included ...
+            assert sol.status == SolveStatus.OPTIMAL, sol.message
+            cert = sol.certificate
+            assert cert is not None and cert.gap <= 1e-6 * abs(sol.cost) + 1e-9
+            # ... within the grid's resolution of the best grid point, at least as good as
+            # every grid point, and the proven bound is below every one of them.
+            assert abs(best - sol.cost) <= tolerance + scale, (sol.cost, best, tolerance)
             assert sol.cost <= best + scale, (sol.cost, best)
+            assert cert.lower_bound <= best + scale
 
 
 @pytest.mark.parametrize("arch", ["picnn", "ficnn"])

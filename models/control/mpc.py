@@ -218,8 +218,8 @@ class MPCProblem:
 class SolveStatus(StrEnum):
     """One status set for every solver."""
 
-    OPTIMAL = "optimal"  # globally optimal, with a certificate
-    FEASIBLE = "feasible"  # a feasible plan from a local method (COBYLA, sequential convex)
+    OPTIMAL = "optimal"  # globally optimal, proven by the certificate within its tolerance
+    FEASIBLE = "feasible"  # a plan without such a proof (COBYLA; an exact solver: see its gap)
     TIME_LIMIT = "time_limit"  # stopped at the time limit; a plan is returned if one was found
     INFEASIBLE = "infeasible"
     ERROR = "error"
@@ -227,18 +227,40 @@ class SolveStatus(StrEnum):
 
 @dataclass(frozen=True)
 class Certificate:
-    """Optimality evidence of a convex subproblem, in the problem's own scaling.
+    """The evidence behind a status, computed by the solver itself from the unscaled problem.
 
-    primal_objective : objective of the quadratic program at the returned point (the relaxed cost)
-    duality_gap : primal minus dual objective of the quadratic program (>= 0 up to rounding)
-    primal_residual : largest constraint violation of the quadratic program
-    dual_residual : infinity norm of the stationarity residual P x + q + A^T y
+    lower_bound : a proven lower bound on the optimal cost of the MPC problem
+    gap : the returned plan's cost minus lower_bound (>= 0 up to rounding); the status is
+        OPTIMAL only when it is within the solver's stated tolerance
+    method : how the bound was proven ("no heat, monotone rollout", "epigraph QP",
+        "branch and bound")
+    nodes : relaxations solved to prove it (0 for the monotone argument)
+    primal_objective : objective of the root relaxation (the epigraph QP over the whole input
+        box) at the backend's point
+    duality_gap : primal_objective minus the certified bound of that QP
+    primal_residual : largest constraint or bound violation of the backend's point in that QP
+    dual_residual : infinity norm of its stationarity residual P x + q + A^T y + y_bounds: how far
+        the backend's multipliers are from exact (the bound is valid regardless)
+
+    The four QP fields are NaN where no QP was solved, and zero for the monotone argument.
     """
 
     primal_objective: float
     duality_gap: float
     primal_residual: float
     dual_residual: float
+    lower_bound: float = float("nan")
+    gap: float = float("nan")
+    method: str = ""
+    nodes: int = 0
+
+    @property
+    def relative_gap(self) -> float:
+        """gap relative to the plan's cost (lower_bound + gap); 0 when there is no gap."""
+        if not self.gap > 0.0:
+            return 0.0
+        cost = abs(self.lower_bound + self.gap)
+        return self.gap / cost if cost > 0.0 else float("inf")
 
 
 @dataclass(frozen=True)

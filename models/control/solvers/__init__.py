@@ -3,19 +3,31 @@
 =============  ==========================================================================
 name           method
 =============  ==========================================================================
-``clarabel``   epigraph QP (exact for upper bounds, with a duality-gap certificate) solved by
-               Clarabel; lower bounds by the convex-concave procedure. The default.
-``osqp``       the same, solved by OSQP (first order, polished)
+``daqp``       the exact solver (``exact``): proven trivial optima, the epigraph QP, branch
+               and bound for lower bounds; QPs by DAQP, refined by Clarabel where DAQP's
+               answer does not certify
+``clarabel``   the same, QPs by Clarabel, refined by DAQP
+``osqp``       the same, QPs by OSQP, refined by Clarabel
 ``cobyla``     the paper's derivative-free local method, the baseline
 =============  ==========================================================================
 
-Every solver returns an immutable ``MPCSolution`` and never raises: a failure is a status.
+Every solver returns an immutable ``MPCSolution`` and never raises: a failure is a status. The
+exact solvers differ only in which backend solves their QPs first: whether a QP's answer counts is
+decided by the project's own certificate (``qp.dual_bound``), never by a backend's status.
 
-Backends were chosen by measurement (``icnn-mpc bench-solver``). Clarabel solves the scaled
-epigraph QP to a duality gap near 1e-10 in a few milliseconds. OSQP reaches the same optima
-after polishing but needs thousands of iterations on some instances. HiGHS's QP solver was tried
-and dropped: on these problems it stopped at objectives up to 10 % above the optimum and failed
-on some of the subproblems of the lower-bound iterations.
+Why Clarabel runs with its equilibration switched off. Clarabel rescales the rows and columns of
+its KKT system (Ruiz equilibration, factors up to 1e4) and applies its stopping tolerances to the
+rescaled problem. Where the rows are already scaled by the caller (the earlier epigraph QP scaled
+rows by their largest coefficient and auxiliaries by their range), the two scalings compound, and
+"Solved" at 1e-9 in Clarabel's norms meant primal residuals of 1e-6 and dual residuals of 1e-3 in
+ours: a duality gap near zero at the wrong point, the false certificate that led to this design.
+No tolerance or regularisation setting fixes that for every problem (each fixed one case and broke
+another). The QPs here are left in their natural units, Clarabel's tolerances then refer to them
+directly (measured on the branch-and-bound QPs: certified gaps of 1e-10 relative without
+equilibration, 1e-7 with it), and every answer is checked by the dual bound whatever the settings.
+DAQP (a dual active-set method) is fast on these small dense QPs but needs proximal iterations for
+the auxiliaries' zero Hessian; where those stop early its bound does not certify and Clarabel
+refines the node. HiGHS's QP solver was tried and dropped (bounds 1e-6 loose, solve errors).
 """
 
 from __future__ import annotations
@@ -24,15 +36,35 @@ from collections.abc import Callable
 
 from models.control.mpc import MPCProblem, MPCSolution, SolveStatus, no_plan
 from models.control.solvers.cobyla import solve_cobyla
-from models.control.solvers.epigraph import solve_exact
+from models.control.solvers.exact import solve_exact
+from models.control.solvers.qp import QPBackend
 from models.control.solvers.qp_clarabel import ClarabelBackend
+from models.control.solvers.qp_daqp import DaqpBackend
 from models.control.solvers.qp_osqp import OsqpBackend
 
 DEFAULT_SOLVER = "clarabel"
 
+
+def _chain(name: str) -> tuple[QPBackend, ...]:
+    """The backends of an exact solver: its own first, then the one that refines it."""
+    clarabel = ClarabelBackend(equilibrate=False)
+    chains: dict[str, tuple[QPBackend, ...]] = {
+        "daqp": (DaqpBackend(), clarabel),
+        "clarabel": (clarabel, DaqpBackend()),
+        "osqp": (OsqpBackend(), clarabel),
+    }
+    return chains[name]
+
+
+def _exact(name: str) -> Callable[[MPCProblem], MPCSolution]:
+    return lambda problem: solve_exact(problem, _chain(name), name)
+
+
+#: Solvers that need "mpc" networks (convex and monotone along rollouts).
+EXACT_SOLVERS = frozenset({"daqp", "clarabel", "osqp"})
+
 SOLVERS: dict[str, Callable[[MPCProblem], MPCSolution]] = {
-    "clarabel": lambda p: solve_exact(p, ClarabelBackend(), "clarabel"),
-    "osqp": lambda p: solve_exact(p, OsqpBackend(), "osqp"),
+    **{name: _exact(name) for name in sorted(EXACT_SOLVERS)},
     "cobyla": solve_cobyla,
 }
 

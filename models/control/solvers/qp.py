@@ -1,10 +1,28 @@
-"""A convex quadratic program in one standard form, and the interface of its backends.
+"""A convex quadratic program in one standard form, its backends' interface, and its proofs.
 
-    minimise 1/2 x^T P x + q^T x   subject to   lower <= A x <= upper,   lb <= x <= ub
+    minimise 1/2 x^T diag(p_diag) x + q^T x   subject to   lower <= A x <= upper,  lb <= x <= ub
 
-Every backend takes a ``QP`` and returns a ``QPResult`` whose dual ``y`` (rows) and ``y_bounds``
-(variable bounds) follow one sign convention: positive where an upper bound is active, negative
-where a lower bound is. The certificate is then computed here, the same way for every backend.
+Every QP of the exact solver has a diagonal Hessian (the cost is separable in inputs and slacks,
+and the auxiliary variables do not enter it). Data are dense: the programs have a few tens to a
+few hundred variables. Every backend returns a ``QPResult`` whose dual ``y`` (rows) and
+``y_bounds`` (variable bounds) follow one sign convention: positive where an upper bound is
+active, negative where a lower bound is.
+
+What a backend says is not a proof. ``dual_bound`` turns *any* multipliers into a valid lower
+bound on the QP's optimal value, so that optimality is decided here, the same way for every
+backend, from the unscaled data:
+
+* dual feasibility by construction: a multiplier is kept only with the sign its bound allows
+  (a positive one on a finite upper bound, a negative one on a finite lower bound);
+* stationarity is not assumed: the Lagrangian is minimised exactly over the variable box, which
+  is cheap because the Hessian is diagonal. A stationarity residual r therefore costs at most
+  ``sum |r_i| * width_i`` of bound instead of invalidating it;
+* weak duality then gives ``dual_bound(y) <= f(x*)`` for the exact optimum x*, whatever the
+  accuracy of the backend (up to floating-point rounding of one pass over the data).
+
+Only a variable without a Hessian term and with an infinite bound on the side its Lagrangian
+coefficient pushes it to can make the bound ``-inf``; the exact solver gives every auxiliary
+variable finite bounds.
 """
 
 from __future__ import annotations
@@ -13,21 +31,27 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
-import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from models.control.mpc import Certificate, SolveStatus
+from models.control.mpc import SolveStatus
 
 Array = NDArray[np.float64]
 
 
 @dataclass(frozen=True)
 class QP:
-    """Data of a convex QP; infinite entries of lower, upper, lb, ub mean no bound. P is PSD."""
+    """Data of a convex QP (see the module docstring); infinite bounds mean no bound.
 
-    P: sp.csc_matrix
+    p_diag : shape (n,), the diagonal of the Hessian, >= 0
+    q : shape (n,)
+    A : shape (m, n), dense
+    lower, upper : shape (m,)
+    lb, ub : shape (n,)
+    """
+
+    p_diag: Array
     q: Array
-    A: sp.csc_matrix
+    A: Array
     lower: Array
     upper: Array
     lb: Array
@@ -37,8 +61,12 @@ class QP:
     def n(self) -> int:
         return int(self.q.shape[0])
 
+    @property
+    def m(self) -> int:
+        return int(self.A.shape[0])
+
     def objective(self, x: Array) -> float:
-        return float(0.5 * x @ (self.P @ x) + self.q @ x)
+        return float(0.5 * np.sum(self.p_diag * x * x) + self.q @ x)
 
 
 @dataclass(frozen=True)
@@ -54,35 +82,60 @@ class QPResult:
 class QPBackend(Protocol):
     name: str
 
-    def solve(self, qp: QP, time_limit_s: float) -> QPResult: ...
+    def solve(self, qp: QP, time_limit_s: float, warm: QPResult | None = None) -> QPResult: ...
 
 
-def certificate(qp: QP, result: QPResult) -> Certificate:
-    """Duality gap and KKT residuals of ``result`` for ``qp``, scale of the objective."""
-    x, y, yb = result.x, result.y, result.y_bounds
+def _sign_feasible(y: Array, low: Array, high: Array) -> Array:
+    """Keep a positive multiplier only on a finite upper bound, a negative one on a finite lower."""
+    y = np.nan_to_num(np.asarray(y, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    return np.where(y > 0, np.where(np.isfinite(high), y, 0.0), np.where(np.isfinite(low), y, 0.0))
+
+
+def dual_bound(qp: QP, y: Array) -> float:
+    """A valid lower bound on the optimal value of ``qp`` from row multipliers ``y`` (m,).
+
+    ``D(y) = min over lb <= x <= ub of 1/2 x'Px + q'x + sum_i y_i (a_i x - b_i(y_i))`` with
+    ``b_i = upper_i`` for y_i > 0 and ``lower_i`` for y_i < 0, after the sign projection. For any
+    feasible x every added term is <= 0, so D(y) <= f(x) <= f at the optimum.
+    """
+    yy = _sign_feasible(y, qp.lower, qp.upper)
+    rhs = np.where(yy > 0, qp.upper, np.where(yy < 0, qp.lower, 0.0))
+    c = qp.q + qp.A.T @ yy
+    x = _box_minimiser(qp.p_diag, c, qp.lb, qp.ub)
+    if x is None:
+        return -np.inf
+    return float(0.5 * np.sum(qp.p_diag * x * x) + c @ x - yy @ rhs)
+
+
+def _box_minimiser(p_diag: Array, c: Array, lb: Array, ub: Array) -> Array | None:
+    """argmin of 1/2 p x^2 + c x over [lb, ub] per coordinate; None if unbounded below."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        curved = np.clip(-c / p_diag, lb, ub)
+    flat = np.where(c > 0, lb, np.where(c < 0, ub, np.where(np.isfinite(lb), lb, ub)))
+    flat = np.where(c == 0, np.clip(0.0, lb, ub), flat)
+    x = np.where(p_diag > 0, curved, flat)
+    if not np.all(np.isfinite(x)):
+        return None
+    return x
+
+
+def residuals(qp: QP, x: Array) -> tuple[float, float]:
+    """(largest constraint violation of x, largest violation of a variable bound), unscaled."""
     ax = qp.A @ x
-    primal = max(
-        float(np.max(np.maximum(ax - qp.upper, 0.0), initial=0.0)),
-        float(np.max(np.maximum(qp.lower - ax, 0.0), initial=0.0)),
-        float(np.max(np.maximum(x - qp.ub, 0.0), initial=0.0)),
-        float(np.max(np.maximum(qp.lb - x, 0.0), initial=0.0)),
+    rows = max(
+        float(np.max(ax - qp.upper, initial=0.0)),
+        float(np.max(qp.lower - ax, initial=0.0)),
     )
-    px = qp.P @ x
-    dual = float(np.max(np.abs(px + qp.q + qp.A.T @ y + yb), initial=0.0))
+    box = max(float(np.max(x - qp.ub, initial=0.0)), float(np.max(qp.lb - x, initial=0.0)))
+    return rows, box
 
-    def support(y_part: Array, low: Array, high: Array) -> float:
-        # sum of u_i y_i over y_i > 0 and l_i y_i over y_i < 0; an infinite bound with a
-        # non-zero multiplier would make the dual -inf: count it as zero multiplier.
-        pos = np.where(np.isfinite(high), high, 0.0) * np.maximum(y_part, 0.0)
-        neg = np.where(np.isfinite(low), low, 0.0) * np.minimum(y_part, 0.0)
-        return float(np.sum(pos) + np.sum(neg))
 
-    primal_obj = qp.objective(x)
-    dual_obj = -0.5 * float(x @ px) - support(y, qp.lower, qp.upper) - support(yb, qp.lb, qp.ub)
-    return Certificate(
-        primal_objective=primal_obj,
-        duality_gap=primal_obj - dual_obj,
-        primal_residual=primal,
-        dual_residual=dual,
-    )
+def stationarity_residual(qp: QP, result: QPResult) -> float:
+    """Infinity norm of P x + q + A'y + y_bounds: how far the backend's duals are from exact."""
+    r = qp.p_diag * result.x + qp.q + qp.A.T @ result.y + result.y_bounds
+    return float(np.max(np.abs(r), initial=0.0))
 
+
+def infinite_to(value: float, array: Array) -> Array:
+    """``array`` with its infinite entries replaced by +-value (for backends with a finite inf)."""
+    return np.clip(array, -value, value)

@@ -12,14 +12,21 @@ from models.control.solvers.qp import QP, QPResult
 class ClarabelBackend:
     name = "clarabel"
 
-    def __init__(self, tolerance: float = 1e-10) -> None:
+    def __init__(
+        self,
+        tolerance: float = 1e-10,
+        regularization: float = 1e-8,
+        equilibrate: bool = True,
+    ) -> None:
         self.tolerance = tolerance
+        self.regularization = regularization
+        self.equilibrate = equilibrate
 
-    def solve(self, qp: QP, time_limit_s: float) -> QPResult:
+    def solve(self, qp: QP, time_limit_s: float, warm: QPResult | None = None) -> QPResult:
         import clarabel
 
         n = qp.n
-        eye = sp.identity(n, format="csc")
+        eye = np.eye(n)
         # Every finite one-sided bound becomes a row of G x + s = h, s >= 0.
         blocks = [
             (qp.A, qp.upper, 1.0),
@@ -33,7 +40,7 @@ class ClarabelBackend:
             keep.append(finite)
             g_parts.append(sign * mat[finite])
             h_parts.append(sign * bound[finite])
-        g = sp.vstack(g_parts, format="csc")
+        g = sp.csc_matrix(np.vstack(g_parts))
         h = np.concatenate(h_parts)
         settings = clarabel.DefaultSettings()
         settings.verbose = False
@@ -41,12 +48,11 @@ class ClarabelBackend:
         settings.tol_gap_abs = settings.tol_gap_rel = self.tolerance
         settings.tol_feas = self.tolerance
         settings.tol_ktratio = 1e-8
-        # The default static regularisation (1e-8) of the KKT system biases the optimum by about
-        # 1e-6 relative here, where the Hessian is zero in every auxiliary variable; 1e-12 was
-        # measured to reach the optimum (agreeing with OSQP at 1e-12) on the same problems.
-        settings.static_regularization_constant = 1e-12
+        settings.static_regularization_constant = self.regularization
+        settings.equilibrate_enable = self.equilibrate
         solver = clarabel.DefaultSolver(
-            sp.triu(qp.P, format="csc"), qp.q, g, h, [clarabel.NonnegativeConeT(h.size)], settings
+            sp.csc_matrix(sp.diags(qp.p_diag)), qp.q, g, h, [clarabel.NonnegativeConeT(h.size)],
+            settings,
         )
         sol = solver.solve()
         z = np.asarray(sol.z)
@@ -73,5 +79,5 @@ class ClarabelBackend:
             y=parts[0] + parts[1],
             y_bounds=parts[2] + parts[3],
             iterations=int(sol.iterations),
-            message=status_name,
+            message=f"clarabel: {status_name}",
         )

@@ -6,7 +6,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from models.control.mpc import SolveStatus
-from models.control.solvers.qp import QP, QPResult
+from models.control.solvers.qp import QP, QPResult, infinite_to
 
 
 class OsqpBackend:
@@ -15,17 +15,17 @@ class OsqpBackend:
     def __init__(self, tolerance: float = 1e-9) -> None:
         self.tolerance = tolerance
 
-    def solve(self, qp: QP, time_limit_s: float) -> QPResult:
+    def solve(self, qp: QP, time_limit_s: float, warm: QPResult | None = None) -> QPResult:
         import osqp
 
         n = qp.n
-        a = sp.vstack([qp.A, sp.identity(n, format="csc")], format="csc")
+        a = sp.csc_matrix(np.vstack([qp.A, np.eye(n)]))
         big = 1e20  # OSQP's infinity
-        low = np.clip(np.concatenate([qp.lower, qp.lb]), -big, big)
-        high = np.clip(np.concatenate([qp.upper, qp.ub]), -big, big)
+        low = infinite_to(big, np.concatenate([qp.lower, qp.lb]))
+        high = infinite_to(big, np.concatenate([qp.upper, qp.ub]))
         solver = osqp.OSQP()
         solver.setup(
-            sp.triu(qp.P, format="csc"),
+            sp.csc_matrix(sp.diags(qp.p_diag)),
             qp.q,
             a,
             low,
@@ -37,6 +37,8 @@ class OsqpBackend:
             polishing=True,
             time_limit=float(time_limit_s),
         )
+        if warm is not None:
+            solver.warm_start(x=warm.x, y=np.concatenate([warm.y, warm.y_bounds]))
         res = solver.solve(raise_error=False)
         status_name = str(res.info.status)
         low_name = status_name.lower()
@@ -53,4 +55,4 @@ class OsqpBackend:
         y = np.asarray(res.y) if res.y is not None else np.zeros(a.shape[0])
         x = np.asarray(res.x) if res.x is not None else np.full(n, np.nan)
         m = qp.A.shape[0]
-        return QPResult(status, x, y[:m], y[m:], int(res.info.iter), status_name)
+        return QPResult(status, x, y[:m], y[m:], int(res.info.iter), f"osqp: {status_name}")

@@ -1,0 +1,320 @@
+"""A proven global optimum of the MPC problem: branch and bound over the input box.
+
+The lower comfort bounds make the problem non-convex (design note, fact 2), but the decision space
+is small (S inputs) and the rollout is monotone and piecewise affine. A node is a box of inputs,
+optionally with the signs of some unstable units fixed. Its bound is the optimal value of the
+epigraph relaxation (``epigraph.relax``), certified by ``qp.dual_bound`` whatever the backend's
+accuracy; every plan a relaxation returns is judged on the true rollout and offered to the
+incumbent. A node is discarded once its bound is within the tolerance of the incumbent's cost;
+the search ends when every node is, and the incumbent is then optimal to within
+
+    gap <= OPTIMALITY_GAP_REL * |cost| + OPTIMALITY_GAP_ABS.
+
+Before its relaxation, a box is narrowed by *probing*: along each input i the box is cut into
+slices, and a slice is dropped when a lower bound on every plan in it already reaches the
+incumbent's cost. The bound uses monotonicity only: on a slice ``u_i in [a, b]`` of the box,
+``T(u) <= T(hi with u_i = b)`` and ``T(u) >= T(lo with u_i = a)``, so the slack is at least
+``max(0, T_min - T(hi_i=b), T(lo_i=a) - T_max)``, and the input cost at least its smallest value
+on the slice. This is where the monotone bound ``T(u) <= T(u_box_max)`` does its work; it costs
+one batched rollout.
+
+Branching: while many units are unstable on a box the box is halved along its widest input
+(relative to the input range), which makes most units stable; once few are left, the unit whose
+hull gap costs the bound most is fixed to either side, which makes the relaxation exact once no
+unstable unit is left (a leaf is one QP on one linear piece of the rollout).
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from models.control.mpc import MPCProblem, SolveStatus
+from models.control.solvers import local_search
+from models.control.solvers.epigraph import Relaxation, relax
+from models.control.solvers.incumbent import Incumbent
+from models.control.solvers.qp import QPBackend, QPResult, dual_bound, residuals
+from models.control.solvers.relu_graph import ReluGraph
+
+Array = NDArray[np.float64]
+
+#: The proven optimality gap that earns the status "optimal": relative and absolute parts.
+OPTIMALITY_GAP_REL = 1e-6
+OPTIMALITY_GAP_ABS = 1e-9
+#: A node's QP counts as solved when its own duality gap is within this (relative, absolute):
+#: an order finer than the optimality gap, so that node bounds do not eat it.
+QP_GAP_REL = 1e-8
+QP_GAP_ABS = 1e-11
+#: The comfort band is narrowed by this in the QP a plan is taken from, K (an interior-point
+#: backend meets its constraints only to about its tolerance; the linear slack penalty would
+#: turn 1e-10 K over the bound into a visible cost).
+BAND_MARGIN_K = 1e-9
+#: Unit phase (fix a unit's sign) once a box holds at most this many unstable units, or at most
+#: MAX_UNITS_ON_SMALL_BOX on a box no wider than MAX_WIDTH_FOR_UNIT_BRANCHING of the input
+#: range in every input; box phase (halve the box) before.
+MAX_UNITS_FOR_UNIT_BRANCHING = 6
+MAX_UNITS_ON_SMALL_BOX = 40
+MAX_WIDTH_FOR_UNIT_BRANCHING = 0.25
+PROBE_SLICES = 8
+PROBE_ROUNDS = 2
+
+
+def gap_tolerance(cost: float) -> float:
+    """Largest proven gap at which a plan of this cost is called optimal."""
+    return OPTIMALITY_GAP_REL * abs(cost) + OPTIMALITY_GAP_ABS
+
+
+@dataclass
+class _Node:
+    lo: Array
+    hi: Array
+    pre_lo: Array
+    pre_hi: Array
+    fixed: dict[int, int]
+    bound: float
+    branch_unit: int = -1
+
+
+@dataclass
+class SearchResult:
+    """What the search proved: its lower bound on the optimal cost, and how it got there."""
+
+    lower_bound: float
+    nodes: int = 0  # relaxations solved
+    probed_away: int = 0  # boxes discarded by probing alone
+    qps: int = 0
+    timed_out: bool = False
+    unresolved: int = 0  # leaves whose QP no backend could certify
+    root_objective: float = float("nan")
+    root_duality_gap: float = float("nan")
+    root_primal_residual: float = float("nan")
+    root_dual_residual: float = float("nan")
+    root_slack_k: Array = field(default_factory=lambda: np.zeros(0))
+
+    def status(self, incumbent_cost: float) -> SolveStatus:
+        if incumbent_cost - self.lower_bound <= gap_tolerance(incumbent_cost):
+            return SolveStatus.OPTIMAL
+        return SolveStatus.TIME_LIMIT if self.timed_out else SolveStatus.FEASIBLE
+
+
+class BranchAndBound:
+    """The search of the module docstring for one problem.
+
+    ``backends`` are tried in turn on a node whose QP the previous one did not solve to a
+    certified gap (a failure, or an inaccurate answer): the first is the solver's own, the
+    others refine it.
+    """
+
+    def __init__(
+        self,
+        problem: MPCProblem,
+        graph: ReluGraph,
+        backends: Sequence[QPBackend],
+        incumbent: Incumbent,
+        deadline: float,
+    ) -> None:
+        self.problem = problem
+        self.graph = graph
+        self.backends = tuple(backends)
+        self.incumbent = incumbent
+        self.deadline = deadline
+        self.result = SearchResult(lower_bound=-np.inf)
+        st = problem.settings
+        self._input_w = problem.step_periods * st.input_weight
+        u_min, u_max = st.input_bounds_kwh
+        self._range = u_max - u_min
+        self._heap: list[tuple[float, int, _Node]] = []
+        self._count = itertools.count()
+        self._unresolved_bounds: list[float] = []
+        self._root_plan: Array | None = None
+        self._pruned_bound = np.inf
+
+    # -- the search ------------------------------------------------------------------------
+    def run(self) -> SearchResult:
+        u_min, u_max = self.problem.settings.input_bounds_kwh
+        n = self.problem.n_steps
+        self._box_node(np.full(n, u_min), np.full(n, u_max), -np.inf, root=True)
+        if self._heap:
+            # the root did not settle it: find good plans before branching
+            first = self._root_plan if self._root_plan is not None else self.incumbent.u_kwh
+            for start in local_search.starts(self.problem, first):
+                self.result.qps += local_search.convex_concave(
+                    self.problem, self.graph, self.backends, self.incumbent, start, self.deadline
+                )
+        while self._heap:
+            bound, _, node = heapq.heappop(self._heap)
+            if self._prune(bound):
+                # every open node's bound is at least this one's
+                self._heap.clear()
+                break
+            if time.perf_counter() > self.deadline:
+                heapq.heappush(self._heap, (bound, next(self._count), node))
+                self.result.timed_out = True
+                break
+            self._branch(node)
+        open_bounds = [b for b, _, _ in self._heap]
+        candidates = [*open_bounds, *self._unresolved_bounds, self._pruned_bound]
+        candidates.append(self.incumbent.cost)
+        self.result.lower_bound = float(min(candidates))
+        self.result.unresolved = len(self._unresolved_bounds)
+        return self.result
+
+    def _closed(self, bound: float) -> bool:
+        return bound >= self.incumbent.cost - gap_tolerance(self.incumbent.cost)
+
+    def _prune(self, bound: float) -> bool:
+        """True if a node of this bound can be discarded; the proof keeps the lowest such bound."""
+        if not self._closed(bound):
+            return False
+        self._pruned_bound = min(self._pruned_bound, bound)
+        return True
+
+    def _branch(self, node: _Node) -> None:
+        state = self.graph.pattern_on_box(node.pre_lo, node.pre_hi)
+        unstable = [j for j in np.flatnonzero(state < 0) if int(j) not in node.fixed]
+        width = (node.hi - node.lo) / self._range
+        small = float(np.max(width)) <= MAX_WIDTH_FOR_UNIT_BRANCHING
+        few = len(unstable) <= (MAX_UNITS_ON_SMALL_BOX if small else MAX_UNITS_FOR_UNIT_BRANCHING)
+        if not node.fixed and not few:
+            i = int(np.argmax(width))
+            middle = 0.5 * (node.lo[i] + node.hi[i])
+            for a, b in ((node.lo[i], middle), (middle, node.hi[i])):
+                lo, hi = node.lo.copy(), node.hi.copy()
+                lo[i], hi[i] = a, b
+                self._box_node(lo, hi, node.bound)
+            return
+        for sign in (1, -1):
+            fixed = dict(node.fixed)
+            fixed[node.branch_unit] = sign
+            child = _Node(node.lo, node.hi, node.pre_lo, node.pre_hi, fixed, node.bound)
+            self._solve(child)
+
+    def _box_node(self, lo: Array, hi: Array, parent_bound: float, root: bool = False) -> None:
+        box = self._probe(lo, hi)
+        if box is None:
+            self.result.probed_away += 1
+            return
+        lo, hi = box
+        temperature, pre = self.graph.forward(np.vstack([lo, hi]))
+        self.incumbent.offer_batch(np.vstack([lo, hi]), temperature)
+        self._solve(_Node(lo, hi, pre[0], pre[1], {}, parent_bound), root=root)
+
+    def _solve(self, node: _Node, root: bool = False) -> None:
+        self.result.nodes += 1
+        relaxation = relax(self.graph, node.lo, node.hi, node.pre_lo, node.pre_hi, node.fixed)
+        bound, result = self._bound(relaxation)
+        if root and result is not None:
+            self._record_root(relaxation, result, bound)
+            self._root_plan = np.clip(relaxation.inputs(result.x), node.lo, node.hi)
+        node.bound = max(node.bound, bound)
+        if self._prune(node.bound):
+            return
+        if relaxation.relaxed.size == 0:
+            if node.fixed or result is not None:
+                # exact on its region, yet not certified by any backend: keep its bound
+                self._unresolved_bounds.append(node.bound)
+            return
+        choice = 0 if result is None else int(np.argmax(relaxation.branching_scores(result)))
+        node.branch_unit = int(relaxation.relaxed[choice])
+        heapq.heappush(self._heap, (node.bound, next(self._count), node))
+
+    # -- one node's bound --------------------------------------------------------------------
+    def _bound(self, relaxation: Relaxation) -> tuple[float, QPResult | None]:
+        """Certified lower bound of the node and the backend result it came from."""
+        exact_qp = relaxation.qp
+        primal_qp = relaxation.primal_qp(BAND_MARGIN_K)
+        best_bound, best = -np.inf, None
+        warm: QPResult | None = None
+        for backend in self.backends:
+            left = self.deadline - time.perf_counter()
+            result = backend.solve(primal_qp, max(left, 1e-3), warm)
+            self.result.qps += 1
+            if not np.all(np.isfinite(result.x)) or result.status not in (
+                SolveStatus.OPTIMAL,
+                SolveStatus.FEASIBLE,
+            ):
+                continue
+            bound = dual_bound(exact_qp, result.y)
+            self.incumbent.offer(relaxation.inputs(result.x))
+            if bound > best_bound or best is None:
+                best_bound, best = max(bound, best_bound), result
+            objective = exact_qp.objective(result.x)
+            if objective - bound <= QP_GAP_REL * abs(objective) + QP_GAP_ABS:
+                break
+            if self._closed(best_bound):
+                break
+            warm = result
+        return best_bound, best
+
+    def _record_root(self, relaxation: Relaxation, result: QPResult, bound: float) -> None:
+        qp = relaxation.qp
+        objective = qp.objective(result.x)
+        rows, box = residuals(relaxation.primal_qp(BAND_MARGIN_K), result.x)
+        stationarity = qp.p_diag * result.x + qp.q + qp.A.T @ result.y + result.y_bounds
+        self.result.root_objective = objective
+        self.result.root_duality_gap = objective - bound
+        self.result.root_primal_residual = max(rows, box)
+        self.result.root_dual_residual = float(np.max(np.abs(stationarity), initial=0.0))
+        self.result.root_slack_k = relaxation.slack(result.x).copy()
+
+    # -- probing -------------------------------------------------------------------------------
+    def _probe(self, lo: Array, hi: Array) -> tuple[Array, Array] | None:
+        """The box narrowed to the slices that may hold a plan better than the incumbent."""
+        for _ in range(PROBE_ROUNDS):
+            if not np.isfinite(self.incumbent.cost):
+                return lo, hi
+            narrowed = self._probe_once(lo, hi)
+            if narrowed is None:
+                return None
+            lo, hi = narrowed
+        return lo, hi
+
+    def _probe_once(self, lo: Array, hi: Array) -> tuple[Array, Array] | None:
+        p = self.problem
+        st = p.settings
+        n = p.n_steps
+        k = PROBE_SLICES
+        t = lo[:, None] + (hi - lo)[:, None] * np.linspace(0.0, 1.0, k + 1)[None, :]  # (S, k+1)
+        high_pts = np.repeat(hi[None, None, :], n * (k + 1), axis=0).reshape(n, k + 1, n)
+        low_pts = np.repeat(lo[None, None, :], n * (k + 1), axis=0).reshape(n, k + 1, n)
+        for i in range(n):
+            high_pts[i, :, i] = t[i]
+            low_pts[i, :, i] = t[i]
+        points = np.concatenate([high_pts.reshape(-1, n), low_pts.reshape(-1, n)])
+        temperature = self.graph.forward(points)[0]
+        self.incumbent.offer_batch(points, temperature)
+        t_high = temperature[: n * (k + 1)].reshape(n, k + 1, n)
+        t_low = temperature[n * (k + 1) :].reshape(n, k + 1, n)
+        closest = np.where((lo <= 0) & (hi >= 0), 0.0, np.minimum(np.abs(lo), np.abs(hi)))
+        others = float(self._input_w @ closest**2) - self._input_w * closest**2  # (S,)
+        a, b = t[:, :-1], t[:, 1:]
+        own = np.where((a <= 0) & (b >= 0), 0.0, np.minimum(a * a, b * b))  # (S, k)
+        slack = np.maximum(t_low[:, :-1, :] - p.upper_c, 0.0)
+        if st.enforce_lower_bound:
+            slack = np.maximum(slack, p.lower_c - t_high[:, 1:, :])
+        slack_cost = (st.slack_weight * slack**2 + st.slack_linear_weight * slack) @ p.step_periods
+        bound = others[:, None] + self._input_w[:, None] * own + slack_cost  # (S, k)
+        keep = ~self._closed_array(bound)
+        new_lo, new_hi = lo.copy(), hi.copy()
+        dropped = np.ones_like(keep)
+        for i in range(n):
+            slices = np.flatnonzero(keep[i])
+            if slices.size == 0:
+                self._pruned_bound = min(self._pruned_bound, float(bound[i].min()))
+                return None
+            new_lo[i], new_hi[i] = a[i, slices[0]], b[i, slices[-1]]
+            dropped[i, slices[0] : slices[-1] + 1] = False
+        if dropped.any():
+            self._pruned_bound = min(self._pruned_bound, float(bound[dropped].min()))
+        return new_lo, new_hi
+
+    def _closed_array(self, bound: Array) -> NDArray[np.bool_]:
+        cost = self.incumbent.cost
+        closed: NDArray[np.bool_] = bound >= cost - gap_tolerance(cost)
+        return closed

@@ -1,0 +1,181 @@
+"""The rollout of one MPC problem as a graph of ReLU units, for the exact solver.
+
+With the context fixed (``MPCProblem.stacks``) every step's network is a stack of layers
+``z_{i+1} = relu(a_i z_i + b_i x + c_i)``, and the step's features ``x`` are affine in the earlier
+predicted changes and in the inputs (``MPCProblem.expressions``). Unrolled over the horizon this is
+one feed-forward graph from the inputs u (S,) to the temperatures T (S,), with ``n_units`` ReLU
+units numbered in evaluation order (step by step, layer by layer).
+
+Two facts of "mpc" networks carry the whole solver (``ReluGraph.check`` refuses other networks):
+
+* every weight on a unit or on a convex feature is non-negative, and every coefficient that
+  feeds a prediction or an input into a convex feature is non-negative, so every
+  pre-activation (and T itself) is a **non-decreasing** function of every input. On a box
+  ``lo <= u <= hi`` each pre-activation therefore lies between its values at ``lo`` and at
+  ``hi``: two rollouts give exact bounds, and a unit whose two values have one sign keeps that
+  sign on the whole box (it is *stable* there);
+* given which units are active, the rollout is **affine** in u (``affine``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from models.control.mpc import MPCProblem
+
+Array = NDArray[np.float64]
+
+#: Unit states in an activation pattern.
+INACTIVE, ACTIVE, RELAXED = 0, 1, -1
+
+
+@dataclass(frozen=True)
+class _Layer:
+    step: int
+    first: int  # index of the layer's first unit
+    a: Array  # (width, previous width) on the previous layer of the same step
+    b: Array  # (width, n_features) on the step's features
+    c: Array  # (width,)
+
+    @property
+    def width(self) -> int:
+        return int(self.c.shape[0])
+
+
+class ReluGraph:
+    """The unrolled ReLU graph of ``problem``; see the module docstring.
+
+    Attributes
+    ----------
+    n_units : number of ReLU units over the horizon
+    unit_step : shape (n_units,), the step each unit belongs to
+    """
+
+    def __init__(self, problem: MPCProblem) -> None:
+        self.problem = problem
+        self.n_steps = problem.n_steps
+        layers: list[_Layer] = []
+        first = 0
+        for s, stack in enumerate(problem.stacks):
+            for a, b, c in zip(stack.a, stack.b, stack.c, strict=True):
+                layers.append(_Layer(s, first, a, b, c))
+                first += int(c.shape[0])
+        self.layers = tuple(layers)
+        self.n_units = first
+        self.unit_step = np.concatenate(
+            [np.full(layer.width, layer.step, dtype=np.int64) for layer in layers]
+        )
+        self._scale = np.array([st.output_scale_k for st in problem.stacks])
+        self._beta = np.array([st.beta_k for st in problem.stacks])
+        n = self.n_steps
+        self._e0 = [e[:, 0] for e in problem.expressions]
+        self._e_delta = [e[:, 1 : 1 + n] for e in problem.expressions]
+        # features per unit of input u (heat q = p u)
+        self._e_input = [e[:, 1 + n :] * problem.step_periods[None, :] for e in problem.expressions]
+
+    @staticmethod
+    def check(problem: MPCProblem) -> None:
+        """Raise ValueError unless every step's network is convex and monotone along rollouts."""
+        for step in problem.horizon.steps:
+            if not step.model.rollout_convex:
+                raise ValueError(
+                    f"the exact solver needs 'mpc' networks (convex along rollouts); got "
+                    f"{step.model.arch}-{step.model.variant}"
+                )
+
+    # -- numbers -------------------------------------------------------------------------------
+    def forward(self, u_kwh: Array) -> tuple[Array, Array]:
+        """Temperatures and pre-activations of a batch of input sequences.
+
+        Parameters
+        ----------
+        u_kwh : shape (B, S), inputs per base period, kWh
+
+        Returns
+        -------
+        temperature_c : shape (B, S), C (the true rollout, as ``MPCProblem.rollout``)
+        pre : shape (B, n_units), pre-activation of every unit
+        """
+        u = np.atleast_2d(np.asarray(u_kwh, dtype=np.float64))
+        batch = u.shape[0]
+        delta = np.zeros((batch, self.n_steps))
+        pre = np.empty((batch, self.n_units))
+        z = np.zeros((batch, 0))
+        x = np.zeros((batch, 0))
+        step = -1
+        for layer in self.layers:
+            if layer.step != step:
+                if step >= 0:
+                    delta[:, step] = self._scale[step] * z[:, 0] - self._beta[step]
+                step = layer.step
+                x = self._e0[step][None, :] + delta @ self._e_delta[step].T
+                x = x + u @ self._e_input[step].T
+                z = np.zeros((batch, 0))
+            value = z @ layer.a.T + x @ layer.b.T + layer.c
+            pre[:, layer.first : layer.first + layer.width] = value
+            z = np.maximum(value, 0.0)
+        delta[:, step] = self._scale[step] * z[:, 0] - self._beta[step]
+        return self.problem.initial_temperature_c + np.cumsum(delta, axis=1), pre
+
+    def pattern_on_box(self, pre_lo: Array, pre_hi: Array) -> NDArray[np.int64]:
+        """Unit states on the box whose corners have pre-activations ``pre_lo``, ``pre_hi``.
+
+        INACTIVE where the unit is <= 0 at the upper corner (so on the whole box), ACTIVE where it
+        is >= 0 at the lower corner, RELAXED (unstable) otherwise.
+        """
+        return np.where(pre_hi <= 0.0, INACTIVE, np.where(pre_lo >= 0.0, ACTIVE, RELAXED))
+
+    # -- affine forms ------------------------------------------------------------------------
+    def affine(self, state: NDArray[np.int64]) -> tuple[Array, Array, NDArray[np.int64]]:
+        """The rollout as affine expressions under an activation pattern.
+
+        Units with state ACTIVE pass their pre-activation, INACTIVE ones give zero; each RELAXED
+        unit's output becomes a free variable. Expressions are over the basis
+        ``[1, u_0 .. u_{S-1}, z_0 .. z_{m-1}]`` (K = 1 + S + m), with z the outputs of the relaxed
+        units in evaluation order.
+
+        Returns
+        -------
+        temperature : shape (S, K), C
+        pre : shape (n_units, K), every unit's pre-activation
+        relaxed : shape (m,), the relaxed units
+        """
+        relaxed = np.flatnonzero(state == RELAXED)
+        n = self.n_steps
+        k = 1 + n + relaxed.size
+        column = np.full(self.n_units, -1, dtype=np.int64)
+        column[relaxed] = 1 + n + np.arange(relaxed.size)
+        inputs = np.zeros((n, k))
+        inputs[:, 1 : 1 + n] = np.eye(n)
+        delta = np.zeros((n, k))
+        pre = np.empty((self.n_units, k))
+        z = np.zeros((0, k))
+        x = np.zeros((0, k))
+        step = -1
+        for layer in self.layers:
+            if layer.step != step:
+                if step >= 0:
+                    delta[step] = self._scale[step] * z[0]
+                    delta[step, 0] -= self._beta[step]
+                step = layer.step
+                x = self._e_delta[step] @ delta + self._e_input[step] @ inputs
+                x[:, 0] += self._e0[step]
+                z = np.zeros((0, k))
+            units = slice(layer.first, layer.first + layer.width)
+            value = layer.a @ z + layer.b @ x
+            value[:, 0] += layer.c
+            pre[units] = value
+            st = state[units]
+            z = value * (st == ACTIVE)[:, None]
+            free = np.flatnonzero(st == RELAXED)
+            if free.size:
+                z[free] = 0.0
+                z[free, column[layer.first + free]] = 1.0
+        delta[step] = self._scale[step] * z[0]
+        delta[step, 0] -= self._beta[step]
+        temperature = np.cumsum(delta, axis=0)
+        temperature[:, 0] += self.problem.initial_temperature_c
+        return temperature, pre, relaxed
