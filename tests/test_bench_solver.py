@@ -55,9 +55,18 @@ def test_bench_solver_writes_the_documented_figures(tmp_path: Path) -> None:
             assert key in figures
     assert baseline["speedup_vs_cobyla"] == 1.0
     assert exact["max_gap_vs_cobyla_rel"] <= 1e-6
+    assert exact["max_gap_vs_cobyla_abs"] <= 1e-6 * abs(exact["max_objective_gap_abs"]) + 1e-9
     assert exact["max_violation_k"] <= 1e-7
     for case in doc["per_case"]:
-        assert case["cost"]["clarabel"] <= case["cost"]["cobyla"] * (1 + 1e-6) + 1e-12
+        # every case recorded: state, and each solver's cost, status, message and time
+        assert isinstance(case["start_index"], int)
+        assert case["case_type"] in ("trivial", "upper only", "lower bound")
+        mine, theirs = case["solvers"]["clarabel"], case["solvers"]["cobyla"]
+        for record in (mine, theirs):
+            assert {"cost", "status", "message", "time_ms", "gap_abs", "gap_rel"} <= set(record)
+        assert mine["cost"] <= theirs["cost"] * (1 + 1e-6) + 1e-9
+        assert mine["status"] == "optimal"
+        assert mine["certificate"]["gap"] <= 1e-6 * mine["cost"] + 1e-9
 
 
 def test_bench_solver_refuses_unknown_solvers_and_missing_models(tmp_path: Path, capsys) -> None:
@@ -74,3 +83,19 @@ def test_bench_solver_refuses_unknown_solvers_and_missing_models(tmp_path: Path,
         main(["bench-solver", "--model", str(model), "--data", str(data), "--steps", "180:2"]) == 2
     )
     assert "180" in capsys.readouterr().err
+
+
+def test_bench_solver_refuses_non_mpc_models_for_the_exact_solvers(tmp_path: Path, capsys) -> None:
+    data = tmp_path / "data.csv"
+    simulated_table(data, "2021-07-01", 2, seed=5)
+    rng = np.random.default_rng(1)
+    model = tmp_path / "m20.json"
+    save(model, random_network("picnn", "amos", 20, rng))
+    argv = ["bench-solver", "--model", str(model), "--data", str(data), "--steps", "20:3"]
+    out = tmp_path / "bench.json"
+    assert main([*argv, "--solvers", "clarabel,cobyla", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "picnn-amos" in err and "'mpc'" in err and "cobyla" in err
+    assert len(err.strip().splitlines()) == 1 and not out.exists()
+    # the baseline alone still runs on such models
+    assert main([*argv, "--solvers", "cobyla", "--cases", "2", "--out", str(out)]) == 0

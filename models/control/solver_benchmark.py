@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from models.control.comfort import ComfortBand
 from models.control.mpc import MPCProblem, MPCSettings, MPCSolution
-from models.control.solvers import SOLVERS, solve
+from models.control.solvers import EXACT_SOLVERS, SOLVERS, solve
 from models.icnn.features import BaseGrid
 from models.icnn.rollout import Horizon, RolloutWindow, valid_starts
 
@@ -130,41 +130,48 @@ def run_cases(
 def summarise(
     cases: Sequence[BenchCase], results: Sequence[Sequence[CaseResult]], baseline: str = "cobyla"
 ) -> dict[str, object]:
-    """The ``bench.json`` document (shape in the design notes).
+    """The ``bench.json`` document (shape in the design notes), with every case recorded.
 
-    A gap is ``null`` where a solver returned no plan for some case (its count is ``no_plan``):
-    JSON has no infinity.
+    Gaps are measured against the best plan any solver found for the case (``J_best``) and
+    against the baseline: relative ``(J - J_ref) / max(|J_ref|, COST_FLOOR)`` and absolute
+    ``J - J_ref``. A gap is ``null`` where a solver returned no plan for some case (its count
+    is ``no_plan``): JSON has no infinity.
     """
     solvers = [r.solver for r in results[0]]
     costs = np.array([[r.solution.cost for r in row] for row in results])  # (cases, solvers)
+    # each case's type as the first exact solver saw it, so that every solver is split alike
+    reference = next((j for j, name in enumerate(solvers) if name in EXACT_SOLVERS), None)
+    types = [case_type(row[reference].solution) if reference is not None else "other"
+             for row in results]  # fmt: skip
     finite = np.where(np.isfinite(costs), costs, np.inf)
     best = finite.min(axis=1)
     out: dict[str, dict[str, object]] = {}
     medians: dict[str, float] = {}
     for j, name in enumerate(solvers):
-        times_ms = np.array([row[j].time_s for row in results]) * 1e3
-        gap = _relative(finite[:, j], best)
+        times = np.array([row[j].time_s for row in results]) * 1e3
         violations = np.array([row[j].violation_k for row in results])
         statuses: dict[str, int] = {}
         for row in results:
             key = str(row[j].solution.status)
             statuses[key] = statuses.get(key, 0) + 1
-        medians[name] = float(np.median(times_ms))
+        medians[name] = float(np.median(times))
         out[name] = {
             "median_ms": medians[name],
-            "p95_ms": float(np.percentile(times_ms, 95)),
-            "max_ms": float(times_ms.max()),
-            "max_objective_gap_rel": _finite_or_none(float(np.max(gap))),
+            "p95_ms": float(np.percentile(times, 95)),
+            "max_ms": float(times.max()),
+            "max_objective_gap_rel": _max_or_none(_relative(finite[:, j], best)),
+            "max_objective_gap_abs": _max_or_none(_absolute(finite[:, j], best)),
             "max_violation_k": float(np.nanmax(violations))
             if np.any(np.isfinite(violations))
             else None,
             "statuses": statuses,
             "no_plan": int(np.sum(~np.isfinite(costs[:, j]))),
+            "by_case_type": _times_by_type(times, types),
         }
         if name != baseline and baseline in solvers:
             k = solvers.index(baseline)
-            worse = _relative(finite[:, j], finite[:, k])
-            out[name]["max_gap_vs_cobyla_rel"] = _finite_or_none(float(np.max(worse)))
+            out[name]["max_gap_vs_cobyla_rel"] = _max_or_none(_relative(finite[:, j], finite[:, k]))
+            out[name]["max_gap_vs_cobyla_abs"] = _max_or_none(_absolute(finite[:, j], finite[:, k]))
     for name in solvers:
         if baseline in medians:
             out[name]["speedup_vs_cobyla"] = medians[baseline] / medians[name]
@@ -172,11 +179,11 @@ def summarise(
         {
             "start_index": case.start_index,
             "binding": case.binding,
-            "cost": {r.solver: _finite_or_none(r.solution.cost) for r in row},
-            "time_ms": {r.solver: r.time_s * 1e3 for r in row},
-            "status": {r.solver: str(r.solution.status) for r in row},
+            "case_type": kind,
+            "best_cost": _finite_or_none(float(b)),
+            "solvers": {r.solver: case_record(r, float(b)) for r in row},
         }
-        for case, row in zip(cases, results, strict=True)
+        for case, row, b, kind in zip(cases, results, best, types, strict=True)
     ]
     return {
         "cases": len(cases),
@@ -187,15 +194,74 @@ def summarise(
     }
 
 
+def case_record(result: CaseResult, best_cost: float) -> dict[str, object]:
+    """One solver's answer on one case, as recorded in ``bench.json``."""
+    sol = result.solution
+    record: dict[str, object] = {
+        "cost": _finite_or_none(sol.cost),
+        "status": str(sol.status),
+        "message": sol.message,
+        "time_ms": result.time_s * 1e3,
+        "violation_k": _finite_or_none(result.violation_k),
+        "gap_abs": _finite_or_none(sol.cost - best_cost),
+        "gap_rel": _finite_or_none(
+            float(_relative(np.array([sol.cost]), np.array([best_cost]))[0])
+        ),
+        "u_kwh": [float(v) for v in sol.u_kwh],
+    }
+    cert = sol.certificate
+    if cert is not None:
+        record["certificate"] = {
+            "method": cert.method,
+            "lower_bound": _finite_or_none(cert.lower_bound),
+            "gap": _finite_or_none(cert.gap),
+            "nodes": cert.nodes,
+        }
+    return record
+
+
+def case_type(solution: MPCSolution) -> str:
+    """"trivial" (no heat, proven without a QP), "upper only" (settled by the epigraph QP of
+    the whole box), "lower bound" (needed the branch and bound), or "other" (no certificate)."""
+    cert = solution.certificate
+    if cert is None:
+        return "other"
+    if cert.nodes == 0:
+        return "trivial"
+    return "upper only" if cert.nodes == 1 else "lower bound"
+
+
+def _times_by_type(times_ms: NDArray[np.float64], types: Sequence[str]) -> dict[str, object]:
+    out: dict[str, object] = {}
+    for kind in sorted(set(types)):
+        t = times_ms[np.array([k == kind for k in types])]
+        out[kind] = {
+            "cases": int(t.size),
+            "median_ms": float(np.median(t)),
+            "p95_ms": float(np.percentile(t, 95)),
+            "max_ms": float(t.max()),
+        }
+    return out
+
+
+def _max_or_none(values: NDArray[np.float64]) -> float | None:
+    return _finite_or_none(float(np.max(values)))
+
+
 def _finite_or_none(value: float) -> float | None:
     return float(value) if np.isfinite(value) else None
 
 
+def _absolute(cost: NDArray[np.float64], reference: NDArray[np.float64]) -> NDArray[np.float64]:
+    """cost - reference; inf where a solver gave no plan."""
+    with np.errstate(invalid="ignore"):
+        diff: NDArray[np.float64] = np.where(np.isinf(cost), np.inf, cost - reference)
+    return diff
+
+
 def _relative(cost: NDArray[np.float64], reference: NDArray[np.float64]) -> NDArray[np.float64]:
     """(cost - reference) / max(|reference|, COST_FLOOR); inf where a solver gave no plan."""
-    with np.errstate(invalid="ignore"):
-        diff = np.where(np.isinf(cost), np.inf, cost - reference)
-    return diff / np.maximum(np.abs(reference), COST_FLOOR)
+    return _absolute(cost, reference) / np.maximum(np.abs(reference), COST_FLOOR)
 
 
 def times_ms(results: Sequence[Sequence[CaseResult]]) -> dict[str, NDArray[np.float64]]:

@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 from models.control.comfort import ComfortBand
 from models.control.horizon import build_horizon, capacity_from_data, parse_steps
 from models.control.mpc import MPCSettings
-from models.control.solvers import SOLVERS
+from models.control.solvers import EXACT_SOLVERS, SOLVERS
 from models.icnn.rollout import Horizon
 from service.cli import CommandError
 
@@ -41,7 +41,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.add_argument(
         "--solvers",
         default=",".join(sorted(SOLVERS)),
-        help=f"comma-separated subset of {sorted(SOLVERS)}",
+        help=f"comma-separated subset of {sorted(SOLVERS)}; all but cobyla need 'mpc' networks",
     )
     p.add_argument(
         "--steps",
@@ -82,6 +82,15 @@ def run(args: argparse.Namespace) -> int:
     if args.cases < 1:
         raise CommandError(f"--cases must be at least 1, got {args.cases}")
     horizon = _horizon(args.model, args.steps)
+    exact = sorted(set(solvers) & EXACT_SOLVERS)
+    other = sorted(
+        {f"{s.model.arch}-{s.model.variant}" for s in horizon.steps if not s.model.rollout_convex}
+    )
+    if exact and other:
+        raise CommandError(
+            f"--solvers {','.join(exact)}: the exact solvers need 'mpc' networks (convex along "
+            f"rollouts), the models are {','.join(other)}; use --solvers cobyla"
+        )
     grid = load_base_grid(args.data).grid
     comfort = ComfortBand()
     max_heat = args.max_heat_kwh
