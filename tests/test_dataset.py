@@ -187,3 +187,29 @@ def test_missing_file_and_empty_file(tmp_path: Path) -> None:
     with pytest.raises(DataError, match="cannot open"):
         dataset.read_measurement_table(tmp_path / "absent.csv")
     assert "empty file" in bad(tmp_path, "")
+
+
+def test_binary_file_is_refused_in_one_line(tmp_path: Path) -> None:
+    path = tmp_path / "m.csv"
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(range(256)) * 8)
+    with pytest.raises(DataError, match="not a UTF-8 text file") as info:
+        dataset.read_measurement_table(path)
+    assert "\n" not in str(info.value)
+    # valid UTF-8 with NUL bytes (another kind of binary) is refused as well
+    nul = write(tmp_path, HEADER + "\n" + "\0" * 64 + "\n", "nul.csv")
+    with pytest.raises(DataError, match="line 2") as info:
+        dataset.read_measurement_table(nul)
+    assert "\n" not in str(info.value)
+
+
+def test_timestamps_without_offset_are_read_as_utc_and_logged(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    text = table_text(20, 6).replace("Z,", ",")
+    with caplog.at_level("WARNING"):
+        naive = dataset.read_measurement_table(write(tmp_path, text))
+    aware = dataset.read_measurement_table(write(tmp_path, table_text(20, 6), "z.csv"))
+    np.testing.assert_array_equal(naive.time_s, aware.time_s)
+    message = " ".join(r.getMessage() for r in caplog.records)
+    assert "6 timestamp(s) without a UTC offset" in message and "line 2" in message
+    assert "read as UTC" in message

@@ -265,6 +265,56 @@ def test_train_command_reports_bad_data_in_one_line(
     assert "'room_temperature'" in capsys.readouterr().err
 
 
+def _train(data: Path, out: Path, minutes: int = 20) -> list[str]:
+    return ["train", "--data", str(data), "--arch", "picnn", "--variant", "mpc",
+            "--step-minutes", str(minutes), "--out", str(out),
+            "--epochs", "1", "--hidden", "4,4"]  # fmt: skip
+
+
+def test_train_refuses_data_that_cannot_fill_the_features_and_a_validation_split(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    grid = rc_grid(days=3)
+    four_hours = BaseGrid(grid.start_s, *(getattr(grid, f)[:13] for f in (
+        "room_temperature_c", "neighbor_temperature_c", "ambient_temperature_c",
+        "solar_irradiance_w_m2", "heat_energy_kwh")))  # fmt: skip
+    data = measurement_csv(four_hours, tmp_path / "4h.csv")
+    out = tmp_path / "m.json"
+    assert cli.main(_train(data, out)) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "training samples" in err and "need at least" in err
+    assert not out.exists()
+    # enough to train, but the last 15 % cannot hold a 6-hour rollout of the 180-min model
+    data = measurement_csv(rc_grid(days=3), tmp_path / "3d.csv")
+    assert cli.main([*_train(data, out, minutes=180), "--validation-fraction", "0.15"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "validation part" in err and "6 h rollouts" in err and not out.exists()
+
+
+def test_train_warns_below_two_weeks_of_data(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    data = measurement_csv(rc_grid(days=3), tmp_path / "3d.csv")
+    assert cli.main(_train(data, tmp_path / "m.json")) == 0
+    captured = capsys.readouterr()
+    assert "train: warning:" in captured.err and "fewer than the recommended 14" in captured.err
+    assert json.loads(captured.out)["warnings"]
+    enough = measurement_csv(rc_grid(days=15), tmp_path / "15d.csv")
+    assert cli.main(_train(enough, tmp_path / "m2.json")) == 0
+    captured = capsys.readouterr()
+    assert "warning" not in captured.err and json.loads(captured.out)["warnings"] == []
+
+
+def test_train_refuses_a_binary_file_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "data.csv"
+    path.write_bytes(bytes(range(256)) * 64)
+    assert cli.main(_train(path, tmp_path / "m.json")) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "not a UTF-8 text file" in err
+
+
 def test_cv_command_writes_json_and_plot(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -200,3 +200,23 @@ def test_bad_epw_names_the_field(tmp_path: Path) -> None:
     broken = _write_epw(tmp_path / "z.epw", [1.0] * 24, [0.0] * 24, tz="east")
     with pytest.raises(DataError, match="time zone"):
         read_epw(broken)
+
+
+def test_binary_weather_files_are_refused_in_one_line(tmp_path: Path) -> None:
+    junk = b"\xff\xfe\x00\x01" + bytes(range(256)) * 16
+    for name in ("w.csv", "w.epw"):
+        path = tmp_path / name
+        path.write_bytes(junk)
+        with pytest.raises(DataError, match=r"binary|UTF-8") as info:
+            read_weather(path)
+        assert "\n" not in str(info.value)
+
+
+def test_weather_timestamps_without_offset_are_read_as_utc_and_logged(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    rows = [(t.rstrip("Z"), "20.0", "100") for t in _minutes("2021-06-01T00:00:00Z", 5)]
+    with caplog.at_level(logging.WARNING):
+        series = read_weather_csv(_write_csv(tmp_path / "w.csv", rows))
+    assert series.start_s == parse_utc("2021-06-01T00:00:00Z")
+    assert any("without a UTC offset" in r.getMessage() for r in caplog.records)

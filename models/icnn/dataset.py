@@ -41,8 +41,8 @@ import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -50,11 +50,12 @@ from numpy.typing import NDArray
 from models.errors import DataError
 from models.icnn.features import BaseGrid
 from models.signals import SENSOR_NAMES, TIMESTAMP
-from models.timebase import BASE_PERIOD_S, format_utc
+from models.timebase import BASE_PERIOD_S, format_utc, parse_iso, warn_naive
 
 log = logging.getLogger(__name__)
 
 Array = NDArray[np.float64]
+_Reader = Any  # csv.reader objects have no public type
 
 VALUE_COLUMNS: tuple[str, ...] = SENSOR_NAMES
 COLUMNS: tuple[str, ...] = (TIMESTAMP, *VALUE_COLUMNS)
@@ -234,14 +235,12 @@ class GridData:
 
 
 def parse_timestamp(text: str) -> float:
-    """UTC epoch seconds of an ISO 8601 timestamp; without an offset it is taken as UTC.
+    """UTC epoch seconds of an ISO 8601 timestamp; without an offset it is read as UTC.
 
-    Raises ValueError when ``text`` is not ISO 8601.
+    Raises ValueError when ``text`` is not ISO 8601. ``read_measurement_table`` logs how many
+    timestamps of a file had no offset (``models.timebase``).
     """
-    t = datetime.fromisoformat(text.strip())
-    if t.tzinfo is None:
-        t = t.replace(tzinfo=UTC)
-    return t.timestamp()
+    return parse_iso(text)[0]
 
 
 def _match_columns(header: Sequence[str], source: str) -> dict[str, int]:
@@ -285,6 +284,30 @@ def _numbers(cells: list[str], column: str, lines: list[int], source: str) -> Ar
     return out
 
 
+def _read_cells(reader: _Reader, source: str) -> tuple[dict[str, list[str]], list[int]]:
+    """The cells of every data row by column, and the row's line numbers."""
+    header = next(reader, None)
+    if header is None:
+        raise DataError(f"{source}: empty file (expected a header line)")
+    position = _match_columns(header, source)
+    width = max(position.values()) + 1
+    cells: dict[str, list[str]] = {c: [] for c in COLUMNS}
+    lines: list[int] = []
+    for row in reader:
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) < width:
+            absent = next(c for c in COLUMNS if position[c] >= len(row))
+            raise DataError(
+                f"{source}, line {reader.line_num}, column {absent!r}: missing (the row has "
+                f"{len(row)} fields, the header {len(header)})"
+            )
+        for c, i in position.items():
+            cells[c].append(row[i])
+        lines.append(reader.line_num)
+    return cells, lines
+
+
 def read_measurement_table(path: str | Path) -> MeasurementTable:
     """Read and validate a measurement table CSV (see the module docstring).
 
@@ -292,7 +315,10 @@ def read_measurement_table(path: str | Path) -> MeasurementTable:
     ------
     DataError
         naming the file, line and column: missing or misnamed columns, a short row, an
-        unparseable, repeated or decreasing timestamp, a non-numeric cell, an implausible value.
+        unparseable, repeated or decreasing timestamp, a non-numeric cell, an implausible value;
+        a file that is not UTF-8 text (a binary file) or not CSV.
+
+    Timestamps without a UTC offset are read as UTC, and their count is logged as a warning.
     """
     source = str(path)
     try:
@@ -301,34 +327,31 @@ def read_measurement_table(path: str | Path) -> MeasurementTable:
         raise DataError(f"{source}: cannot open ({exc.strerror})") from exc
     with handle:
         reader = csv.reader(handle)
-        header = next(reader, None)
-        if header is None:
-            raise DataError(f"{source}: empty file (expected a header line)")
-        position = _match_columns(header, source)
-        width = max(position.values()) + 1
-        cells: dict[str, list[str]] = {c: [] for c in COLUMNS}
-        lines: list[int] = []
-        for row in reader:
-            if not row or all(not c.strip() for c in row):
-                continue
-            if len(row) < width:
-                absent = next(c for c in COLUMNS if position[c] >= len(row))
-                raise DataError(
-                    f"{source}, line {reader.line_num}, column {absent!r}: missing (the row has "
-                    f"{len(row)} fields, the header {len(header)})"
-                )
-            for c, i in position.items():
-                cells[c].append(row[i])
-            lines.append(reader.line_num)
+        try:
+            cells, lines = _read_cells(reader, source)
+        except UnicodeDecodeError as exc:
+            raise DataError(
+                f"{source}: not a UTF-8 text file (undecodable byte at offset {exc.start}); "
+                "expected a CSV measurement table"
+            ) from None
+        except csv.Error as exc:
+            raise DataError(
+                f"{source}, line {reader.line_num}: not a CSV measurement table ({exc})"
+            ) from None
     times = np.empty(len(lines))
+    naive: list[int] = []  # rows whose timestamp has no UTC offset
     for k, text in enumerate(cells[TIMESTAMP]):
         try:
-            times[k] = parse_timestamp(text)
-        except ValueError:
+            times[k], without_offset = parse_iso(text)
+        except DataError:
             raise DataError(
                 f"{source}, line {lines[k]}, column {TIMESTAMP!r}: {text!r} is not an ISO 8601 "
                 "timestamp (e.g. 2026-07-01T12:00:00Z)"
             ) from None
+        if without_offset:
+            naive.append(k)
+    if naive:
+        warn_naive(source, len(naive), lines[naive[0]], cells[TIMESTAMP][naive[0]])
     values = {c: _numbers(cells[c], c, lines, source) for c in VALUE_COLUMNS}
     return MeasurementTable(
         time_s=times,

@@ -33,13 +33,13 @@ import math
 from collections.abc import Sequence
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 from models.errors import ConfigError, DataError
-from models.timebase import format_utc, parse_utc
+from models.timebase import format_utc, parse_iso, warn_naive
 from models.weather.series import WeatherSeries
 
 log = logging.getLogger(__name__)
@@ -90,34 +90,18 @@ def read_weather_csv(
         raise DataError(f"weather file {path}: cannot open: {exc.strerror}") from exc
     with handle:
         reader = csv.reader(handle)
-        header = next(reader, None)
-        if header is None:
-            raise DataError(f"weather file {path}: empty")
-        header = [h.strip() for h in header]
-        columns = ("timestamp_utc", "ambient_temperature_c", "ghi_w_m2")
-        for column in columns:
-            if column not in header:
-                raise DataError(f"weather file {path}: missing column {column!r} (has {header})")
-        i_t, i_temp, i_ghi = (header.index(c) for c in columns)
-        stamps: list[int] = []
-        temps: list[float] = []
-        ghis: list[float] = []
-        for line_no, row in enumerate(reader, start=2):
-            if not row:
-                continue
-            if len(row) < len(header):
-                raise DataError(
-                    f"weather file {path}, line {line_no}: expected {len(header)} fields, "
-                    f"got {len(row)}"
-                )
-            try:
-                stamps.append(parse_utc(row[i_t]))
-            except DataError as exc:
-                raise DataError(
-                    f"weather file {path}, line {line_no}, column 'timestamp_utc': {exc}"
-                ) from None
-            temps.append(_field(path, line_no, "ambient_temperature_c", row[i_temp]))
-            ghis.append(_field(path, line_no, "ghi_w_m2", row[i_ghi]))
+        try:
+            stamps, temps, ghis, naive = _read_csv_rows(path, reader)
+        except UnicodeDecodeError as exc:
+            raise DataError(
+                f"weather file {path}: not a UTF-8 text file (undecodable byte at offset "
+                f"{exc.start}); expected a weather CSV or EPW file"
+            ) from None
+        except csv.Error as exc:
+            where = f"weather file {path}, line {reader.line_num}"
+            raise DataError(f"{where}: not CSV ({exc})") from None
+    if naive:
+        warn_naive(f"weather file {path}", len(naive), naive[0][0], naive[0][1])
     if not stamps:
         raise DataError(f"weather file {path}: no data rows")
     time_s = np.asarray(stamps, dtype=np.int64)
@@ -131,6 +115,45 @@ def read_weather_csv(
     )
 
 
+def _read_csv_rows(
+    path: Path, reader: Any
+) -> tuple[list[int], list[float], list[float], list[tuple[int, str]]]:
+    """Timestamps, temperatures, irradiances and the (line, text) of timestamps without offset."""
+    header = next(reader, None)
+    if header is None:
+        raise DataError(f"weather file {path}: empty")
+    header = [h.strip() for h in header]
+    columns = ("timestamp_utc", "ambient_temperature_c", "ghi_w_m2")
+    for column in columns:
+        if column not in header:
+            raise DataError(f"weather file {path}: missing column {column!r} (has {header})")
+    i_t, i_temp, i_ghi = (header.index(c) for c in columns)
+    stamps: list[int] = []
+    temps: list[float] = []
+    ghis: list[float] = []
+    naive: list[tuple[int, str]] = []
+    for line_no, row in enumerate(reader, start=2):
+        if not row:
+            continue
+        if len(row) < len(header):
+            raise DataError(
+                f"weather file {path}, line {line_no}: expected {len(header)} fields, "
+                f"got {len(row)}"
+            )
+        try:
+            time_s, without_offset = parse_iso(row[i_t])
+        except DataError as exc:
+            raise DataError(
+                f"weather file {path}, line {line_no}, column 'timestamp_utc': {exc}"
+            ) from None
+        stamps.append(math.floor(time_s))
+        if without_offset:
+            naive.append((line_no, row[i_t]))
+        temps.append(_field(path, line_no, "ambient_temperature_c", row[i_temp]))
+        ghis.append(_field(path, line_no, "ghi_w_m2", row[i_ghi]))
+    return stamps, temps, ghis, naive
+
+
 def read_epw(
     path: str | Path,
     *,
@@ -141,9 +164,13 @@ def read_epw(
     """Read an EnergyPlus weather file into hourly intervals in UTC (see the module docstring)."""
     path = Path(path)
     try:
-        lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+        raw = path.read_bytes()
     except OSError as exc:
         raise DataError(f"weather file {path}: cannot open: {exc.strerror}") from exc
+    if b"\0" in raw:
+        raise DataError(f"weather file {path}: a binary file (NUL bytes), not an EPW text file")
+    # EPW files of several producers are Latin-1 in their header comments: replace, not refuse
+    lines = raw.decode("utf-8", errors="replace").splitlines()
     if len(lines) < 9 or not lines[0].upper().startswith("LOCATION"):
         raise DataError(f"weather file {path}: not an EPW file (expected a LOCATION line 1 "
                         "and 8 header lines)")

@@ -3,6 +3,16 @@
 The last ``--validation-fraction`` of the time range is held out: training samples lie wholly
 before it, validation samples and rollouts wholly inside it. Progress (epoch, loss) goes to
 stderr; a JSON summary of the run to stdout.
+
+How much data is enough (checked here, before any training):
+
+* refused: fewer than ``MIN_TRAINING_SAMPLES`` complete training samples (about a day of
+  20-minute data once the features' history is filled), or, with a validation share, a
+  validation part that holds no complete sample or is shorter than the longest validation
+  rollout the model is scored on (history plus 6 hours);
+* warned (stderr and the summary's ``warnings``): a table spanning fewer than
+  ``RECOMMENDED_DAYS`` days. Two days train and validate, but a 6-hour MSE of 439 K^2 was measured
+  on such a model: a fortnight covers the weather and operating range far better.
 """
 
 from __future__ import annotations
@@ -19,8 +29,13 @@ import torch
 
 from models.icnn import artifact, dataset, training
 from models.icnn import features as ft
-from models.timebase import format_utc
+from models.timebase import BASE_PERIOD_S, SECONDS_PER_DAY, format_utc
 from service.cli import CommandError
+
+#: Fewest complete training samples accepted (72 = one day of 20-minute samples).
+MIN_TRAINING_SAMPLES = 72
+#: Below this span of data the run goes on with a warning, days.
+RECOMMENDED_DAYS = 14.0
 
 
 def _widths(text: str) -> tuple[int, ...]:
@@ -106,11 +121,9 @@ def run(args: argparse.Namespace) -> int:
     samples = ft.training_samples(grid, args.step_minutes)
     train_mask, val_mask = training.time_split(len(grid), args.validation_fraction)
     rows = training.rows_inside(samples, train_mask)
-    if rows.size == 0:
-        raise CommandError(
-            f"{args.data}: no complete {args.step_minutes}-minute training sample "
-            f"({samples.n_dropped} of {samples.n_candidates} dropped for missing values)"
-        )
+    warnings = check_data(args.data, grid, samples, rows, val_mask, args.validation_fraction)
+    for warning in warnings:
+        print(f"train: warning: {warning}", file=sys.stderr)
     print(
         f"train: {rows.size} samples of {args.step_minutes} min from {args.data} "
         f"({samples.n_dropped} dropped for missing values)",
@@ -165,6 +178,7 @@ def run(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "seconds": round(result.seconds, 3),
         "loss_history_k2": result.loss_history_k2.tolist(),
+        "warnings": warnings,
     }
     path = artifact.save(
         args.out,
@@ -182,8 +196,56 @@ def run(args: argparse.Namespace) -> int:
         "dropped": int(samples.n_dropped),
         "metrics_k2": result.metrics,
         "seconds": round(time.perf_counter() - wall, 3),
+        "warnings": warnings,
     }
     print(json.dumps(out, indent=1))
     return 0
 
 
+
+
+def check_data(
+    source: Path,
+    grid: ft.BaseGrid,
+    samples: ft.TrainingSamples,
+    rows: np.ndarray,
+    validation_mask: np.ndarray,
+    validation_fraction: float,
+) -> list[str]:
+    """Refuse data that cannot fill the features and a validation split; warn when it is short.
+
+    Raises CommandError naming the file and what is missing; returns the warnings.
+    """
+    days = (len(grid) - 1) * BASE_PERIOD_S / SECONDS_PER_DAY
+    span = f"{source} spans {days:.3g} days"
+    minutes = samples.step_minutes
+    if rows.size < MIN_TRAINING_SAMPLES:
+        raise CommandError(
+            f"{span}: {rows.size} complete {minutes}-minute training samples "
+            f"({samples.n_dropped} of {samples.n_candidates} dropped for missing values), "
+            f"need at least {MIN_TRAINING_SAMPLES}; give more data (at least "
+            f"{RECOMMENDED_DAYS:g} days are recommended)"
+        )
+    if validation_fraction > 0:
+        held_out = int(np.count_nonzero(validation_mask))
+        before = ft.HISTORY_PERIODS_PER_STEP * ft.periods_of(minutes)
+        longest = max(
+            m for m in training.HORIZONS_MIN.values()
+            if training.horizon_steps(minutes, m) is not None
+        )  # fmt: skip
+        need = before + longest * 60 // BASE_PERIOD_S + 1
+        validation = training.rows_inside(samples, validation_mask)
+        if validation.size == 0 or held_out < need:
+            raise CommandError(
+                f"{span}: the validation part (last {validation_fraction:g}) has "
+                f"{held_out} grid points and {validation.size} complete samples; scoring a "
+                f"{minutes}-minute model needs {need} points ({longest // 60} h rollouts with "
+                "their history); give more data or --validation-fraction 0"
+            )
+    if days < RECOMMENDED_DAYS:
+        return [
+            f"{span}, fewer than the recommended {RECOMMENDED_DAYS:g}: the model will see "
+            "little of the weather and operating range, and its validation errors little of "
+            "what it must predict"
+        ]
+    return []
