@@ -73,11 +73,10 @@ def test_regressions_no_cooling_is_returned_and_proven(name: str) -> None:
 def test_regressions_without_the_shortcut_the_search_proves_the_same(name: str) -> None:
     """The branch and bound alone (no trivial check) bounds the optimum within tolerance."""
     problem = load(name)
-    incumbent = Incumbent(problem)
+    graph = ReluGraph(problem)
+    incumbent = Incumbent(problem, graph)
     backends = (ClarabelBackend(equilibrate=False),)
-    result = BranchAndBound(
-        problem, ReluGraph(problem), backends, incumbent, time.perf_counter() + 30.0
-    ).run()
+    result = BranchAndBound(problem, graph, backends, incumbent, time.perf_counter() + 30.0).run()
     zero = problem.evaluate(np.zeros(problem.n_steps))[2]
     assert incumbent.cost <= zero
     assert result.lower_bound <= incumbent.cost

@@ -5,7 +5,7 @@ name           method
 =============  ==========================================================================
 ``daqp``       the exact solver (``exact``): proven trivial optima, the epigraph QP, branch
                and bound for lower bounds; QPs by DAQP, refined by Clarabel where DAQP's
-               answer does not certify
+               answer does not certify. The default.
 ``clarabel``   the same, QPs by Clarabel, refined by DAQP
 ``osqp``       the same, QPs by OSQP, refined by Clarabel
 ``cobyla``     the paper's derivative-free local method, the baseline
@@ -42,7 +42,7 @@ from models.control.solvers.qp_clarabel import ClarabelBackend
 from models.control.solvers.qp_daqp import DaqpBackend
 from models.control.solvers.qp_osqp import OsqpBackend
 
-DEFAULT_SOLVER = "clarabel"
+DEFAULT_SOLVER = "daqp"
 
 
 def _chain(name: str) -> tuple[QPBackend, ...]:

@@ -63,6 +63,7 @@ MAX_UNITS_ON_SMALL_BOX = 40
 MAX_WIDTH_FOR_UNIT_BRANCHING = 0.25
 PROBE_SLICES = 8
 PROBE_ROUNDS = 2
+DEMOTE_AFTER = 3
 
 
 def gap_tolerance(cost: float) -> float:
@@ -108,7 +109,9 @@ class BranchAndBound:
 
     ``backends`` are tried in turn on a node whose QP the previous one did not solve to a
     certified gap (a failure, or an inaccurate answer): the first is the solver's own, the
-    others refine it.
+    others refine it. A backend that failed to certify DEMOTE_AFTER nodes in a row moves to the
+    end of the list for the rest of the search (DAQP certifies most root QPs of upper-bound
+    problems, quickly, and few of the degenerate node QPs deep in a search).
     """
 
     def __init__(
@@ -121,7 +124,8 @@ class BranchAndBound:
     ) -> None:
         self.problem = problem
         self.graph = graph
-        self.backends = tuple(backends)
+        self.backends = list(backends)
+        self._misses = 0
         self.incumbent = incumbent
         self.deadline = deadline
         self.result = SearchResult(lower_bound=-np.inf)
@@ -196,7 +200,9 @@ class BranchAndBound:
             self._solve(child)
 
     def _box_node(self, lo: Array, hi: Array, parent_bound: float, root: bool = False) -> None:
-        box = self._probe(lo, hi)
+        # Not at the root: there the incumbent is only no heat or full heat, probing rarely
+        # narrows the box, and an upper-bound problem ends at the root anyway.
+        box = (lo, hi) if root else self._probe(lo, hi)
         if box is None:
             self.result.probed_away += 1
             return
@@ -231,7 +237,7 @@ class BranchAndBound:
         primal_qp = relaxation.primal_qp(BAND_MARGIN_K)
         best_bound, best = -np.inf, None
         warm: QPResult | None = None
-        for backend in self.backends:
+        for k, backend in enumerate(list(self.backends)):
             left = self.deadline - time.perf_counter()
             result = backend.solve(primal_qp, max(left, 1e-3), warm)
             self.result.qps += 1
@@ -239,18 +245,27 @@ class BranchAndBound:
                 SolveStatus.OPTIMAL,
                 SolveStatus.FEASIBLE,
             ):
+                if k == 0:
+                    self._demote_first(False)
                 continue
             bound = dual_bound(exact_qp, result.y)
             self.incumbent.offer(relaxation.inputs(result.x))
             if bound > best_bound or best is None:
                 best_bound, best = max(bound, best_bound), result
             objective = exact_qp.objective(result.x)
-            if objective - bound <= QP_GAP_REL * abs(objective) + QP_GAP_ABS:
-                break
-            if self._closed(best_bound):
+            certified = objective - bound <= QP_GAP_REL * abs(objective) + QP_GAP_ABS
+            if k == 0:
+                self._demote_first(certified)
+            if certified or self._closed(best_bound):
                 break
             warm = result
         return best_bound, best
+
+    def _demote_first(self, certified: bool) -> None:
+        self._misses = 0 if certified else self._misses + 1
+        if self._misses >= DEMOTE_AFTER and len(self.backends) > 1:
+            self.backends.append(self.backends.pop(0))
+            self._misses = 0
 
     def _record_root(self, relaxation: Relaxation, result: QPResult, bound: float) -> None:
         qp = relaxation.qp

@@ -50,9 +50,10 @@ def solve_exact(problem: MPCProblem, backends: Sequence[QPBackend], name: str) -
                 certificate=certificate,
                 message="no heat: the free-floating rollout meets the bound heat would act on",
             )  # fmt: skip
-        incumbent = Incumbent(problem)
+        graph = ReluGraph(problem)
+        incumbent = Incumbent(problem, graph)
         deadline = start + problem.settings.time_limit_s
-        search = BranchAndBound(problem, ReluGraph(problem), backends, incumbent, deadline).run()
+        search = BranchAndBound(problem, graph, backends, incumbent, deadline).run()
         status = search.status(incumbent.cost)
         gap = incumbent.cost - search.lower_bound
         method = "epigraph QP" if search.nodes <= 1 else "branch and bound"

@@ -87,8 +87,12 @@ class QPBackend(Protocol):
 
 def _sign_feasible(y: Array, low: Array, high: Array) -> Array:
     """Keep a positive multiplier only on a finite upper bound, a negative one on a finite lower."""
-    y = np.nan_to_num(np.asarray(y, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
-    return np.where(y > 0, np.where(np.isfinite(high), y, 0.0), np.where(np.isfinite(low), y, 0.0))
+    y = np.asarray(y, dtype=np.float64)
+    y = np.where(np.isfinite(y), y, 0.0)
+    kept: Array = np.where(
+        y > 0, np.where(np.isfinite(high), y, 0.0), np.where(np.isfinite(low), y, 0.0)
+    )
+    return kept
 
 
 def dual_bound(qp: QP, y: Array) -> float:
