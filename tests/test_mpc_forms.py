@@ -1,7 +1,7 @@
 """The exact solver on the leak forms and the linear baseline: exact against brute force.
 
-The epigraph QP is built over the network outputs (``output_basis``); with the leak forms every
-auxiliary still reaches later rows with non-negative coefficients, so the relaxation is exact:
+With the leak forms every unit of the unrolled ReLU graph still reaches later rows with
+non-negative coefficients (``relu_graph.ReluGraph.check``), so the epigraph relaxation is exact:
 the certified optimum is the best point of a dense grid of the input box, evaluated on the true
 rollout. A one-model horizon (21 and 72 steps of 20 minutes) solves the same way.
 """
@@ -17,7 +17,8 @@ import pytest
 from models.control.horizon import ONE_MODEL_STEPS, build_horizon
 from models.control.mpc import MPCProblem, MPCSettings, SolveStatus
 from models.control.solvers import solve
-from models.icnn.output_basis import exactness_violation, output_basis
+from models.control.solvers.relu_graph import ReluGraph
+from models.icnn.network import ICNN, AffineStack
 from models.icnn.rollout import Horizon, RolloutWindow
 
 from form_cases import FORMS, random_form, random_window, simulate
@@ -61,16 +62,17 @@ def grid_search(problem: MPCProblem, points: int) -> tuple[float, float]:
     return float(cost[best]), float(max(around) - cost[best])
 
 
+@pytest.mark.parametrize("solver", ["daqp", "clarabel"])
 @pytest.mark.parametrize("steps", [2, 3])
 @pytest.mark.parametrize("variant", FORMS)
-def test_epigraph_qp_is_exact_against_brute_force(variant: str, steps: int) -> None:
-    for seed in range(3):
+def test_epigraph_qp_is_exact_against_brute_force(variant: str, steps: int, solver: str) -> None:
+    for seed in range(2):
         rng = np.random.default_rng(10 * seed + steps)
         hz = Horizon.from_segments([(random_form(variant, rng), steps)])
         problem, _, _ = banded_problem(
             hz, random_window(hz, rng), upper_fraction=0.5, lower_fraction=None, settings=COOLING
         )
-        sol = solve(problem, "clarabel")
+        sol = solve(problem, solver)
         assert sol.status == SolveStatus.OPTIMAL, sol.message
         np.testing.assert_array_equal(sol.room_temperature_c, problem.rollout(sol.u_kwh))
         assert sol.band_violation_k(problem) <= 1e-7
@@ -120,15 +122,36 @@ def test_one_model_horizon_solves_exactly(steps: int) -> None:
         assert problem.evaluate(u)[2] >= sol.cost - 1e-9 * max(1.0, sol.cost)
 
 
+@dataclasses.dataclass(frozen=True)
+class LeakOnDifferences:
+    """The paper's network with a leak fed back through its lagged differences (not exact)."""
+
+    inner: ICNN
+    row: np.ndarray
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self.inner, name)
+
+    def predict(self, features: np.ndarray) -> np.ndarray:
+        out: np.ndarray = self.inner.predict(features) + features @ self.row
+        return out
+
+    def affine_stack(self, context_features: np.ndarray) -> AffineStack:
+        return dataclasses.replace(self.inner.affine_stack(context_features), linear=self.row)
+
+
 def test_a_negative_coefficient_on_an_auxiliary_is_refused() -> None:
     """A leak on the paper's lagged differences would make the relaxation inexact: refused."""
     rng = np.random.default_rng(2)
     model = random_network("picnn", "mpc", 20, rng)
     hz = Horizon.from_segments([(model, 3)])
-    problem = MPCProblem(hz, random_window(hz, rng), np.full(3, 0.0), np.full(3, 50.0), COOLING)
-    stacks = problem.stacks
-    assert exactness_violation(output_basis(problem.expressions, stacks, 23.0), stacks) == 0.0
+    win = random_window(hz, rng)
+    ReluGraph.check(MPCProblem(hz, win, np.full(3, 0.0), np.full(3, 50.0), COOLING))
     row = np.zeros(model.n_features)
-    row[model.schema.index("room_minus_ambient")] = -0.3  # a leak fed back through delta_k
-    leaky = [dataclasses.replace(st, linear=row) for st in stacks]
-    assert exactness_violation(output_basis(problem.expressions, leaky, 23.0), leaky) > 1e-3
+    row[model.schema.index("room_minus_ambient")] = -0.3  # fed back through delta_k
+    leaky = Horizon.from_segments([(LeakOnDifferences(model, row), 3)])  # type: ignore[list-item]
+    problem = MPCProblem(leaky, win, np.full(3, 0.0), np.full(3, 50.0), COOLING)
+    with pytest.raises(ValueError, match="non-negative"):
+        ReluGraph.check(problem)
+    sol = solve(problem, "clarabel")
+    assert sol.status == SolveStatus.ERROR and "non-negative" in sol.message

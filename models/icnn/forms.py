@@ -34,7 +34,7 @@ from models.icnn.armax import ArxModel
 from models.icnn.features import BaseGrid
 from models.icnn.leak import DEFAULT_SLOPE_CAP
 from models.icnn.network import ICNN, LEAK_VARIANTS, Arch, Variant
-from models.icnn.schema import levels_mass
+from models.icnn.schema import FeatureSchema, levels_mass
 from models.icnn.training import BoolArray, ProgressCallback
 
 Array = NDArray[np.float64]
@@ -70,6 +70,16 @@ def form_name(arch: str, variant: str) -> str:
         if parts == (arch, variant):
             return name
     raise ValueError(f"no model form {arch}-{variant}; known: {sorted(FORMS)}")
+
+
+def schema_of(name: str, step_minutes: int) -> FeatureSchema:
+    """The feature schema form ``name`` reads at ``step_minutes``."""
+    if name not in FORMS:
+        raise ValueError(f"unknown model form {name!r}; known: {sorted(FORMS)}")
+    if name == "armax":
+        return levels_mass(step_minutes)
+    arch, variant = FORMS[name]
+    return icnn.Architecture.paper(_arch(arch), _variant(variant), step_minutes).schema
 
 
 def default_rollout_steps(name: str, step_minutes: int) -> int:

@@ -170,6 +170,10 @@ class RolloutWindow:
         )
 
 
+#: Largest array ``feature_expressions`` builds, bytes; beyond it the caller gets a clear error.
+MAX_EXPRESSION_BYTES = 1 << 30
+
+
 def feature_expressions(horizon: Horizon, window: RolloutWindow) -> Array:
     """Features of every step as affine expressions; shape (B, S, F, 1 + 2 S).
 
@@ -177,20 +181,30 @@ def feature_expressions(horizon: Horizon, window: RolloutWindow) -> Array:
     ``1 + S + r`` the heat q_r delivered in step r (kWh). Step s depends on dT_r only for r < s.
     Every convex feature of the paper's schema has non-negative coefficients on the dT_r; those
     of the levels schemas are non-negative in the temperatures (see ``models.icnn.schema``).
+
+    The array grows as B * S^2: it is meant for the MPC's short horizons. Numeric rollouts of
+    any length go through ``rollout``, which needs memory linear in S. Raises ValueError when the
+    array would exceed MAX_EXPRESSION_BYTES.
     """
     window.check(horizon)
     n_steps = horizon.n_steps
     k = 1 + 2 * n_steps
     b = window.batch
     specs = horizon.specs
+    n_features = specs[0].schema.n_features
+    history_periods = window.room_history_c.shape[1] + n_steps
+    size = b * (n_steps * n_features + history_periods) * k * 8
+    if size > MAX_EXPRESSION_BYTES:
+        raise ValueError(
+            f"feature expressions of {b} rollouts over {n_steps} steps need {size / 2**30:.1f} "
+            f"GiB (B * S^2 growth), above {MAX_EXPRESSION_BYTES / 2**30:.0f} GiB; use rollout() "
+            "for numeric predictions, or fewer steps or rollouts"
+        )
     history = np.zeros((b, window.room_history_c.shape[1], k))
     history[..., 0] = window.room_history_c
     heat = np.zeros((b, n_steps, k))
     heat[:, np.arange(n_steps), 1 + n_steps + np.arange(n_steps)] = 1.0
-    known = stepping.known_columns(
-        specs, window.start_s, window.ambient_c, window.solar_w_m2, window.neighbor_c
-    )
-    out = np.zeros((b, n_steps, specs[0].schema.n_features, k))
+    out = np.zeros((b, n_steps, n_features, k))
 
     def advance(s: int, features: Array) -> Array:
         out[:, s] = features
@@ -198,8 +212,15 @@ def feature_expressions(horizon: Horizon, window: RolloutWindow) -> Array:
         change[:, 1 + s] = 1.0
         return change
 
-    stepping.run_steps(specs, known, history, heat, advance)
+    stepping.run_steps(specs, _known(horizon, window), history, heat, advance)
     return out
+
+
+def _known(horizon: Horizon, window: RolloutWindow) -> Array:
+    """The known columns of every step, (B, S, 7) (``stepping.known_columns``)."""
+    return stepping.known_columns(
+        horizon.specs, window.start_s, window.ambient_c, window.solar_w_m2, window.neighbor_c
+    )
 
 
 @dataclass(frozen=True)
@@ -228,17 +249,23 @@ def rollout(horizon: Horizon, window: RolloutWindow, heat_energy_kwh: Array) -> 
         raise ValueError(
             f"heat_energy_kwh: expected shape {(window.batch, horizon.n_steps)}, got {q.shape}"
         )
-    expr = feature_expressions(horizon, window)
+    # Numerically, step by step: memory O(B (H + S)), not the O(B S^2) of feature_expressions.
+    window.check(horizon)
     n_steps = horizon.n_steps
     delta = np.zeros((window.batch, n_steps))
-    for s, step in enumerate(horizon.steps):
-        e = expr[:, s]
-        x = (
-            e[..., 0]
-            + np.einsum("bfr,br->bf", e[..., 1 : 1 + n_steps], delta)
-            + np.einsum("bfr,br->bf", e[..., 1 + n_steps :], q)
-        )
-        delta[:, s] = step.model.predict(x)
+
+    def advance(s: int, features: Array) -> Array:
+        delta[:, s] = horizon.steps[s].model.predict(features[..., 0])
+        change: Array = delta[:, s, None]
+        return change
+
+    stepping.run_steps(
+        horizon.specs,
+        _known(horizon, window),
+        window.room_history_c[..., None],
+        q[..., None],
+        advance,
+    )
     temperature = window.room_history_c[:, -1:] + np.cumsum(delta, axis=1)
     return RolloutResult(
         room_temperature_c=temperature,

@@ -36,6 +36,7 @@ from models.icnn import torch_icnn as icnn
 from models.icnn.features import BaseGrid, TrainingSamples
 from models.icnn.model import StepModel
 from models.icnn.network import ICNN, Arch, Variant
+from models.icnn.schema import FeatureSchema
 
 log = logging.getLogger(__name__)
 
@@ -321,17 +322,22 @@ def one_step_metric(
 
 def one_step_samples(grid: BaseGrid, model: StepModel) -> TrainingSamples:
     """One-step samples in the model's schema (eq. 9 for the paper's, levels otherwise)."""
-    if model.schema.name == "paper":
-        return ft.training_samples(grid, model.step_minutes)
+    return samples_of(grid, model.step_minutes, model.schema)
+
+
+def samples_of(grid: BaseGrid, step_minutes: int, schema: FeatureSchema) -> TrainingSamples:
+    """One-step samples of ``schema`` at every grid index where all values exist."""
+    if schema.name == "paper":
+        return ft.training_samples(grid, step_minutes)
     from models.icnn import multistep  # it builds on this module
 
-    one = multistep.rollout_samples(grid, model.step_minutes, model.schema, 1)
+    one = multistep.rollout_samples(grid, step_minutes, schema, 1)
     x, t = one.first_step()
     return TrainingSamples(
         features=x,
         target_k=t,
         start_index=one.start_index,
-        step_minutes=model.step_minutes,
+        step_minutes=step_minutes,
         n_candidates=one.n_candidates,
         n_dropped=one.n_dropped,
         history_periods=one.window[0],
