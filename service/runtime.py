@@ -45,10 +45,10 @@ def load_room_model(room: RoomSettings) -> RoomModel | None:
             loaded = load(path)
         except (ArtifactError, OSError, ValueError) as exc:
             raise ConfigError(f"room {room.name}: model {path}: {exc}".splitlines()[0]) from None
-        if loaded.icnn.variant != "mpc":
-            raise ConfigError(f"room {room.name}: model {path} is a {loaded.icnn.arch}-"
-                              f"{loaded.icnn.variant} network; the exact MPC needs the 'mpc' "
-                              "variant (convex along rollouts)")
+        if not loaded.icnn.rollout_convex:
+            raise ConfigError(f"room {room.name}: model {path} is a {loaded.icnn.name} network, "
+                              "not convex along rollouts; the exact MPC needs one that is (the "
+                              "'mpc', 'leak', 'stable' or 'mass' forms, or the armax baseline)")
         minutes = loaded.icnn.step_minutes
         if minutes in networks:
             raise ConfigError(f"room {room.name}: two models with a {minutes}-minute step")

@@ -49,7 +49,7 @@ def test_bad_artifacts_stop_start_up_in_one_line(tmp_path: Path) -> None:
         ([corrupt, good[1]], "room r0: model"),
         ([binary, good[1]], "room r0: model"),
         ([tmp_path / "absent.json", good[1]], "room r0: model"),
-        (_artifacts(tmp_path, "amos"), "the exact MPC needs the 'mpc' variant"),
+        (_artifacts(tmp_path, "amos"), "not convex along rollouts; the exact MPC needs"),
         ([good[0], good[0]], "two models with a 20-minute step"),
     ]
     for models, message in cases:

@@ -13,51 +13,14 @@ from models.icnn import artifact, crossval, training
 from models.icnn import features as ft
 from models.icnn import torch_icnn as icnn
 from models.icnn.features import BaseGrid
-from models.timebase import BASE_PERIOD_S
 from service import cli
 
-START_S = 1735689600  # 2025-01-01T00:00:00Z
-DAY = 72  # base periods per day
+from rc_cases import DAY, START_S, disturbances, measurement_csv, rc_grid
 
 
 @pytest.fixture(autouse=True)
 def _one_thread() -> None:
     torch.set_num_threads(1)
-
-
-def disturbances(rng: np.random.Generator, n: int) -> dict[str, np.ndarray]:
-    k = np.arange(n)
-    day_phase = 2 * np.pi * k / DAY
-    hold = np.repeat(rng.uniform(-0.3, 0.0, n // 3 + 1), 3)[:n]
-    return {
-        "ambient": 12 + 6 * np.sin(day_phase - 2) + np.cumsum(rng.normal(0, 0.05, n)),
-        "neighbor": 23 + 0.8 * np.sin(2 * np.pi * k / (3.3 * DAY)),
-        "solar": np.clip(600 * np.sin(day_phase - np.pi / 2), 0, None),
-        "heat": np.where(rng.uniform(size=n) < 0.3, 0.0, hold),
-    }
-
-
-def rc_grid(days: int = 40, seed: int = 0, noise_k: float = 0.005) -> BaseGrid:
-    """A known linear RC room on the 20-minute grid:
-
-    T_{k+1} = T_k + 0.03 (T_amb - T_k) + 0.05 (T_nb - T_k) + 5e-4 solar_k + 2 q_k + w_k
-    (q_k in kWh over the interval, w_k ~ N(0, noise_k)).
-    """
-    rng = np.random.default_rng(seed)
-    n = days * DAY
-    d = disturbances(rng, n)
-    room = np.empty(n)
-    room[0] = 23.0
-    for k in range(n - 1):
-        room[k + 1] = (
-            room[k]
-            + 0.03 * (d["ambient"][k] - room[k])
-            + 0.05 * (d["neighbor"][k] - room[k])
-            + 5e-4 * d["solar"][k]
-            + 2.0 * d["heat"][k]
-            + rng.normal(0, noise_k)
-        )
-    return BaseGrid(START_S, room, d["neighbor"], d["ambient"], d["solar"], d["heat"])
 
 
 def lagged_grid(days: int = 40, seed: int = 1) -> BaseGrid:
@@ -167,7 +130,7 @@ def test_fit_checks_its_arguments_and_reports_progress() -> None:
 def test_evaluate_defines_the_horizons_of_each_sampling_time() -> None:
     grid = rc_grid(days=5)
     rng = np.random.default_rng(0)
-    for step, keys in ((20, {"one_step", "1h", "6h"}), (180, {"one_step", "6h"})):
+    for step, keys in ((20, {"one_step", "1h", "6h", "24h"}), (180, {"one_step", "6h", "24h"})):
         net = icnn.build(icnn.Architecture.paper("picnn", "amos", step), seed=1).to_numpy()
         metrics = training.evaluate(net, grid, rng.uniform(size=len(grid)) < 2)
         assert {k for k in metrics if not k.endswith("_count")} == keys
@@ -195,41 +158,27 @@ def test_calendar_month_folds_and_equal_length_fallback() -> None:
     assert sizes.max() - sizes.min() <= 1
 
 
-def measurement_csv(grid: BaseGrid, path: Path) -> Path:
-    """The grid as a 20-minute measurement table (row k ends at t_k)."""
-    lines = [",".join(("timestamp", *ft_columns()))]
-    for k in range(1, len(grid)):
-        stamp = str(np.datetime64(int(grid.start_s + k * BASE_PERIOD_S), "s")) + "Z"
-        lines.append(
-            f"{stamp},{grid.room_temperature_c[k]:.17g},{grid.neighbor_temperature_c[k]:.17g},"
-            f"{grid.ambient_temperature_c[k]:.17g},{grid.solar_irradiance_w_m2[k - 1]:.17g},"
-            f"{grid.heat_energy_kwh[k - 1]:.17g}"
-        )
-    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
-    return path
-
-
-def ft_columns() -> tuple[str, ...]:
-    return ("room_temperature", "neighbor_temperature", "ambient_temperature",
-            "solar_irradiance", "heat_energy")  # fmt: skip
-
-
 def test_cross_validate_shapes_its_result() -> None:
     grid = rc_grid(days=36)
     settings = crossval.CvSettings(repeats=2, epochs_scale=0.05, seed=3)
     seen: set[str] = set()
     result = crossval.cross_validate(grid, settings, lambda r: seen.add(r.label))
     doc = result.to_json()
-    assert set(doc["networks"]) == set(crossval.NETWORKS) and len(seen) == 8
-    for metrics in doc["networks"].values():
-        assert set(metrics) == {"1h", "6h"}
+    # the paper's four at two sampling times, the three leak forms at 20 minutes (armax: no
+    # epochs to report)
+    assert set(doc["networks"]) == set(crossval.NETWORKS) and len(seen) == 11
+    for name, metrics in doc["networks"].items():
+        paper = name in crossval.forms.PAPER_FORMS
+        assert set(metrics) == ({"1h", "6h", "24h", "24h_180"} if paper else {"1h", "6h", "24h"})
         for v in metrics.values():
             assert set(v) == {"median", "iqr", "min", "max", "runs"} and len(v["runs"]) == 2
             assert v["min"] <= v["median"] <= v["max"] and v["iqr"] >= 0
     assert doc["folds"]["kind"] == "equal-length"
     assert all(len(s["validation"]) == 3 and len(s["training"]) == 9 for s in doc["splits"])
     assert doc["evaluation"]["1h"] == {"step_minutes": 20, "steps": 3, "max_starts": None}
+    assert doc["evaluation_by_network"]["picnn-stable"]["24h"] == {"step_minutes": 20, "steps": 72}
     assert doc["training"]["epochs"] == {"20min": 1, "180min": 2}
+    assert doc["training"]["rollout_steps"]["picnn-mass"] == {"20min": 6}
     assert all(c > 0 for v in doc["rollouts"].values() for cs in v.values() for c in cs)
     json.dumps(doc, allow_nan=False)
 
@@ -265,6 +214,56 @@ def test_train_command_reports_bad_data_in_one_line(
     assert "'room_temperature'" in capsys.readouterr().err
 
 
+def _train(data: Path, out: Path, minutes: int = 20) -> list[str]:
+    return ["train", "--data", str(data), "--arch", "picnn", "--variant", "mpc",
+            "--step-minutes", str(minutes), "--out", str(out),
+            "--epochs", "1", "--hidden", "4,4"]  # fmt: skip
+
+
+def test_train_refuses_data_that_cannot_fill_the_features_and_a_validation_split(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    grid = rc_grid(days=3)
+    four_hours = BaseGrid(grid.start_s, *(getattr(grid, f)[:13] for f in (
+        "room_temperature_c", "neighbor_temperature_c", "ambient_temperature_c",
+        "solar_irradiance_w_m2", "heat_energy_kwh")))  # fmt: skip
+    data = measurement_csv(four_hours, tmp_path / "4h.csv")
+    out = tmp_path / "m.json"
+    assert cli.main(_train(data, out)) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "training samples" in err and "need at least" in err
+    assert not out.exists()
+    # enough to train, but the last 15 % cannot hold a 6-hour rollout of the 180-min model
+    data = measurement_csv(rc_grid(days=3), tmp_path / "3d.csv")
+    assert cli.main([*_train(data, out, minutes=180), "--validation-fraction", "0.15"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "validation part" in err and "6 h rollouts" in err and not out.exists()
+
+
+def test_train_warns_below_two_weeks_of_data(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    data = measurement_csv(rc_grid(days=3), tmp_path / "3d.csv")
+    assert cli.main(_train(data, tmp_path / "m.json")) == 0
+    captured = capsys.readouterr()
+    assert "train: warning:" in captured.err and "fewer than the recommended 14" in captured.err
+    assert json.loads(captured.out)["warnings"]
+    enough = measurement_csv(rc_grid(days=15), tmp_path / "15d.csv")
+    assert cli.main(_train(enough, tmp_path / "m2.json")) == 0
+    captured = capsys.readouterr()
+    assert "warning" not in captured.err and json.loads(captured.out)["warnings"] == []
+
+
+def test_train_refuses_a_binary_file_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "data.csv"
+    path.write_bytes(bytes(range(256)) * 64)
+    assert cli.main(_train(path, tmp_path / "m.json")) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "not a UTF-8 text file" in err
+
+
 def test_cv_command_writes_json_and_plot(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -275,7 +274,8 @@ def test_cv_command_writes_json_and_plot(
     err = capsys.readouterr().err
     assert "12 folds of equal length" in err
     doc = json.loads((tmp_path / "cv" / "cv.json").read_text())
-    assert set(doc["networks"]["picnn-mpc"]) == {"1h", "6h"}
+    assert set(doc["networks"]["picnn-mpc"]) == {"1h", "6h", "24h", "24h_180"}
+    assert set(doc["networks"]["armax"]) == {"1h", "6h", "24h"}
     png = (tmp_path / "cv" / "cv.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
 

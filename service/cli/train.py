@@ -1,8 +1,21 @@
-"""``icnn-mpc train``: fit one ICNN to a measurement table and write its JSON artifact.
+"""``icnn-mpc train``: fit one model to a measurement table and write its JSON artifact.
 
-The last ``--validation-fraction`` of the time range is held out: training samples lie wholly
-before it, validation samples and rollouts wholly inside it. Progress (epoch, loss) goes to
-stderr; a JSON summary of the run to stdout.
+The models are those of ``models.icnn.forms``: the paper's FICNN / PICNN ("mpc", "amos"), the
+leak forms (PICNN "leak", "stable", "mass", trained on K-step rollouts) and the linear baseline
+(``--arch armax``). The last ``--validation-fraction`` of the time range is held out: training
+samples lie wholly before it, validation samples and rollouts wholly inside it. Progress (epoch,
+loss) goes to stderr; a JSON summary of the run to stdout.
+
+How much data is enough (checked here, before any training):
+
+* refused: fewer than ``MIN_TRAINING_SAMPLES`` complete training samples (about a day of
+  20-minute data once the features' history is filled), or, with a validation share, a
+  validation part that holds no complete sample or is shorter than the longest validation
+  rollout the model must be scored on (history plus 6 hours; the 24-hour figure is left out,
+  None, where the validation part is shorter);
+* warned (stderr and the summary's ``warnings``): a table spanning fewer than
+  ``RECOMMENDED_DAYS`` days. Two days train and validate, but a 6-hour MSE of 439 K^2 was measured
+  on such a model: a fortnight covers the weather and operating range far better.
 """
 
 from __future__ import annotations
@@ -17,10 +30,19 @@ from typing import Any
 import numpy as np
 import torch
 
-from models.icnn import artifact, dataset, training
-from models.icnn import features as ft
-from models.timebase import format_utc
+from models.icnn import artifact, dataset, forms, training
+from models.icnn.features import BaseGrid, TrainingSamples
+from models.icnn.leak import DEFAULT_SLOPE_CAP
+from models.timebase import BASE_PERIOD_S, SECONDS_PER_DAY, format_utc
 from service.cli import CommandError
+
+#: Fewest complete training samples accepted (72 = one day of 20-minute samples).
+MIN_TRAINING_SAMPLES = 72
+#: Below this span of data the run goes on with a warning, days.
+RECOMMENDED_DAYS = 14.0
+#: The longest validation horizon the validation part must hold, minutes (the 24-hour figure is
+#: None where it is shorter).
+REQUIRED_VALIDATION_MIN = 360
 
 
 def _widths(text: str) -> tuple[int, ...]:
@@ -36,16 +58,38 @@ def _widths(text: str) -> tuple[int, ...]:
 def register(subparsers: Any) -> None:
     parser = subparsers.add_parser(
         "train",
-        help="fit one ICNN to a measurement table",
+        help="fit one model (ICNN or the linear baseline) to a measurement table",
         description=(
             "Fit an FICNN or PICNN ('mpc' variant: convex over multi-step rollouts; 'amos': "
-            "convex for one step) with the paper's Table 1 defaults, validate it on the last "
-            "part of the data and write the model artifact (JSON)."
+            "convex for one step; PICNN 'leak', 'stable', 'mass': convex along rollouts with "
+            "a leak term, 'stable' and 'mass' with a free response that decays by "
+            "construction) with the paper's Table 1 defaults, or the physics-informed linear "
+            "baseline (--arch armax); validate it on the last part of the data and write the "
+            "model artifact (JSON)."
         ),
     )
     parser.add_argument("--data", required=True, type=Path, help="measurement table (CSV)")
-    parser.add_argument("--arch", required=True, choices=("ficnn", "picnn"))
-    parser.add_argument("--variant", required=True, choices=("mpc", "amos"))
+    parser.add_argument("--arch", required=True, choices=("ficnn", "picnn", "armax"))
+    parser.add_argument(
+        "--variant",
+        default=None,
+        choices=("mpc", "amos", "leak", "stable", "mass", "physics"),
+        help="required for ficnn and picnn; armax is 'physics'",
+    )
+    parser.add_argument(
+        "--rollout-steps",
+        type=int,
+        default=None,
+        help="K of the K-step rollout loss (default: 6 for 20-minute and 2 for 180-minute "
+        "leak forms, 1 (one-step, the paper's) for mpc and amos)",
+    )
+    parser.add_argument(
+        "--slope-cap",
+        type=float,
+        default=DEFAULT_SLOPE_CAP,
+        help="stable, mass: cap on the network's temperature slope as a share of the leak "
+        "(default: %(default)s)",
+    )
     parser.add_argument("--step-minutes", required=True, type=int, choices=(20, 180))
     parser.add_argument("--out", required=True, type=Path, help="model artifact to write (JSON)")
     parser.add_argument(
@@ -73,9 +117,14 @@ def register(subparsers: Any) -> None:
         default=0.25,
         help="last share of the time range held out (default: %(default)s)",
     )
-    parser.add_argument("--lr", type=float, default=3e-3, help="Adam step (default: %(default)s)")
     parser.add_argument(
-        "--batch-size", type=int, default=64, help="mini-batch size (default: %(default)s)"
+        "--lr", type=float, default=None, help="Adam step (default: 3e-3, 1e-2 on rollouts)"
+    )
+    parser.add_argument(
+        "--batch-size",
+        type=int,
+        default=None,
+        help="mini-batch size (default: 64, 256 on rollouts)",
     )
     parser.add_argument(
         "--max-gap-minutes",
@@ -92,6 +141,18 @@ def register(subparsers: Any) -> None:
     parser.set_defaults(handler=run)
 
 
+def _form(args: argparse.Namespace) -> str:
+    variant = args.variant if args.variant is not None else (
+        "physics" if args.arch == "armax" else None
+    )
+    if variant is None:
+        raise CommandError(f"--variant is required for --arch {args.arch}")
+    try:
+        return forms.form_name(args.arch, variant)
+    except ValueError as exc:
+        raise CommandError(f"--arch {args.arch} --variant {variant}: {exc}") from None
+
+
 def run(args: argparse.Namespace) -> int:
     if not 0.0 <= args.validation_fraction < 1.0:
         raise CommandError(
@@ -99,20 +160,32 @@ def run(args: argparse.Namespace) -> int:
         )
     if args.epochs is not None and args.epochs < 1:
         raise CommandError(f"--epochs must be >= 1, got {args.epochs}")
+    name = _form(args)
+    try:
+        settings = forms.FitSettings(
+            epochs=args.epochs,
+            hidden=args.hidden,
+            beta_k=args.beta,
+            lr=args.lr,
+            batch_size=args.batch_size,
+            seed=args.seed,
+            rollout_steps=args.rollout_steps,
+            slope_cap=args.slope_cap,
+        )
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
     torch.set_num_threads(max(1, args.threads))
     wall = time.perf_counter()
     data = dataset.load_base_grid(args.data, max_gap_minutes=args.max_gap_minutes)
     grid = data.grid
-    samples = ft.training_samples(grid, args.step_minutes)
     train_mask, val_mask = training.time_split(len(grid), args.validation_fraction)
+    samples = training.samples_of(grid, args.step_minutes, forms.schema_of(name, args.step_minutes))
     rows = training.rows_inside(samples, train_mask)
-    if rows.size == 0:
-        raise CommandError(
-            f"{args.data}: no complete {args.step_minutes}-minute training sample "
-            f"({samples.n_dropped} of {samples.n_candidates} dropped for missing values)"
-        )
+    warnings = check_data(args.data, grid, samples, rows, val_mask, args.validation_fraction)
+    for warning in warnings:
+        print(f"train: warning: {warning}", file=sys.stderr)
     print(
-        f"train: {rows.size} samples of {args.step_minutes} min from {args.data} "
+        f"train: {name}, {rows.size} samples of {args.step_minutes} min from {args.data} "
         f"({samples.n_dropped} dropped for missing values)",
         file=sys.stderr,
     )
@@ -126,31 +199,26 @@ def run(args: argparse.Namespace) -> int:
         )
 
     try:
-        result = training.fit(
-            samples,
-            args.arch,
-            args.variant,
+        result = forms.train_model(
+            name,
+            grid,
             args.step_minutes,
-            epochs=args.epochs,
-            hidden=args.hidden,
-            beta_k=args.beta,
-            lr=args.lr,
-            batch_size=args.batch_size,
-            seed=args.seed,
-            rows=rows,
+            train_mask,
+            settings,
+            validation_mask=val_mask if args.validation_fraction > 0 else None,
             progress=progress,
-            validation=(grid, val_mask) if args.validation_fraction > 0 else None,
         )
     except ValueError as exc:
-        raise CommandError(str(exc)) from exc
+        raise CommandError(f"{args.data}: {exc}") from exc
     start_index = samples.start_index[rows]
     time_s = grid.time_s
+    arch = result.architecture
     summary_training = {
         "data": data.summary.to_dict(),
         "time_range": [
             format_utc(time_s[start_index.min()]), format_utc(time_s[start_index.max()])
         ],
-        "samples": int(rows.size),
+        "samples": int(result.metrics["n_train"] or 0),
         "candidates": int(samples.n_candidates),
         "dropped": int(samples.n_dropped),
         "validation_fraction": args.validation_fraction,
@@ -159,31 +227,82 @@ def run(args: argparse.Namespace) -> int:
             if val_mask.any()
             else None
         ),
-        "epochs": result.architecture.epochs,
+        "rollout_steps": result.rollout_steps,
+        "epochs": None if arch is None else arch.epochs,
         "lr": args.lr,
         "batch_size": args.batch_size,
         "seed": args.seed,
         "seconds": round(result.seconds, 3),
         "loss_history_k2": result.loss_history_k2.tolist(),
+        "warnings": warnings,
     }
     path = artifact.save(
         args.out,
-        result.icnn,
+        result.model,
         artifact.ModelMetadata(training=summary_training, metrics=result.metrics),
     )
-    out = {
+    out: dict[str, Any] = {
         "model": str(path),
-        "network": result.architecture.name,
+        "network": name,
         "step_minutes": args.step_minutes,
-        "hidden": list(result.architecture.hidden),
-        "beta_k": result.architecture.beta_k,
-        "epochs": result.architecture.epochs,
-        "samples": int(rows.size),
+        "hidden": None if arch is None else list(arch.hidden),
+        "beta_k": None if arch is None else arch.beta_k,
+        "epochs": None if arch is None else arch.epochs,
+        "rollout_steps": result.rollout_steps,
+        "samples": summary_training["samples"],
         "dropped": int(samples.n_dropped),
         "metrics_k2": result.metrics,
         "seconds": round(time.perf_counter() - wall, 3),
+        "warnings": warnings,
     }
     print(json.dumps(out, indent=1))
     return 0
 
 
+def check_data(
+    source: Path,
+    grid: BaseGrid,
+    samples: TrainingSamples,
+    rows: np.ndarray,
+    validation_mask: np.ndarray,
+    validation_fraction: float,
+) -> list[str]:
+    """Refuse data that cannot fill the features and a validation split; warn when it is short.
+
+    Raises CommandError naming the file and what is missing; returns the warnings.
+    """
+    days = (len(grid) - 1) * BASE_PERIOD_S / SECONDS_PER_DAY
+    span = f"{source} spans {days:.3g} days"
+    minutes = samples.step_minutes
+    if rows.size < MIN_TRAINING_SAMPLES:
+        raise CommandError(
+            f"{span}: {rows.size} complete {minutes}-minute training samples "
+            f"({samples.n_dropped} of {samples.n_candidates} dropped for missing values), "
+            f"need at least {MIN_TRAINING_SAMPLES}; give more data (at least "
+            f"{RECOMMENDED_DAYS:g} days are recommended)"
+        )
+    if validation_fraction > 0:
+        held_out = int(np.count_nonzero(validation_mask))
+        before = training.sample_window(minutes)[0]
+        if samples.history_periods is not None:
+            before = samples.history_periods
+        longest = max(
+            m for m in training.HORIZONS_MIN.values()
+            if m <= REQUIRED_VALIDATION_MIN and training.horizon_steps(minutes, m) is not None
+        )  # fmt: skip
+        need = before + longest * 60 // BASE_PERIOD_S + 1
+        validation = training.rows_inside(samples, validation_mask)
+        if validation.size == 0 or held_out < need:
+            raise CommandError(
+                f"{span}: the validation part (last {validation_fraction:g}) has "
+                f"{held_out} grid points and {validation.size} complete samples; scoring a "
+                f"{minutes}-minute model needs {need} points ({longest // 60} h rollouts with "
+                "their history); give more data or --validation-fraction 0"
+            )
+    if days < RECOMMENDED_DAYS:
+        return [
+            f"{span}, fewer than the recommended {RECOMMENDED_DAYS:g}: the model will see "
+            "little of the weather and operating range, and its validation errors little of "
+            "what it must predict"
+        ]
+    return []
