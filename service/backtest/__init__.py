@@ -1,0 +1,8 @@
+"""Backtests: a controller against the simulated room in accelerated time, in one process.
+
+- :mod:`service.backtest.gateway`: the in-memory transport and the site gateway's command rule;
+- :mod:`service.backtest.loop`: the minute loop: room, gateway, inputs, ``serve``'s cycle code;
+- :mod:`service.backtest.kpi`: the closed-loop figures of the design notes;
+- :mod:`service.backtest.figures`: the plots (the paper's Figures 6 and 7);
+- :mod:`service.backtest.experiment`: the paper's experiment in one command.
+"""

@@ -1,0 +1,104 @@
+"""The transport and the site gateway of a backtest, in memory.
+
+:class:`MemoryGateway` is the :class:`service.controller.Publisher` of a backtest: what the MQTT
+link would carry to the site gateway arrives here as the same payload bytes, and the gateway's
+rule of the contract (the one ``sim-room`` implements, :mod:`service.simroom.device`) decides
+what the valve does:
+
+- the payload is parsed as a ``valve/command`` (:func:`service.topics.parse_valve_command`);
+  a malformed one is counted and never executed;
+- the command's validity ends at ``valid_until`` or at the MQTT message expiry, whichever comes
+  first (the backtest's clock is the simulated one, so the expiry is in simulated seconds);
+- a command already expired on arrival, or stamped more than five minutes in the future, is
+  refused; one whose ``(ts, seq)`` is not greater than the held command's is stale;
+- the held command, while valid, sets the valve by pulse-width modulation
+  (:meth:`models.room.valve.ValveCommand.open_fraction`); without one the gateway's own
+  thermostat acts (the loop does that part, since the thermostat reads the room).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from models.room.valve import ValveCommand
+from service.topics import PayloadError, Topics, parse_valve_command, ts_seconds
+
+#: how far ahead of the gateway's clock a command's ``ts`` may be (as sim-room at speed 1), s
+FUTURE_TOLERANCE_S = 301.0
+
+
+@dataclass(frozen=True)
+class HeldCommand:
+    """A command the gateway accepted: the valve command, its stamp, sequence number and mode."""
+
+    command: ValveCommand
+    ts_s: float
+    seq: int
+    mode: str
+    received_s: float
+
+
+@dataclass
+class GatewayCounters:
+    accepted: int = 0
+    rejected: int = 0
+    expired: int = 0
+    stale: int = 0
+    statuses: int = 0
+
+
+@dataclass
+class MemoryGateway:
+    """Commands in, the valve command in force out; ``now`` is the backtest's simulated clock."""
+
+    now: Callable[[], float]
+    held: HeldCommand | None = None
+    counters: GatewayCounters = field(default_factory=GatewayCounters)
+    accepted: list[HeldCommand] = field(default_factory=list)
+    last_status: bytes | None = None
+
+    # -- the Publisher protocol ------------------------------------------------------------
+    def publish_command(self, topics: Topics, payload: bytes, expiry_s: int) -> bool:
+        """Deliver a command (always 'queued': the in-memory transport never loses one)."""
+        now = self.now()
+        try:
+            command = parse_valve_command(payload)
+        except PayloadError:
+            self.counters.rejected += 1
+            return True
+        ts_s = ts_seconds(command.ts)
+        valid_until_s = min(ts_seconds(command.valid_until), now + float(expiry_s))
+        if valid_until_s <= now:
+            self.counters.expired += 1
+        elif ts_s > now + FUTURE_TOLERANCE_S:
+            self.counters.rejected += 1
+        elif self.held is not None and (ts_s, command.seq) <= (self.held.ts_s, self.held.seq):
+            self.counters.stale += 1
+        else:
+            valve = ValveCommand(float(command.duty), command.period_s, valid_until_s)
+            self.held = HeldCommand(valve, ts_s, command.seq, command.mode, now)
+            self.accepted.append(self.held)
+            self.counters.accepted += 1
+        return True
+
+    def publish_status(self, topics: Topics, payload: bytes) -> None:
+        self.last_status = payload
+        self.counters.statuses += 1
+
+    # -- the valve -------------------------------------------------------------------------
+    def command_at(self, time_s: float) -> HeldCommand | None:
+        """The command in force during the minute starting at ``time_s``, or None."""
+        held = self.held
+        if held is None or not held.command.valid_at(time_s):
+            return None
+        return held
+
+    def open_fraction(self, time_s: float, end_s: float) -> float | None:
+        """Open share of [time_s, end_s) under the command in force; None without one."""
+        held = self.command_at(time_s)
+        if held is None:
+            return None
+        fraction = held.command.open_fraction(time_s, end_s)
+        return fraction if math.isfinite(fraction) else 0.0

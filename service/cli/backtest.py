@@ -1,0 +1,116 @@
+"""``icnn-mpc backtest``: a controller against the simulated room in accelerated time.
+
+One process, no broker: the cycle code of ``serve`` (or the oracle) against the simulated room,
+as fast as the machine allows; ``--start`` is the simulated start (the ``--clock-start`` of the
+other commands). Writes ``DIR/kpi.json`` (the closed-loop figures of the design notes and their
+breakdowns), ``DIR/minutes.csv``, ``DIR/cycles.csv`` and ``DIR/run.png``; progress goes to
+stderr, the main figures to stdout as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from service.cli import CommandError
+
+
+def register(subparsers: Any) -> None:
+    parser = subparsers.add_parser(
+        "backtest",
+        help="run a controller against the simulated room in accelerated time",
+        description=(
+            "Run the MPC (the cycle code of serve with its decision step), the thermostat or "
+            "the oracle (the MPC problem solved exactly on the room's true dynamics and "
+            "weather) against the simulated UMAR room, minute by minute, and write the "
+            "closed-loop figures (kpi.json) and the plot (run.png)."
+        ),
+    )
+    parser.add_argument("--controller", required=True, choices=("mpc", "thermostat", "oracle"))
+    parser.add_argument("--model", action="append", default=[], metavar="FILE",
+                        help="model artifact (repeatable: a 20-minute and a 180-minute model for "
+                        "the paper's horizon); needed by mpc, sets the oracle's horizon")
+    parser.add_argument("--room", type=Path, default=None,
+                        help="room parameters, TOML or JSON (default: UMAR)")
+    parser.add_argument("--weather", type=Path, default=None,
+                        help="weather CSV or EPW file (default: synthetic weather of --seed)")
+    parser.add_argument("--start", "--clock-start", dest="start", required=True,
+                        help="first simulated instant, ISO 8601 date or UTC date-time on the "
+                        "20-minute grid")
+    parser.add_argument("--days", type=float, required=True, help="simulated days")
+    parser.add_argument("--events", action="store_true",
+                        help="blinds opened by wind, lost actuator connection, sensor noise and "
+                        "dropouts")
+    parser.add_argument("--forecast", choices=("perfect", "noisy", "persistence"),
+                        default="perfect", help="weather forecast (default: %(default)s)")
+    parser.add_argument("--out", required=True, type=Path, help="output directory")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of events, sensor faults, forecast error and synthetic "
+                        "weather (default: %(default)s)")
+    parser.add_argument("--warmup-days", type=float, default=2.0,
+                        help="days under the thermostat before the start (default: %(default)s)")
+    parser.add_argument("--max-heat-kwh", type=float, default=None,
+                        help="panel capacity per 20-minute period, kWh (default: the service's "
+                        "room default, 0.25; `experiment` takes it from the training data)")
+    parser.add_argument("--steps", default=None,
+                        help="steps per model, e.g. '20:3,180:2' (default: the paper's)")
+    parser.add_argument("--solver", default="clarabel", help="MPC solver (default: %(default)s)")
+    parser.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from models.room.plant import RoomParameters
+    from models.timebase import parse_utc
+    from service.backtest.kpi import KPI_KEYS
+    from service.backtest.loop import BacktestSpec
+    from service.config import RoomSettings
+    from service.runtime import load_room_model
+    from service.simroom.device import WeatherSource
+
+    if args.controller == "mpc" and not args.model:
+        raise CommandError("--controller mpc needs --model FILE (a 20- and a 180-minute model)")
+    room_fields: dict[str, Any] = {"name": "room", "models": args.model, "steps": args.steps,
+                                   "solver": args.solver}
+    if args.max_heat_kwh is not None:
+        room_fields["max_heat_kwh"] = args.max_heat_kwh
+    try:
+        room = RoomSettings(**room_fields)
+    except ValueError as exc:
+        raise CommandError(str(exc).splitlines()[-1]) from None
+    model = load_room_model(room) if args.model else None
+    spec = BacktestSpec(
+        controller=args.controller, start_s=parse_utc(args.start), days=args.days, room=room,
+        params=RoomParameters.from_file(args.room) if args.room else RoomParameters(),
+        forecast=args.forecast, events=args.events, seed=args.seed,
+        warmup_days=args.warmup_days)
+    weather = WeatherSource(args.weather, args.seed)
+    kpi = backtest_to(spec, weather, model, args.out, label=args.controller,
+                      extra={"weather": weather.description})
+    print(json.dumps({k: kpi[k] for k in KPI_KEYS}, indent=2))
+    print(f"backtest: wrote {args.out / 'kpi.json'} and {args.out / 'run.png'}", file=sys.stderr)
+    return 0
+
+
+def backtest_to(spec: Any, weather: Any, model: Any, out: Path, *, label: str,
+                extra: dict[str, Any] | None = None, quiet: bool = False) -> dict[str, Any]:
+    """Run one backtest with progress on stderr and write its outputs into ``out``."""
+    from service.backtest.figures import plot_run
+    from service.backtest.kpi import closed_loop_figures, write_outputs
+    from service.backtest.loop import BacktestRun, run_backtest
+
+    def progress(done: int, total: int, partial: BacktestRun) -> None:
+        if quiet:
+            return
+        k = closed_loop_figures(partial)
+        print(f"backtest {label}: day {done / 1440:.1f}/{total / 1440:.1f}: violation "
+              f"{k['comfort_violation_kh']:.2f} Kh, cooling {k['cooling_energy_kwh']:.2f} kWh, "
+              f"heating {k['heating_energy_kwh']:.2f} kWh, fallback {k['fallback_fraction']}, "
+              f"solve p95 {k['solve_time_ms']['p95']} ms", file=sys.stderr, flush=True)
+
+    result = run_backtest(spec, weather, model, progress=progress)
+    kpi = write_outputs(result, out, extra)
+    plot_run(result, kpi, out / "run.png", label)
+    return kpi
