@@ -22,6 +22,8 @@ COMMANDS: dict[str, str] = {
     "sim-room": "sim_room",
     "serve": "serve",
     "export": "export",
+    "backtest": "backtest",
+    "experiment": "experiment",
 }
 
 
