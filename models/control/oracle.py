@@ -33,8 +33,11 @@ of its own trajectory.
 
 Approximations, all small and each named where it is made:
 
-1. The power is constant over a step; the valve's pulse-width modulation concentrates it in the
-   first ``duty * 1200`` s of every period (the room's time constants are hours).
+1. The power is constant over a step. A pulse-width period of 1200 s concentrates it in the
+   first ``duty * 1200`` s of every period, and the air node (time constant about 12 minutes)
+   follows the pulse: the air at the period's end then misses the plan by up to 0.1 K in
+   cooling and 0.25 K in heating. A one-minute pulse-width period delivers the plan (heat within
+   0.02 %, end temperature within 0.001 K); the backtest's oracle commands use it.
 2. The capacity of a step uses its mean predicted air temperature (exact at full duty).
 3. The supply mode (cooling or heating) of t0 holds over the horizon, as in the learned MPC.
 """
