@@ -66,6 +66,7 @@ from service.metrics import Metrics
 from service.simroom.device import WeatherSource
 from service.store import Store
 from service.topics import (
+    SENSOR_RANGES,
     PayloadError,
     forecast_payload,
     parse_forecast,
@@ -88,6 +89,11 @@ NOISY_FORECAST = ForecastError(temperature_std_k=1.5, irradiance_rel_std=0.4)
 #: actuators, sensor noise and dropouts), at the rates of :class:`Disturbances`
 EVENTS = Disturbances(blinds=True, connection_loss=True, noise=True, dropouts=True)
 FORECAST_HORIZON_S = 25 * 3600
+#: the oracle's pulse-width period: its plan is an average power over every 20-minute period,
+#: and a one-minute period delivers it (the heat of a period within 0.02 %, the air temperature at
+#: its end within 0.001 K); with the MPC's 1200 s the front-loaded pulse leaves the period's end
+#: up to 0.25 K off the plan (tests/test_oracle.py), which the band would count against the bound
+ORACLE_PWM_PERIOD_S = 60
 #: decimals of the sensor payloads, as the simulated room publishes them
 SENSOR_DECIMALS = {"room_temperature": 4, "neighbor_temperature": 4, "ambient_temperature": 3,
                    "solar_irradiance": 2, "heat_energy": 7}
@@ -297,17 +303,21 @@ class _Inputs:
         c = self.controller
         if c is None:
             return
+        # a weather source publishes within the contract's ranges: a noisy forecast of a clear
+        # June noon can exceed the 2000 W/m2 that the payload accepts
+        low, high = SENSOR_RANGES["solar_irradiance"]
         payload = forecast_payload(
             forecast.time_s.tolist(),
             [round(x, 3) for x in forecast.ambient_temperature_c.tolist()],
-            [round(x, 2) for x in forecast.solar_irradiance_w_m2.tolist()])
+            [round(min(high, max(low, x)), 2) for x in forecast.solar_irradiance_w_m2.tolist()])
         if c.inputs.accept_forecast(parse_forecast(payload), time_s):
             self.rejected += 1
 
 
 class _OracleController:
     """The oracle in the loop: every cycle the QP on the room's true state and weather, its
-    first move published as a valve command (mode ``mpc``, one period) through the gateway."""
+    first move published through the gateway as a valve command (mode ``mpc``, valid for two
+    control periods like the MPC's, pulse-width period :data:`ORACLE_PWM_PERIOD_S`)."""
 
     def __init__(self, spec: BacktestSpec, weather: WeatherSource, events: _EventTable,
                  gateway: MemoryGateway, step_periods: tuple[int, ...]) -> None:
@@ -340,8 +350,8 @@ class _OracleController:
         solution = solve_oracle(problem, self.settings.time_limit_s)
         solve_ms = 1000.0 * (time.perf_counter() - started)
         ok = solution.u_kwh.size > 0
-        payload = valve_command_payload(solution.duty, BASE_PERIOD_S, "mpc", self._seq, t0_s,
-                                        t0_s + 2 * BASE_PERIOD_S)
+        payload = valve_command_payload(solution.duty, ORACLE_PWM_PERIOD_S, "mpc", self._seq,
+                                        t0_s, t0_s + 2 * BASE_PERIOD_S)
         self._seq += 1
         self.gateway.publish_command(self.topics, payload, 2 * BASE_PERIOD_S)
         state = room.state
