@@ -10,7 +10,10 @@ Periods (five days each, whole UTC days, chosen by the daily mean ambient temper
 Scenarios: ``perfect`` (the true weather as forecast), ``noisy`` (the forecast error of
 :data:`service.backtest.loop.NOISY_FORECAST`) and ``events`` (perfect forecast, with blinds opened
 by wind, lost actuator connection, sensor noise and dropouts; the same events for every
-controller, from one seed).
+controller). Event rates are those the paper's first experiment met in its five days
+(:data:`PAPER_EVENTS`: blinds opened once, the actuators lost three times), and the seed of the
+events is the first from ``--seed`` on whose draw holds at least one of each within the period,
+so that every kind of event is in the test (the draw does not depend on the controller).
 
 Controllers: PICNN-MPC and FICNN-MPC ("mpc" networks of 20 and 180 minutes, the paper's horizon),
 the thermostat (the controller without a model, which is ``serve``'s fallback) and the oracle.
@@ -41,7 +44,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, Literal, cast
@@ -49,6 +52,7 @@ from typing import Any, Literal, cast
 import numpy as np
 
 from models.errors import ConfigError
+from models.room.disturbances import DisturbanceProcess, Disturbances
 from models.timebase import format_utc
 from models.weather.files import read_weather
 from models.weather.series import WeatherSeries
@@ -65,6 +69,9 @@ SCENARIOS: dict[str, tuple[str, bool]] = {  # name -> (forecast, events)
     "events": ("perfect", True),
 }
 CONTROLLERS = ("picnn-mpc", "ficnn-mpc", "thermostat", "oracle")
+#: the rates of the events scenario: per day, what the paper's first experiment met in five
+PAPER_BLINDS_PER_DAY = 0.2
+PAPER_CONNECTION_LOSS_PER_DAY = 0.6
 Season = Literal["cooling", "heating"]
 
 
@@ -181,6 +188,28 @@ def find_periods(config: ExperimentConfig) -> list[Period]:
     return out
 
 
+def paper_events() -> Disturbances:
+    from service.backtest.loop import EVENTS
+
+    return replace(EVENTS, blinds_per_day=PAPER_BLINDS_PER_DAY,
+                   connection_loss_per_day=PAPER_CONNECTION_LOSS_PER_DAY)
+
+
+def event_seed(seed: int, days: int, rates: Disturbances, tries: int = 1000) -> int:
+    """The first seed from ``seed`` whose events hold a blinds opening and a lost connection in
+    ``days`` days (the draws start at the period's first minute, whatever its date)."""
+    for candidate in range(seed, seed + tries):
+        process = DisturbanceProcess(rates, candidate)
+        blinds = lost = False
+        for minute in range(days * 1440):
+            t = 60 * minute
+            blinds |= process.blinds_open(t)
+            lost |= process.connection_lost(t)
+        if blinds and lost:
+            return candidate
+    raise ConfigError(f"experiment: no seed in {seed}..{seed + tries - 1} draws both events")
+
+
 # --------------------------------------------------------------------------------------------
 # training
 
@@ -254,6 +283,7 @@ class RunTask:
     seed: int
     warmup_days: float
     out: str
+    event_rates: tuple[float, float] = (PAPER_BLINDS_PER_DAY, PAPER_CONNECTION_LOSS_PER_DAY)
 
     def key(self) -> str:
         digest = hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode())
@@ -286,7 +316,9 @@ def run_task(task: RunTask) -> dict[str, Any]:
     model = load_room_model(room) if task.models else None
     kind = cast(ControllerKind, "mpc" if task.controller.endswith("-mpc") else task.controller)
     spec = BacktestSpec(kind, task.start_s, float(task.days), room, RoomParameters(),
-                        cast(ForecastKind, forecast), events, task.seed, task.warmup_days)
+                        cast(ForecastKind, forecast), events, task.seed, task.warmup_days,
+                        event_rates=replace(paper_events(), blinds_per_day=task.event_rates[0],
+                                            connection_loss_per_day=task.event_rates[1]))
     result = run_backtest(spec, WeatherSource(task.weather_path, task.seed), model)
     kpi = write_outputs(result, out, {"experiment_key": key, "period": task.period,
                                       "scenario": task.scenario, "controller": task.controller,
@@ -299,6 +331,8 @@ def tasks_for(config: ExperimentConfig, periods: Sequence[Period],
               models: dict[str, dict[str, list[Path]]],
               capacity: dict[str, float]) -> list[RunTask]:
     tasks = []
+    seeds = {name: event_seed(config.seed, config.days, paper_events()) if events
+             else config.seed for name, (_, events) in SCENARIOS.items()}
     for period in periods:
         for scenario in config.scenarios:
             for controller in config.controllers:
@@ -306,7 +340,7 @@ def tasks_for(config: ExperimentConfig, periods: Sequence[Period],
                 tasks.append(RunTask(
                     period.name, scenario, controller,
                     str(config.weather_dir / period.weather_file), period.start_s, period.days,
-                    tuple(str(p) for p in paths), capacity[period.season], config.seed,
+                    tuple(str(p) for p in paths), capacity[period.season], seeds[scenario],
                     config.warmup_days,
                     str(config.out / "runs" / period.name / scenario / controller)))
     return tasks

@@ -66,7 +66,7 @@ def _figures(minutes: MinuteSeries, lower_c: NDArray[np.float64],
     return {
         "comfort_violation_kh": float(np.sum(above + below) * MINUTE_H),
         "max_violation_k": float(np.max(above + below, initial=0.0)),
-        "cooling_energy_kwh": float(-np.sum(heat[heat < 0.0])),
+        "cooling_energy_kwh": float(-np.sum(heat[heat < 0.0])) + 0.0,  # + 0.0: never -0.0
         "heating_energy_kwh": float(np.sum(heat[heat > 0.0])),
     }
 

@@ -112,7 +112,8 @@ class BacktestSpec:
     params : the simulated room
     forecast : "perfect" (the true weather), "noisy" (:data:`NOISY_FORECAST`) or "persistence"
         (temperature held, irradiance of the day before, from the measured weather)
-    events : switch on :data:`EVENTS` from the start
+    events : switch on ``event_rates`` from the start
+    event_rates : which events and how often (default :data:`EVENTS`)
     seed : seeds the events, the sensor faults and the forecast error
     """
 
@@ -127,6 +128,7 @@ class BacktestSpec:
     warmup_days: float = 2.0
     timezone: str = "Europe/Zurich"
     site: str = "backtest"
+    event_rates: Disturbances = EVENTS
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -159,7 +161,13 @@ class BacktestSpec:
         return {
             "controller": self.controller, "start": format_utc(self.start_s),
             "end": format_utc(self.end_s), "days": self.days, "forecast": self.forecast,
-            "events": list(EVENTS.enabled) if self.events else [], "seed": self.seed,
+            "events": list(self.event_rates.enabled) if self.events else [],
+            "event_rates": {"blinds_per_day": self.event_rates.blinds_per_day,
+                            "connection_loss_per_day": self.event_rates.connection_loss_per_day,
+                            "dropout_probability": self.event_rates.dropout_probability,
+                            "noise_temperature_k": self.event_rates.noise_temperature_k}
+            if self.events else None,
+            "seed": self.seed,
             "warmup_days": self.warmup_days, "timezone": self.timezone,
             "max_heat_kwh": self.room.max_heat_kwh, "solver": self.room.solver,
             "weights": {"input": self.room.input_weight, "slack": self.room.slack_weight,
@@ -429,7 +437,8 @@ def _run(spec: BacktestSpec, weather: WeatherSource, model: RoomModel | None, st
     step_periods = (tuple(int(p) for p in model.horizon.step_periods) if model is not None
                     else PAPER_STEP_PERIODS)
     horizon_s = sum(step_periods) * BASE_PERIOD_S
-    events = _EventTable(EVENTS if spec.events else Disturbances(), spec.seed, spec.start_s,
+    events = _EventTable(spec.event_rates if spec.events else Disturbances(), spec.seed,
+                         spec.start_s,
                          spec.end_s + horizon_s)
     controller: RoomController | None = None
     oracle: _OracleController | None = None
@@ -444,7 +453,7 @@ def _run(spec: BacktestSpec, weather: WeatherSource, model: RoomModel | None, st
         controller.restore(spec.start_s)
     room = Room(spec.params, initial=room.state, blinds=events)
     ledger_start_j = room.ledger.panel_j
-    faults = SensorFaults(EVENTS, spec.seed, STEP_S) if spec.events else None
+    faults = SensorFaults(spec.event_rates, spec.seed, STEP_S) if spec.events else None
     n = spec.minutes
     cols: dict[str, list[Any]] = {name: [] for name in MinuteSeries.COLUMNS}
     cycles: list[CycleRecord] = []

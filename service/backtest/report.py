@@ -5,7 +5,7 @@ Targets (per period and scenario; "energy" is the season's: cooling in the summe
 heating in the winter one):
 
 - PICNN-MPC's comfort violation (K h) at or below the thermostat's;
-- PICNN-MPC's energy at least 20 % below the thermostat's;
+- PICNN-MPC's energy at least 20 % below the thermostat's (``energy_vs_thermostat`` <= -0.2);
 - PICNN-MPC's energy within 15 % of the oracle's, shown next to both comfort violations (the
   comparison is only fair at comparable comfort);
 - no cycle of an MPC falls back for a solver reason;
@@ -19,7 +19,6 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from models.room.disturbances import Disturbances
 from service.backtest.kpi import KPI_KEYS, read_minutes
 from service.backtest.loop import EVENTS, NOISY_FORECAST
 
@@ -57,10 +56,10 @@ def _targets(period: Period, scenario: str, rows: dict[str, dict[str, Any]]) -> 
             "thermostat_kh": thermostat["comfort_violation_kh"],
             "met": picnn["comfort_violation_kh"] <= thermostat["comfort_violation_kh"]}
         base = thermostat[energy]
-        saving = None if base <= 0 else 1.0 - picnn[energy] / base
-        out["saving_vs_thermostat"] = {
-            "value": None if saving is None else round(saving, 4), "target": SAVING_TARGET,
-            "met": saving is not None and saving >= SAVING_TARGET}
+        change = None if base <= 0 else picnn[energy] / base - 1.0
+        out["energy_vs_thermostat"] = {
+            "value": None if change is None else round(change, 4), "target": -SAVING_TARGET,
+            "met": change is not None and change <= -SAVING_TARGET}
     if picnn is not None and oracle is not None:
         ref = oracle[energy]
         excess = None if ref <= 0 else picnn[energy] / ref - 1.0
@@ -79,7 +78,7 @@ def _targets(period: Period, scenario: str, rows: dict[str, dict[str, Any]]) -> 
 def results_document(config: ExperimentConfig, periods: Sequence[Period],
                      capacity: dict[str, float], tasks: Sequence[RunTask],
                      kpis: Sequence[dict[str, Any]], wall_s: float) -> dict[str, Any]:
-    from service.backtest.experiment import SCENARIOS
+    from service.backtest.experiment import SCENARIOS, paper_events
 
     rows = [_row(t, k) for t, k in zip(tasks, kpis, strict=True)]
     targets = []
@@ -95,10 +94,11 @@ def results_document(config: ExperimentConfig, periods: Sequence[Period],
                       for name, (f, e) in SCENARIOS.items() if name in config.scenarios},
         "noisy_forecast": {"temperature_std_k": NOISY_FORECAST.temperature_std_k,
                            "irradiance_rel_std": NOISY_FORECAST.irradiance_rel_std},
-        "event_rates": {k: v for k, v in vars(Disturbances()).items() if "per_day" in k
+        "event_rates": {k: v for k, v in vars(paper_events()).items() if "per_day" in k
                         or k.endswith("duration_h") or k in ("dropout_probability",
                                                              "blinds_gain_factor",
                                                              "noise_temperature_k")},
+        "event_seed": next((t.seed for t in tasks if SCENARIOS[t.scenario][1]), None),
         "training": {s: {"start": r.start, "days": r.days, "seed": r.seed,
                          "weather": "synthetic", "epochs": r.epochs or "Table 1"}
                      for s, r in config.training.items() if s in capacity},
@@ -153,7 +153,7 @@ def markdown(document: dict[str, Any]) -> str:
                 f"{_ms(r['solve_time_ms'])} |")
         lines.append("")
     lines += ["## Targets (PICNN-MPC)", "",
-              "| period | scenario | violation <= thermostat | saving vs thermostat >= 20 % | "
+              "| period | scenario | violation <= thermostat | energy vs thermostat <= -20 % | "
               "energy within 15 % of oracle (violation PICNN / oracle) | no solver fallback | "
               "solve p95 [ms] |", "|---|---|---|---|---|---|---|"]
 
@@ -161,7 +161,7 @@ def markdown(document: dict[str, Any]) -> str:
         return "yes" if ok else "**no**"
 
     for t in document["targets"]:
-        v, s, o = (t.get(k) for k in ("violation_vs_thermostat", "saving_vs_thermostat",
+        v, s, o = (t.get(k) for k in ("violation_vs_thermostat", "energy_vs_thermostat",
                                       "energy_vs_oracle"))
         p95 = ", ".join(f"{k} {v}" for k, v in t["solve_p95_ms"].items())
         lines.append(

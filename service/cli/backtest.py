@@ -13,9 +13,14 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from service.cli import CommandError
+
+if TYPE_CHECKING:
+    from models.control.decision import RoomModel
+    from service.backtest.loop import BacktestRun, BacktestSpec
+    from service.simroom.device import WeatherSource
 
 
 def register(subparsers: Any) -> None:
@@ -58,10 +63,16 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--steps", default=None,
                         help="steps per model, e.g. '20:3,180:2' (default: the paper's)")
     parser.add_argument("--solver", default="clarabel", help="MPC solver (default: %(default)s)")
+    for flag, key, default in (("--input-weight", "R", 1.0), ("--slack-weight", "lambda", 100.0),
+                               ("--slack-linear-weight", "mu", 1000.0)):
+        parser.add_argument(flag, type=float, default=None,
+                            help=f"the MPC's (and the oracle's) {key} (default: {default:g})")
     parser.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
     from models.room.plant import RoomParameters
     from models.timebase import parse_utc
     from service.backtest.kpi import KPI_KEYS
@@ -74,12 +85,15 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError("--controller mpc needs --model FILE (a 20- and a 180-minute model)")
     room_fields: dict[str, Any] = {"name": "room", "models": args.model, "steps": args.steps,
                                    "solver": args.solver}
-    if args.max_heat_kwh is not None:
-        room_fields["max_heat_kwh"] = args.max_heat_kwh
+    for key in ("max_heat_kwh", "input_weight", "slack_weight", "slack_linear_weight"):
+        if getattr(args, key) is not None:
+            room_fields[key] = getattr(args, key)
     try:
         room = RoomSettings(**room_fields)
-    except ValueError as exc:
-        raise CommandError(str(exc).splitlines()[-1]) from None
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        where = ".".join(str(p) for p in err["loc"]) or "room"
+        raise CommandError(f"{where}: {err['msg']} (got {err.get('input')!r})") from None
     model = load_room_model(room) if args.model else None
     spec = BacktestSpec(
         controller=args.controller, start_s=parse_utc(args.start), days=args.days, room=room,
@@ -94,16 +108,14 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def backtest_to(spec: Any, weather: Any, model: Any, out: Path, *, label: str,
-                extra: dict[str, Any] | None = None, quiet: bool = False) -> dict[str, Any]:
+def backtest_to(spec: BacktestSpec, weather: WeatherSource, model: RoomModel | None, out: Path,
+                *, label: str, extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """Run one backtest with progress on stderr and write its outputs into ``out``."""
     from service.backtest.figures import plot_run
     from service.backtest.kpi import closed_loop_figures, write_outputs
-    from service.backtest.loop import BacktestRun, run_backtest
+    from service.backtest.loop import run_backtest
 
     def progress(done: int, total: int, partial: BacktestRun) -> None:
-        if quiet:
-            return
         k = closed_loop_figures(partial)
         print(f"backtest {label}: day {done / 1440:.1f}/{total / 1440:.1f}: violation "
               f"{k['comfort_violation_kh']:.2f} Kh, cooling {k['cooling_energy_kwh']:.2f} kWh, "
