@@ -16,7 +16,9 @@ events is the first from ``--seed`` on whose draw holds at least one of each wit
 so that every kind of event is in the test (the draw does not depend on the controller).
 
 Controllers: PICNN-MPC and FICNN-MPC ("mpc" networks of 20 and 180 minutes, the paper's horizon),
-the thermostat (the controller without a model, which is ``serve``'s fallback) and the oracle.
+the thermostat (the controller without a model, which is ``serve``'s fallback), the oracle, and
+the oracle with the MPC's pulse-width period of 1200 s ("oracle-1200s"; the oracle's own is one
+minute, see :mod:`service.backtest.loop`).
 
 Training data. The networks of a season are trained on a simulated season of the same room under
 the built-in synthetic weather (:mod:`models.weather.synthetic`, Swiss plateau), May to September
@@ -68,7 +70,9 @@ SCENARIOS: dict[str, tuple[str, bool]] = {  # name -> (forecast, events)
     "noisy": ("noisy", False),
     "events": ("perfect", True),
 }
-CONTROLLERS = ("picnn-mpc", "ficnn-mpc", "thermostat", "oracle")
+#: "oracle-1200s" is the oracle with the MPC's pulse-width period (1200 s instead of 60 s): the
+#: share of a gap in comfort that comes from the coarser modulation, not from the model
+CONTROLLERS = ("picnn-mpc", "ficnn-mpc", "thermostat", "oracle", "oracle-1200s")
 #: the rates of the events scenario: per day, what the paper's first experiment met in five
 PAPER_BLINDS_PER_DAY = 0.2
 PAPER_CONNECTION_LOSS_PER_DAY = 0.6
@@ -314,11 +318,13 @@ def run_task(task: RunTask) -> dict[str, Any]:
     room = RoomSettings(name="room", models=[Path(p) for p in task.models],
                         max_heat_kwh=task.max_heat_kwh)
     model = load_room_model(room) if task.models else None
-    kind = cast(ControllerKind, "mpc" if task.controller.endswith("-mpc") else task.controller)
+    kind = cast(ControllerKind, "mpc" if task.controller.endswith("-mpc") else
+                task.controller.split("-")[0])
     spec = BacktestSpec(kind, task.start_s, float(task.days), room, RoomParameters(),
                         cast(ForecastKind, forecast), events, task.seed, task.warmup_days,
                         event_rates=replace(paper_events(), blinds_per_day=task.event_rates[0],
-                                            connection_loss_per_day=task.event_rates[1]))
+                                            connection_loss_per_day=task.event_rates[1]),
+                        oracle_pwm_period_s=1200 if task.controller == "oracle-1200s" else 60)
     result = run_backtest(spec, WeatherSource(task.weather_path, task.seed), model)
     kpi = write_outputs(result, out, {"experiment_key": key, "period": task.period,
                                       "scenario": task.scenario, "controller": task.controller,

@@ -22,7 +22,7 @@ from models.timebase import BASE_PERIOD_S
 from service.backtest.loop import BacktestRun, MinuteSeries
 
 COLOURS = {"picnn-mpc": "tab:blue", "ficnn-mpc": "tab:green", "mpc": "tab:blue",
-           "thermostat": "tab:red", "oracle": "black"}
+           "thermostat": "tab:red", "oracle": "black", "oracle-1200s": "tab:grey"}
 
 
 def _local(times_s: NDArray[np.int64], zone: str) -> list[datetime]:

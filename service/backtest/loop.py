@@ -114,6 +114,7 @@ class BacktestSpec:
         (temperature held, irradiance of the day before, from the measured weather)
     events : switch on ``event_rates`` from the start
     event_rates : which events and how often (default :data:`EVENTS`)
+    oracle_pwm_period_s : the pulse-width period of the oracle's commands, s (a divisor of 1200)
     seed : seeds the events, the sensor faults and the forecast error
     """
 
@@ -129,6 +130,7 @@ class BacktestSpec:
     timezone: str = "Europe/Zurich"
     site: str = "backtest"
     event_rates: Disturbances = EVENTS
+    oracle_pwm_period_s: int = ORACLE_PWM_PERIOD_S
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -144,6 +146,11 @@ class BacktestSpec:
                 round(self.days * 86400) % BASE_PERIOD_S:
             raise ConfigError(f"backtest: days must be a whole number of 20-minute periods in "
                               f"(0, 366], got {self.days!r}")
+        if not (60 <= self.oracle_pwm_period_s <= BASE_PERIOD_S
+                and BASE_PERIOD_S % self.oracle_pwm_period_s == 0
+                and self.oracle_pwm_period_s % 60 == 0):
+            raise ConfigError(f"backtest: the oracle's pulse-width period must be whole minutes "
+                              f"dividing 1200 s, got {self.oracle_pwm_period_s}")
         if not 0.0 <= self.warmup_days <= 30.0:
             raise ConfigError(f"backtest: warmup_days must be in [0, 30], got "
                               f"{self.warmup_days!r}")
@@ -170,6 +177,8 @@ class BacktestSpec:
             "seed": self.seed,
             "warmup_days": self.warmup_days, "timezone": self.timezone,
             "max_heat_kwh": self.room.max_heat_kwh, "solver": self.room.solver,
+            "oracle_pwm_period_s": self.oracle_pwm_period_s if self.controller == "oracle"
+            else None,
             "weights": {"input": self.room.input_weight, "slack": self.room.slack_weight,
                         "slack_linear": self.room.slack_linear_weight},
         }
@@ -325,7 +334,7 @@ class _Inputs:
 class _OracleController:
     """The oracle in the loop: every cycle the QP on the room's true state and weather, its
     first move published through the gateway as a valve command (mode ``mpc``, valid for two
-    control periods like the MPC's, pulse-width period :data:`ORACLE_PWM_PERIOD_S`)."""
+    control periods like the MPC's, pulse-width period ``spec.oracle_pwm_period_s``)."""
 
     def __init__(self, spec: BacktestSpec, weather: WeatherSource, events: _EventTable,
                  gateway: MemoryGateway, step_periods: tuple[int, ...]) -> None:
@@ -358,7 +367,8 @@ class _OracleController:
         solution = solve_oracle(problem, self.settings.time_limit_s)
         solve_ms = 1000.0 * (time.perf_counter() - started)
         ok = solution.u_kwh.size > 0
-        payload = valve_command_payload(solution.duty, ORACLE_PWM_PERIOD_S, "mpc", self._seq,
+        payload = valve_command_payload(solution.duty, self.spec.oracle_pwm_period_s, "mpc",
+                                        self._seq,
                                         t0_s, t0_s + 2 * BASE_PERIOD_S)
         self._seq += 1
         self.gateway.publish_command(self.topics, payload, 2 * BASE_PERIOD_S)

@@ -6,8 +6,9 @@ heating in the winter one):
 
 - PICNN-MPC's comfort violation (K h) at or below the thermostat's;
 - PICNN-MPC's energy at least 20 % below the thermostat's (``energy_vs_thermostat`` <= -0.2);
-- PICNN-MPC's energy within 15 % of the oracle's, shown next to both comfort violations (the
-  comparison is only fair at comparable comfort);
+- PICNN-MPC's energy within 15 % of the oracle's at comparable comfort (at most 0.5 K h or 25 %
+  more violation, whichever is more), against the oracle and against the oracle with the MPC's
+  pulse-width period of 1200 s;
 - no cycle of an MPC falls back for a solver reason;
 - the solve time p95 per cycle (reported, no target).
 """
@@ -27,6 +28,14 @@ if TYPE_CHECKING:
 
 SAVING_TARGET = 0.20
 ORACLE_TARGET = 0.15
+#: comfort counts as comparable within this much more violation than the reference, K h
+COMPARABLE_KH = 0.5
+COMPARABLE_SHARE = 0.25
+
+
+def comparable_comfort(violation_kh: float, reference_kh: float) -> bool:
+    """At most 0.5 K h or 25 % more comfort violation than the reference, whichever is more."""
+    return violation_kh <= reference_kh + max(COMPARABLE_KH, COMPARABLE_SHARE * reference_kh)
 
 
 def _energy_key(season: str) -> str:
@@ -60,14 +69,19 @@ def _targets(period: Period, scenario: str, rows: dict[str, dict[str, Any]]) -> 
         out["energy_vs_thermostat"] = {
             "value": None if change is None else round(change, 4), "target": -SAVING_TARGET,
             "met": change is not None and change <= -SAVING_TARGET}
-    if picnn is not None and oracle is not None:
-        ref = oracle[energy]
-        excess = None if ref <= 0 else picnn[energy] / ref - 1.0
-        out["energy_vs_oracle"] = {
+    for key, ref in (("energy_vs_oracle", oracle), ("energy_vs_oracle_1200s",
+                                                     rows.get("oracle-1200s"))):
+        if picnn is None or ref is None:
+            continue
+        excess = None if ref[energy] <= 0 else picnn[energy] / ref[energy] - 1.0
+        comparable = comparable_comfort(picnn["comfort_violation_kh"],
+                                        ref["comfort_violation_kh"])
+        out[key] = {
             "value": None if excess is None else round(excess, 4), "target": ORACLE_TARGET,
             "picnn_violation_kh": picnn["comfort_violation_kh"],
-            "oracle_violation_kh": oracle["comfort_violation_kh"],
-            "met": excess is not None and abs(excess) <= ORACLE_TARGET}
+            "oracle_violation_kh": ref["comfort_violation_kh"],
+            "comparable_comfort": comparable,
+            "met": excess is not None and abs(excess) <= ORACLE_TARGET and comparable}
     mpc = [r for r in rows.values() if r["controller"].endswith("-mpc")]
     out["solver_fallbacks"] = {"value": sum(r["solver_fallbacks"] for r in mpc),
                                "met": all(r["solver_fallbacks"] == 0 for r in mpc)}
@@ -154,24 +168,31 @@ def markdown(document: dict[str, Any]) -> str:
         lines.append("")
     lines += ["## Targets (PICNN-MPC)", "",
               "| period | scenario | violation <= thermostat | energy vs thermostat <= -20 % | "
-              "energy within 15 % of oracle (violation PICNN / oracle) | no solver fallback | "
-              "solve p95 [ms] |", "|---|---|---|---|---|---|---|"]
+              "energy within 15 % of oracle at comparable comfort | the same against the "
+              "1200 s oracle | no solver fallback | solve p95 [ms] |",
+              "|---|---|---|---|---|---|---|---|"]
 
     def mark(ok: bool) -> str:
         return "yes" if ok else "**no**"
 
+    def versus(o: dict[str, Any] | None) -> str:
+        if o is None:
+            return "-"
+        comfort = "" if o["comparable_comfort"] else ", comfort not comparable"
+        return (f"{mark(o['met'])} ({_pct(o['value'])}; {o['picnn_violation_kh']:.2f} / "
+                f"{o['oracle_violation_kh']:.2f} K h{comfort})")
+
     for t in document["targets"]:
-        v, s, o = (t.get(k) for k in ("violation_vs_thermostat", "energy_vs_thermostat",
-                                      "energy_vs_oracle"))
-        p95 = ", ".join(f"{k} {v}" for k, v in t["solve_p95_ms"].items())
+        v, s = t.get("violation_vs_thermostat"), t.get("energy_vs_thermostat")
+        p95 = ", ".join(f"{k} {v:.0f}" for k, v in t["solve_p95_ms"].items() if v is not None)
         lines.append(
             f"| {t['period']} | {t['scenario']} | "
             + ("-" if v is None else f"{mark(v['met'])} ({v['picnn_kh']:.2f} vs "
                f"{v['thermostat_kh']:.2f})")
             + " | " + ("-" if s is None else f"{mark(s['met'])} ({_pct(s['value'])})")
-            + " | " + ("-" if o is None else f"{mark(o['met'])} ({_pct(o['value'])}; "
-                       f"{o['picnn_violation_kh']:.2f} / {o['oracle_violation_kh']:.2f} K h)")
-            + f" | {mark(t['solver_fallbacks']['met'])} | {p95} |")
+            + f" | {versus(t.get('energy_vs_oracle'))} | "
+            f"{versus(t.get('energy_vs_oracle_1200s'))} | "
+            f"{mark(t['solver_fallbacks']['met'])} | {p95} |")
     lines += ["", f"Wall time {document['wall_s']} s.", ""]
     return "\n".join(lines)
 

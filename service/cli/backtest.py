@@ -63,6 +63,9 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--steps", default=None,
                         help="steps per model, e.g. '20:3,180:2' (default: the paper's)")
     parser.add_argument("--solver", default="clarabel", help="MPC solver (default: %(default)s)")
+    parser.add_argument("--oracle-pwm-period", type=int, default=60, metavar="SECONDS",
+                        help="pulse-width period of the oracle's commands (default: %(default)s; "
+                        "the MPC's is 1200)")
     for flag, key, default in (("--input-weight", "R", 1.0), ("--slack-weight", "lambda", 100.0),
                                ("--slack-linear-weight", "mu", 1000.0)):
         parser.add_argument(flag, type=float, default=None,
@@ -99,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
         controller=args.controller, start_s=parse_utc(args.start), days=args.days, room=room,
         params=RoomParameters.from_file(args.room) if args.room else RoomParameters(),
         forecast=args.forecast, events=args.events, seed=args.seed,
-        warmup_days=args.warmup_days)
+        warmup_days=args.warmup_days, oracle_pwm_period_s=args.oracle_pwm_period)
     weather = WeatherSource(args.weather, args.seed)
     kpi = backtest_to(spec, weather, model, args.out, label=args.controller,
                       extra={"weather": weather.description})
