@@ -20,6 +20,7 @@ import pytest
 from models.control.comfort import ComfortBand
 from models.control.mpc import MPCSettings
 from models.control.oracle import Exogenous, OracleProblem, solve_oracle
+from models.errors import ConfigError
 from models.timebase import parse_utc
 from models.weather.series import WeatherSeries
 from service.backtest import experiment
@@ -247,6 +248,18 @@ def test_the_gateway_follows_the_contracts_command_rule() -> None:
     gateway.publish_command(topics, valve_command_payload(0.2, 60, "thermostat", 7, t, t + 120),
                             60)  # the broker's expiry ends it before valid_until
     assert gateway.command_at(t + 59) is not None and gateway.command_at(t + 60) is None
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    ({"start_s": parse_utc(START) + 600}, "20-minute grid"),
+    ({"days": 0.01}, "whole number"),
+    ({"oracle_pwm_period_s": 90}, "pulse-width period"),
+    ({"forecast": "clairvoyant"}, "forecast"),
+])
+def test_a_wrong_spec_is_refused_naming_the_setting(change: dict[str, Any], message: str) -> None:
+    fields: dict[str, Any] = {"controller": "oracle", "start_s": parse_utc(START), "days": 1.0}
+    with pytest.raises(ConfigError, match=message):
+        BacktestSpec(**{**fields, **change})
 
 
 def test_the_hottest_and_coldest_days_are_found() -> None:

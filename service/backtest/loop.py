@@ -448,8 +448,7 @@ def _run(spec: BacktestSpec, weather: WeatherSource, model: RoomModel | None, st
                     else PAPER_STEP_PERIODS)
     horizon_s = sum(step_periods) * BASE_PERIOD_S
     events = _EventTable(spec.event_rates if spec.events else Disturbances(), spec.seed,
-                         spec.start_s,
-                         spec.end_s + horizon_s)
+                         spec.start_s, spec.end_s + horizon_s)
     controller: RoomController | None = None
     oracle: _OracleController | None = None
     if spec.controller == "oracle":
