@@ -23,6 +23,8 @@ COMMANDS: dict[str, str] = {
     "serve": "serve",
     "export": "export",
     "demo": "demo",
+    "backtest": "backtest",
+    "experiment": "experiment",
 }
 
 
