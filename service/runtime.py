@@ -30,6 +30,8 @@ from service.topics import PayloadError, parse_forecast, parse_sensor, parse_sup
 log = logging.getLogger(__name__)
 
 SECONDS_PER_DAY = 86400
+#: larger MQTT payloads are refused unread (a forecast of 10,000 steps is about 0.6 MB)
+MAX_PAYLOAD_BYTES = 1_000_000
 
 
 def load_room_model(room: RoomSettings) -> RoomModel | None:
@@ -193,7 +195,12 @@ class Runtime:
             self.metrics.reconnects.inc()
 
     def on_message(self, topic: str, payload: bytes) -> None:
-        """Route, parse, check and keep one message; count and log every rejection."""
+        """Route, parse, check and keep one message; count and log every rejection.
+
+        Every message on a room's sensor, supply-mode or forecast topic is counted exactly once:
+        accepted, or rejected with a reason (a bounded label, see :data:`PAYLOAD_REASONS` and
+        :mod:`service.inputs`). Rejections are logged at most a few times a minute per reason.
+        """
         now = self.clock.now_s()
         if "/sensor/" in topic:
             base, name = topic.rsplit("/sensor/", 1)
@@ -205,7 +212,7 @@ class Runtime:
         room = self._by_base.get(base)
         if room is None:
             return
-        if len(payload) > 1_000_000:
+        if len(payload) > MAX_PAYLOAD_BYTES:
             self._reject(kind, "oversized", f"{topic}: {len(payload)} bytes")
             return
         try:
@@ -218,7 +225,11 @@ class Runtime:
             else:
                 why = room.inputs.accept_forecast(parse_forecast(payload), now)
         except PayloadError as exc:
-            self._reject(kind, _payload_reason(str(exc)), str(exc))
+            self._reject(kind, exc.reason, str(exc))
+            return
+        except Exception as exc:  # a bug of ours, never a reason to lose the message's count
+            self._reject(kind, "internal_error", f"{topic}: {type(exc).__name__}: {exc}")
+            log.debug("internal error on %s", topic, exc_info=True)
             return
         if why is not None:
             self._reject(kind, why, f"{topic}: rejected ({why})")
@@ -261,18 +272,3 @@ class Runtime:
 
     def next_cycle_s(self) -> float | None:
         return None if self.scheduler is None else self.scheduler.next_cycle_s()
-
-
-def _payload_reason(message: str) -> str:
-    """A bounded label for a payload error."""
-    text = message.lower()
-    for key, reason in (("not json", "not_json"), ("outside", "out_of_range"),
-                        ("finite", "not_finite"), ("nan", "not_finite"), ("inf", "not_finite"),
-                        ("timestamp", "bad_timestamp"), ("time zone", "bad_timestamp"),
-                        ("expected a number", "wrong_type"), ("missing", "missing_field"),
-                        ("extra", "unknown_field"), ("unknown sensor", "unknown_sensor"),
-                        ("increasing", "not_increasing"), ("values, ts has", "length_mismatch")):
-        if key in text:
-            return reason
-    return "invalid"
-

@@ -34,7 +34,9 @@ table: the value at ``ts[k]`` is the mean over the interval ending there.
 
 The ``parse_*`` functions validate (finite numbers, ranges, parseable timestamps, consistent
 lengths) and raise :class:`PayloadError` naming the topic and field; a receiver counts and logs
-rejections and carries on.
+rejections and carries on. Each error also carries a ``reason`` from the bounded set
+:data:`PAYLOAD_REASONS` (a metrics label), taken from the kind of the first problem found, never
+from the payload's text.
 """
 
 from __future__ import annotations
@@ -55,6 +57,7 @@ from pydantic import (
     ValidationError,
     model_validator,
 )
+from pydantic_core import PydanticCustomError
 
 from models.errors import DataError
 from models.signals import SENSOR_NAMES
@@ -78,8 +81,33 @@ CommandMode = Literal["mpc", "fallback", "override", "thermostat", "test"]
 COMMAND_MODES: tuple[str, ...] = get_args(CommandMode)
 
 
+#: why a payload was refused: the label values of the rejection counters
+PAYLOAD_REASONS = ("empty", "not_utf8", "not_json", "wrong_type", "missing_field",
+                   "unknown_field", "not_finite", "out_of_range", "bad_value", "bad_timestamp",
+                   "wrong_length", "length_mismatch", "not_increasing", "unknown_sensor",
+                   "invalid")
+
+# pydantic's error types -> reasons; the validators below raise the others by name
+_ERROR_REASONS = {
+    "missing": "missing_field", "extra_forbidden": "unknown_field",
+    "finite_number": "not_finite", "greater_than_equal": "out_of_range",
+    "less_than_equal": "out_of_range", "greater_than": "out_of_range",
+    "less_than": "out_of_range", "literal_error": "bad_value", "too_short": "wrong_length",
+    "too_long": "wrong_length", "model_type": "wrong_type", "model_attributes_type": "wrong_type",
+    "dict_type": "wrong_type", "list_type": "wrong_type", "float_type": "wrong_type",
+    "float_parsing": "wrong_type", "int_type": "wrong_type", "int_parsing": "wrong_type",
+    "int_from_float": "wrong_type", "string_type": "wrong_type", "bool_type": "wrong_type",
+    "datetime_type": "wrong_type",
+}
+
+
 class PayloadError(DataError):
-    """A message that does not follow the contract; the message names topic and field."""
+    """A message that does not follow the contract; the message names topic and field, and
+    ``reason`` (one of :data:`PAYLOAD_REASONS`) says what kind of problem it is."""
+
+    def __init__(self, message: str, reason: str = "invalid") -> None:
+        super().__init__(message)
+        self.reason = reason if reason in PAYLOAD_REASONS else "invalid"
 
 
 def ts_seconds(stamp: datetime) -> float:
@@ -93,26 +121,36 @@ def _iso_text(value: Any) -> Any:
     if isinstance(value, datetime):
         return value
     if not isinstance(value, str):
-        raise ValueError(f"expected an ISO 8601 timestamp string, got {value!r}")
+        raise PydanticCustomError("bad_timestamp",
+                                  "expected an ISO 8601 timestamp string, got {got}",
+                                  {"got": _short(value)})
     try:
         return datetime.fromisoformat(value)
     except ValueError:
-        raise ValueError(f"not an ISO 8601 timestamp: {value!r}") from None
+        raise PydanticCustomError("bad_timestamp", "not an ISO 8601 timestamp: {got}",
+                                  {"got": _short(value)}) from None
 
 
 def _aware_utc(value: datetime) -> datetime:
     if value.tzinfo is None or value.utcoffset() is None:
-        raise ValueError("timestamp needs a time zone (use Z for UTC)")
+        raise PydanticCustomError("bad_timestamp", "timestamp needs a time zone (use Z for UTC)")
     try:
         return value.astimezone(UTC)
     except OverflowError:  # 0001-01-01 east of UTC, 9999-12-31 west of it
-        raise ValueError("timestamp out of range") from None
+        raise PydanticCustomError("bad_timestamp", "timestamp out of range") from None
 
 
 def _number(value: Any) -> Any:
     if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ValueError(f"expected a number, got {value!r}")
+        raise PydanticCustomError("wrong_type", "expected a number, got {got}",
+                                  {"got": _short(value)})
     return value
+
+
+def _short(value: Any, limit: int = 80) -> str:
+    """``repr(value)`` cut to ``limit`` characters: error texts stay one short line."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _serialize_ts(value: datetime) -> str:
@@ -151,9 +189,10 @@ class WeatherForecastPayload(_Payload):
         n = len(self.ts)
         for key in ("ambient_temperature", "solar_irradiance"):
             if len(getattr(self, key)) != n:
-                raise ValueError(f"{key} has {len(getattr(self, key))} values, ts has {n}")
+                raise PydanticCustomError("length_mismatch", "{key} has {got} values, ts has {n}",
+                                          {"key": key, "got": len(getattr(self, key)), "n": n})
         if any(b <= a for a, b in zip(self.ts, self.ts[1:], strict=False)):
-            raise ValueError("ts must be strictly increasing")
+            raise PydanticCustomError("not_increasing", "ts must be strictly increasing")
         return self
 
     def times_s(self) -> list[float]:
@@ -187,7 +226,7 @@ class ValveCommandPayload(_Payload):
     @model_validator(mode="after")
     def _valid_after_ts(self) -> ValveCommandPayload:
         if self.valid_until <= self.ts:
-            raise ValueError("valid_until must be after ts")
+            raise PydanticCustomError("bad_timestamp", "valid_until must be after ts")
         return self
 
 
@@ -269,13 +308,19 @@ def command_expiry_s(period_s: float, speed: float = 1.0) -> int:
 
 
 def _load(topic: str, payload: bytes | bytearray | str) -> Any:
+    if not payload or not payload.strip():
+        raise PayloadError(f"{topic}: not JSON: empty payload", "empty")
     try:
         text = payload.decode("utf-8") if isinstance(payload, bytes | bytearray) else payload
+    except UnicodeDecodeError as exc:
+        raise PayloadError(f"{topic}: not JSON: not UTF-8 ({exc.reason} at byte {exc.start})",
+                           "not_utf8") from None
+    try:
         return json.loads(text)
     # ValueError: besides JSONDecodeError, an integer of more than 4300 digits;
     # RecursionError: arrays or objects nested too deep
-    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
-        raise PayloadError(f"{topic}: not JSON: {exc}") from None
+    except (ValueError, RecursionError) as exc:
+        raise PayloadError(f"{topic}: not JSON: {str(exc)[:120]}", "not_json") from None
 
 
 _Model = TypeVar("_Model", bound=BaseModel)
@@ -285,26 +330,31 @@ def _validate(model: type[_Model], topic: str, data: Any) -> _Model:
     try:
         return model.model_validate(data)
     except ValidationError as exc:
+        errors = exc.errors()
         problems = []
-        for err in exc.errors():
+        for err in errors[:5]:
             where = ".".join(str(p) for p in err["loc"]) or "payload"
-            got = "" if err["type"] == "missing" else f" (got {err.get('input')!r})"
+            got = "" if err["type"] == "missing" else f" (got {_short(err.get('input'))})"
             problems.append(f"{where}: {err['msg']}{got}")
-        raise PayloadError(f"{topic}: " + "; ".join(problems)) from None
+        if len(errors) > 5:
+            problems.append(f"and {len(errors) - 5} more")
+        first = errors[0]["type"]
+        raise PayloadError(f"{topic}: " + "; ".join(problems),
+                           _ERROR_REASONS.get(first, first)) from None
 
 
 def parse_sensor(name: str, payload: bytes | bytearray | str, received_s: float) -> SensorReading:
     """A sensor message; a bare number gets ``ts`` = ``received_s`` (simulated UTC seconds)."""
     topic = f"sensor/{name}"
     if name not in SENSOR_RANGES:
-        raise PayloadError(f"{topic}: unknown sensor")
+        raise PayloadError(f"{topic}: unknown sensor", "unknown_sensor")
     data = _load(topic, payload)
     if isinstance(data, int | float) and not isinstance(data, bool):
         data = {"value": data, "ts": format_utc(received_s)}
     reading = _validate(SensorReading, topic, data)
     lo, hi = SENSOR_RANGES[name]
     if not lo <= reading.value <= hi:
-        raise PayloadError(f"{topic}: value: {reading.value} outside [{lo}, {hi}]")
+        raise PayloadError(f"{topic}: value: {reading.value} outside [{lo}, {hi}]", "out_of_range")
     return reading
 
 

@@ -152,9 +152,9 @@ def test_mqtt_input_is_checked_and_counted(api: tuple[TestClient, Runtime]) -> N
     runtime.on_message("icnn-mpc/t/r1/forecast/weather", b"[]")
     runtime.on_message("icnn-mpc/other/room/sensor/room_temperature", b"1")  # not ours: ignored
     metrics = client.get("/metrics").text
-    for kind, reason in (("sensor", "duplicate"), ("sensor", "not_json"),
-                         ("sensor", "out_of_range"), ("sensor", "stale"),
-                         ("forecast", "invalid")):
+    for kind, reason in (("sensor", "duplicate"), ("sensor", "not_finite"),
+                         ("sensor", "not_utf8"), ("sensor", "out_of_range"), ("sensor", "stale"),
+                         ("forecast", "wrong_type")):
         assert f'icnn_mpc_rejected_payloads_total{{kind="{kind}",reason="{reason}"}} 1.0' \
             in metrics, (kind, reason)
     assert 'icnn_mpc_accepted_payloads_total{kind="sensor"} 1.0' in metrics

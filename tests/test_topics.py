@@ -1,0 +1,74 @@
+"""Why a payload is refused: every parser error carries a reason from a bounded set, taken from
+the kind of problem and never from the payload's text (a timestamp "banana" is a bad timestamp,
+not a non-finite number)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from service.topics import (
+    PAYLOAD_REASONS,
+    PayloadError,
+    parse_forecast,
+    parse_sensor,
+    parse_supply_mode,
+)
+
+T0 = 1_782_907_200.0  # 2026-07-01T12:00:00Z
+TS = "2026-07-01T12:00:00Z"
+
+
+@pytest.mark.parametrize(("payload", "reason"), [
+    (b"", "empty"),
+    (b"  \n", "empty"),
+    (b"\xff\xfe23", "not_utf8"),
+    (b"{", "not_json"),
+    (b"9" * 5000, "not_json"),
+    (b"[" * 100_000, "not_json"),
+    (b'"23.4"', "wrong_type"),
+    (b"[23.4]", "wrong_type"),
+    (b"null", "wrong_type"),
+    (json.dumps({"value": "23.4", "ts": TS}).encode(), "wrong_type"),
+    (json.dumps({"value": True, "ts": TS}).encode(), "wrong_type"),
+    (json.dumps({"value": "nan", "ts": TS}).encode(), "wrong_type"),
+    (json.dumps({"value": 23.4}).encode(), "missing_field"),
+    (json.dumps({"value": 23.4, "ts": TS, "unit": "C"}).encode(), "unknown_field"),
+    (b'{"value": NaN, "ts": "2026-07-01T12:00:00Z"}', "not_finite"),
+    (b'{"value": -Infinity, "ts": "2026-07-01T12:00:00Z"}', "not_finite"),
+    (b'{"value": 1e400, "ts": "2026-07-01T12:00:00Z"}', "not_finite"),
+    (b"Infinity", "not_finite"),
+    (json.dumps({"value": 296.5, "ts": TS}).encode(), "out_of_range"),  # kelvin
+    (json.dumps({"value": 1e300, "ts": TS}).encode(), "out_of_range"),
+    (json.dumps({"value": 23.4, "ts": "banana"}).encode(), "bad_timestamp"),
+    (json.dumps({"value": 23.4, "ts": "2026-07-01T12:00:00"}).encode(), "bad_timestamp"),
+    (json.dumps({"value": 23.4, "ts": T0}).encode(), "bad_timestamp"),
+    (json.dumps({"value": 23.4, "ts": "0001-01-01T00:00:00+14:00"}).encode(), "bad_timestamp"),
+])
+def test_sensor_rejections_have_their_reason(payload: bytes, reason: str) -> None:
+    with pytest.raises(PayloadError) as info:
+        parse_sensor("room_temperature", payload, T0)
+    assert info.value.reason == reason, str(info.value)
+    assert len(str(info.value)) < 1000
+
+
+def test_other_parsers_and_an_unknown_sensor() -> None:
+    def reason(call: object) -> str:
+        with pytest.raises(PayloadError) as info:
+            call()  # type: ignore[operator]
+        return info.value.reason
+
+    assert reason(lambda: parse_sensor("humidity", b"50", T0)) == "unknown_sensor"
+    assert reason(lambda: parse_supply_mode(b'"COOLING"', T0)) == "bad_value"
+    assert reason(lambda: parse_supply_mode(b"1", T0)) == "wrong_type"
+    good = {"ts": ["2026-07-01T12:20:00Z", "2026-07-01T12:40:00Z"],
+            "ambient_temperature": [20.0, 21.0], "solar_irradiance": [0.0, 10.0]}
+    for change, why in [({"ambient_temperature": [20.0]}, "length_mismatch"),
+                        ({"ts": good["ts"][::-1]}, "not_increasing"),
+                        ({"ts": []}, "wrong_length"),
+                        ({"solar_irradiance": [0.0, -1.0]}, "out_of_range"),
+                        ({"ambient_temperature": [20.0, None]}, "wrong_type"),
+                        ({"ts": None}, "wrong_type")]:
+        assert reason(lambda c=change: parse_forecast(json.dumps({**good, **c}))) == why, change
+    assert all(r == r.lower() and " " not in r for r in PAYLOAD_REASONS)
