@@ -4,11 +4,26 @@ minute, and the nightly maintenance, with APScheduler 3.
 Simulated time is linear in wall time (:mod:`service.clock`), so a period of ``period_s``
 simulated seconds is ``period_s / speed`` wall seconds and an interval trigger started at the wall
 instant of an aligned simulated instant stays aligned. Each job computes the grid instant it
-serves from the clock when it runs (rounded to the nearest instant), and never runs an instant
-twice or one earlier than the last: a late or coalesced run serves the current instant, a clock
-that jumps back waits for the next new one. Jobs never overlap themselves (``max_instances=1``)
-and missed runs are coalesced into one. The jobs run on the scheduler's worker threads, off the
-API's event loop.
+serves from the clock when it runs, and never runs an instant twice or one earlier than the last.
+
+The instant served is the latest one at or before now, or the next one if that is at most
+:data:`EARLY_FRACTION` of a period away (a wake-up a few milliseconds early). It is never an
+instant well in the future: a run half a period late (a busy machine, a clock stepped forward)
+serves the instant just passed, and the next run serves the next.
+
+Wall-clock jumps (an NTP step, a manual change): the trigger fires on the wall clock, and the
+simulated clock follows the wall clock.
+
+- Forward by less than a period: nothing changes, every instant is served once.
+- Forward by more: the missed runs are coalesced into one run at once that serves the instant
+  just passed; the instants jumped over are not served after the fact (their data would be a
+  stale picture of a past the valve can no longer act on), so the store shows the gap.
+- Back: the instants already served are not served again (nothing doubles), and commands keep
+  timestamps no earlier than the last one's (:meth:`RoomController._publish`); the next new
+  instant is served when the clock reaches it.
+
+Jobs never overlap themselves (``max_instances=1``) and missed runs are coalesced into one. The
+jobs run on the scheduler's worker threads, off the API's event loop.
 """
 
 from __future__ import annotations
@@ -29,6 +44,8 @@ log = logging.getLogger(__name__)
 
 MINUTE_S = 60
 DAY_S = 86400
+#: a run this early (fraction of the period) serves the coming instant
+EARLY_FRACTION = 0.05
 
 
 class Aligned:
@@ -39,8 +56,12 @@ class Aligned:
         self.last_s: int | None = None
         self._lock = threading.Lock()
 
+    def instant(self, now_s: float) -> int:
+        """The grid instant a run at ``now_s`` serves (see the module docstring)."""
+        return math.floor(now_s / self.period_s + EARLY_FRACTION) * self.period_s
+
     def claim(self, now_s: float) -> int | None:
-        t = round(now_s / self.period_s) * self.period_s
+        t = self.instant(now_s)
         with self._lock:
             if self.last_s is not None and t <= self.last_s:
                 return None
@@ -83,7 +104,7 @@ class ControlScheduler:
             first = (math.floor(now / every_s) + 1) * every_s
             wall_every = every_s / self.clock.speed
             self._scheduler.add_job(
-                self._run,
+                self.run_due,
                 IntervalTrigger(seconds=wall_every, start_date=self._wall_datetime(first),
                                 timezone=UTC),
                 args=[name], id=name, name=name, misfire_grace_time=max(1, int(wall_every)),
@@ -92,7 +113,8 @@ class ControlScheduler:
         log.info("scheduler: cycles every %d s (%s), first at %s", self.period_s,
                  self.clock.describe(), self.next_cycle_s())
 
-    def _run(self, name: str) -> None:
+    def run_due(self, name: str) -> None:
+        """One run of the job ``name``, as its trigger fires it (tests that drive time call it)."""
         aligned, job, _ = self._jobs[name]
         now = self.clock.now_s()
         t = aligned.claim(now)
