@@ -56,6 +56,7 @@ class MqttLink:
         self._on_message_cb = on_message
         self._on_connection_cb = on_connection
         self._connected = threading.Event()
+        self._stopping = False
         self.connections = 0
         client_id = settings.client_id or f"icnn-mpc-controller-{uuid.uuid4().hex[:8]}"
         client = mqtt.Client(callback_api_version=CallbackAPIVersion.VERSION2,
@@ -95,6 +96,7 @@ class MqttLink:
 
     def stop(self, room_status_offline: Sequence[Topics] = ()) -> None:
         """Mark every room and the site offline, then disconnect (no last will is sent)."""
+        self._stopping = True
         if self.connected:
             infos = [self._client.publish(t.controller_status, OFFLINE, qos=STATUS_QOS,
                                           retain=True) for t in room_status_offline]
@@ -144,7 +146,9 @@ class MqttLink:
                        properties: Any) -> None:
         was = self._connected.is_set()
         self._connected.clear()
-        if was:
+        if self._stopping:
+            log.info("disconnected from the broker")
+        elif was:
             log.warning("lost the broker (%s); reconnecting with backoff", reason)
             if self._on_connection_cb is not None:
                 self._on_connection_cb(False)
