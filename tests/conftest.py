@@ -43,6 +43,14 @@ def _accepts(host: str, port: int) -> bool:
 
 
 @pytest.fixture(scope="session")
+def model_pair(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    """A 20-minute and a 180-minute picnn-mpc for the whole session (trained once, ~15 s)."""
+    from service_harness import train_model_pair
+
+    return train_model_pair(tmp_path_factory.mktemp("models"))
+
+
+@pytest.fixture(scope="session")
 def mosquitto_broker(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Broker]:
     """A mosquitto on 127.0.0.1 for the whole session (anonymous, no persistence).
 

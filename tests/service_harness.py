@@ -1,10 +1,13 @@
 """Running the real service in tests: ``icnn-mpc serve`` and ``sim-room`` as processes on a shared
-time base, an MQTT recorder, a small trained model pair, and free ports on 127.0.0.1."""
+time base, an MQTT recorder, a small trained model pair, a mosquitto that a test may stop and
+restart, a store seeded with history, and free ports on 127.0.0.1."""
 
 from __future__ import annotations
 
 import json
+import math
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -19,6 +22,8 @@ from typing import Any
 import httpx
 import paho.mqtt.client as mqtt
 from paho.mqtt.enums import CallbackAPIVersion
+from paho.mqtt.packettypes import PacketTypes
+from paho.mqtt.properties import Properties
 
 REPO = Path(__file__).resolve().parents[1]
 TOKEN = "test-token-0123456789abcdef"
@@ -56,10 +61,17 @@ def train_model_pair(out: Path, days: int = 90, seed: int = 1) -> list[Path]:
 
 
 def write_config(path: Path, *, broker_port: int, api_port: int, store: Path,
-                 rooms: list[dict[str, Any]], site: str = "test") -> Path:
+                 rooms: list[dict[str, Any]], site: str = "test",
+                 sections: dict[str, dict[str, Any]] | None = None) -> Path:
+    """A TOML configuration; ``sections`` adds keys to ``mqtt``, ``api`` or ``store``."""
+    extra = sections or {}
+
+    def keys(section: str) -> list[str]:
+        return [f"{k} = {json.dumps(v)}" for k, v in extra.get(section, {}).items()]
+
     lines = [f'site = "{site}"', "[mqtt]", 'host = "127.0.0.1"', f"port = {broker_port}",
-             "[api]", 'host = "127.0.0.1"', f"port = {api_port}", "[store]",
-             f'path = "{store}"']
+             *keys("mqtt"), "[api]", 'host = "127.0.0.1"', f"port = {api_port}", *keys("api"),
+             "[store]", f'path = "{store}"', *keys("store")]
     for room in rooms:
         lines.append("[[rooms]]")
         for key, value in room.items():
@@ -104,15 +116,21 @@ class TimeBase:
 
 
 class Process:
-    """A child process of the command line, its output in a file, stopped by its pid."""
+    """A child process of the command line, its output in a file, stopped by its pid.
 
-    def __init__(self, argv: list[str], log: Path, env: dict[str, str] | None = None) -> None:
+    ``entry`` is what runs instead of ``python -m service.cli`` (a test wrapper script).
+    """
+
+    def __init__(self, argv: list[str], log: Path, env: dict[str, str] | None = None,
+                 entry: list[str] | None = None) -> None:
         self.log_path = log
         self._log = log.open("ab")
+        tests = str(Path(__file__).resolve().parent)
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", *argv], cwd=REPO, stdout=self._log,
-            stderr=subprocess.STDOUT,
-            env={**os.environ, "PYTHONPATH": str(REPO), **(env or {})})
+            [sys.executable, *(entry or ["-m", "service.cli"]), *argv], cwd=REPO,
+            stdout=self._log, stderr=subprocess.STDOUT,
+            env={**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), tests]),
+                 **(env or {})})
 
     def output(self) -> str:
         if not self._log.closed:
@@ -139,11 +157,12 @@ class Process:
 
 class Serve(Process):
     def __init__(self, config: Path, clock: TimeBase, api_port: int, log: Path,
-                 token: str | None = TOKEN, env: dict[str, str] | None = None) -> None:
+                 token: str | None = TOKEN, env: dict[str, str] | None = None,
+                 entry: list[str] | None = None) -> None:
         extra = dict(env or {})
         if token is not None:
             extra["ICNN_MPC_API_TOKEN"] = token
-        super().__init__(["serve", "--config", str(config), *clock.args()], log, extra)
+        super().__init__(["serve", "--config", str(config), *clock.args()], log, extra, entry)
         self.url = f"http://127.0.0.1:{api_port}"
         self.http = httpx.Client(base_url=self.url, timeout=10.0)
 
@@ -165,6 +184,10 @@ class Serve(Process):
     def auth(self) -> dict[str, str]:
         return {"Authorization": f"Bearer {TOKEN}"}
 
+    def metrics(self) -> dict[str, float]:
+        """The Prometheus text of /metrics as {'name{labels}': value}."""
+        return parse_metrics(self.http.get("/metrics").text)
+
     def stop(self) -> int:
         self.http.close()
         return super().stop()
@@ -174,31 +197,55 @@ class Serve(Process):
         super().kill9()
 
 
+def parse_metrics(text: str) -> dict[str, float]:
+    out = {}
+    for line in text.splitlines():
+        if line and not line.startswith("#"):
+            key, _, value = line.rpartition(" ")
+            out[key] = float(value)
+    return out
+
+
 @dataclass
 class Recorder:
-    """Subscribes to ``topics`` and keeps every message (topic, payload, wall time)."""
+    """Subscribes to ``topics`` and keeps every message (topic, payload, wall time).
+
+    With ``persistent`` its session outlives a disconnection (clean start off, an hour of session
+    expiry): a broker with persistence keeps its subscriptions and queues QoS 1 messages for it
+    across the broker's restart. Retained messages replayed on (re)subscription are kept apart
+    (``retained``), so ``messages`` holds each delivery of a publication once.
+    """
 
     host: str
     port: int
     topics: list[str]
+    persistent: bool = False
     messages: list[tuple[str, bytes, float]] = field(default_factory=list)
+    retained: list[tuple[str, bytes, float]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self._lock = threading.Lock()
         self.client = mqtt.Client(callback_api_version=CallbackAPIVersion.VERSION2,
                                   client_id=f"recorder-{id(self)}", protocol=mqtt.MQTTv5)
         self.client.on_message = self._on_message
+        self.client.reconnect_delay_set(min_delay=1, max_delay=2)
         subscribed = threading.Event()
         self.client.on_connect = lambda c, *a: (
             c.subscribe([(t, 1) for t in self.topics]), subscribed.set())
-        self.client.connect(self.host, self.port)
+        properties = None
+        if self.persistent:
+            properties = Properties(PacketTypes.CONNECT)  # type: ignore[no-untyped-call]
+            properties.SessionExpiryInterval = 3600
+        self.client.connect(self.host, self.port, clean_start=not self.persistent,
+                            properties=properties)
         self.client.loop_start()
         assert subscribed.wait(10), "recorder could not connect"
         time.sleep(0.2)
 
     def _on_message(self, client: mqtt.Client, userdata: object, msg: mqtt.MQTTMessage) -> None:
         with self._lock:
-            self.messages.append((msg.topic, bytes(msg.payload), time.time()))
+            (self.retained if msg.retain else self.messages).append(
+                (msg.topic, bytes(msg.payload), time.time()))
 
     def on(self, suffix: str) -> list[tuple[bytes, float]]:
         with self._lock:
@@ -207,6 +254,80 @@ class Recorder:
     def commands(self) -> list[dict[str, Any]]:
         return [json.loads(p) for p, _ in self.on("/valve/command")]
 
+    def commands_of(self, base: str) -> list[dict[str, Any]]:
+        return [json.loads(p) for p, _ in self.on(f"{base}/valve/command")]
+
     def close(self) -> None:
         self.client.disconnect()
         self.client.loop_stop()
+
+
+def mosquitto_binary() -> str:
+    found = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
+    if not os.access(found, os.X_OK):
+        import pytest
+
+        pytest.skip("the mosquitto binary is not installed")
+    return found
+
+
+class Mosquitto:
+    """A mosquitto of a test's own on 127.0.0.1:``port`` that can be stopped and started again
+    on the same port; with ``persistence`` it keeps sessions, queued and retained messages
+    across a restart (written on a clean stop)."""
+
+    def __init__(self, workdir: Path, port: int | None = None, persistence: bool = True) -> None:
+        self.workdir = workdir
+        self.port = port or free_port()
+        self.config = workdir / "mosquitto.conf"
+        self.config.write_text(
+            f"listener {self.port} 127.0.0.1\nallow_anonymous true\n"
+            f"persistence {'true' if persistence else 'false'}\n"
+            f"persistence_location {workdir}/\nautosave_interval 0\n"
+            "max_queued_messages 100000\nlog_dest stderr\nlog_type error\n"
+            "log_type warning\n", encoding="utf-8")
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.start()
+
+    def start(self) -> None:
+        log = (self.workdir / "mosquitto.log").open("ab")
+        self.proc = subprocess.Popen([mosquitto_binary(), "-c", str(self.config)], stdout=log,
+                                     stderr=subprocess.STDOUT, cwd=self.workdir)
+        log.close()
+
+        def accepts() -> bool:
+            assert self.proc is not None and self.proc.poll() is None, "mosquitto exited"
+            try:
+                with socket.create_connection(("127.0.0.1", self.port), timeout=0.2):
+                    return True
+            except OSError:
+                return False
+
+        wait_for(accepts, 10.0, f"mosquitto on port {self.port}")
+
+    def stop(self) -> None:
+        """A clean stop (SIGTERM: sessions and messages are written to the persistence file)."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            self.proc.wait(timeout=10)
+        self.proc = None
+
+
+def seed_history(store: Path, room: str, end_s: float, hours: float = 25.0,
+                 room_c: float = 24.5, neighbor_c: float = 24.0,
+                 ambient_c: Callable[[float], float] = lambda t: 24.0,
+                 solar_w_m2: Callable[[float], float] = lambda t: 0.0) -> int:
+    """Grid rows of the ``hours`` before ``end_s`` in the store, as a controller that ran then
+    would have left them: the MPC decides from the first cycle instead of warming up for 8 h.
+    Returns the file's page count afterwards."""
+    from service.store import GridRow, Store
+
+    s = Store(store)
+    last = math.floor(end_s / 1200) * 1200
+    for k in range(int(hours * 3)):
+        t = last - 1200 * k
+        s.record_cycle(room, GridRow(int(t), room_c, neighbor_c, ambient_c(t),
+                                     solar_w_m2(t - 600), 0.0), None)
+    pages = int(s._query("PRAGMA page_count")[0][0])
+    s.close()
+    return pages

@@ -19,18 +19,12 @@ from service_harness import (
     Serve,
     TimeBase,
     free_port,
-    train_model_pair,
     write_config,
 )
 
 DAYS = 3
 SPEED = 2400.0
 WARMUP_H = 8  # history the 180-minute model's features need
-
-
-@pytest.fixture(scope="session")
-def model_pair(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
-    return train_model_pair(tmp_path_factory.mktemp("models"))
 
 
 def _violation_kh(times_s: np.ndarray, temps_c: np.ndarray,

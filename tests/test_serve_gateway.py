@@ -20,7 +20,6 @@ from service_harness import (
     Serve,
     TimeBase,
     free_port,
-    train_model_pair,
     wait_for,
     write_config,
 )
@@ -50,9 +49,10 @@ class Site:
 
 
 @pytest.fixture(scope="module")
-def site(mosquitto_broker: Broker, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Site]:
+def site(mosquitto_broker: Broker, model_pair: list[Path],
+         tmp_path_factory: pytest.TempPathFactory) -> Iterator[Site]:
     tmp = tmp_path_factory.mktemp("gateway-site")
-    models = train_model_pair(tmp)
+    models = model_pair
     api_port = free_port()
     config = write_config(
         tmp / "controller.toml", broker_port=mosquitto_broker.port, api_port=api_port,
