@@ -69,6 +69,10 @@ class ApiSettings(_Section):
 class StoreSettings(_Section):
     path: Path = Path("icnn-mpc-store.sqlite")
     retention_days: float = Field(400.0, gt=0, le=36500)
+    #: how long a write waits for a lock held by another process, s
+    busy_timeout_s: float = Field(2.0, gt=0, le=60)
+    #: SQLite's page limit of the file (4 KiB pages); for tests that simulate a full disk
+    max_page_count: int | None = Field(None, ge=1)
 
 
 class ComfortSettings(_Section):

@@ -149,6 +149,7 @@ class RoomController:
         """History, override, last decision and sequence numbers from the store."""
         with self._lock:
             since = int(now_s) - HISTORY_PERIODS * BASE_PERIOD_S
+            last = None
             try:
                 for row in self.store.readings(self.name, since, int(now_s)):
                     self._history[row.time_s] = row
@@ -157,7 +158,12 @@ class RoomController:
                 self._seq_next, self._seq_end = self.store.reserve_seq(self.name)
             except StoreError as exc:
                 self._store_failed("restore", exc)
-                last = None
+                # reads work while writes fail: go on after the last block handed out, so the
+                # commands of the process before are never numbered again
+                try:
+                    self._seq_next = self._seq_end = self.store.seq_end(self.name)
+                except StoreError:
+                    pass
             if last is not None:
                 self.plan = last.plan
                 self.last_cycle_s = last.time_s
@@ -377,6 +383,8 @@ class RoomController:
 
     def _store_failed(self, operation: str, exc: Exception) -> None:
         self.store_error = f"{operation}: {exc}"
+        if self.store.pending_cycles:
+            self.store_error += f"; {self.store.pending_cycles} cycles kept to write later"
         self.metrics.store_errors.labels(operation).inc()
         log.error("room %s: store failed in %s: %s", self.name, operation, exc)
 

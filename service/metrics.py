@@ -44,6 +44,8 @@ class Metrics:
                                registry=r)
         self.store_errors = Counter("icnn_mpc_store_errors", "Store operations that failed",
                                     ["operation"], registry=r)
+        self.store_pending = Gauge("icnn_mpc_store_pending_cycles", "Cycles kept in memory "
+                                   "while the store refuses writes", registry=r)
         self.auth_failures = Counter("icnn_mpc_auth_failures", "Requests refused for a missing "
                                      "or wrong token", registry=r)
         self.solve_seconds = Histogram(

@@ -110,10 +110,12 @@ class Runtime:
             log.warning("no API token configured (ICNN_MPC_API_TOKEN[_FILE]): every change of "
                         "state through the API is refused")
         try:
-            store = Store(settings.store.path)
+            store = Store(settings.store.path, max_page_count=settings.store.max_page_count,
+                          busy_timeout_s=settings.store.busy_timeout_s)
         except StoreError as exc:
             raise ConfigError(f"store: {exc}") from None
         metrics = Metrics()
+        metrics.store_pending.set_function(lambda: store.pending_cycles)
         executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="decide")
         runtime = cls(settings, clock, store, {}, metrics, _executor=executor)
         for room in settings.rooms:

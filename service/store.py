@@ -17,6 +17,16 @@ never repeats a ``seq`` (it may skip some).
 
 Every method raises :class:`StoreError` (one line) on a database failure; the controller counts
 it, shows it and carries on publishing safe commands.
+
+Failures (a database locked by another process, a full disk):
+
+- a write waits at most ``busy_timeout_s`` for a lock; after a failed write, writes fail at once
+  for :data:`RETRY_AFTER_S` (wall clock) instead of each waiting again, so a hundred rooms do not
+  queue behind one lock, one timeout each;
+- a cycle that cannot be written is kept in memory (at most :data:`MAX_PENDING_CYCLES`, the oldest
+  dropped first and counted) and written, in order, with the next cycle that succeeds: a store
+  that comes back loses nothing of what the controller did meanwhile;
+- what was committed before stays committed (every write is one transaction).
 """
 
 from __future__ import annotations
@@ -25,6 +35,8 @@ import json
 import math
 import sqlite3
 import threading
+import time
+from collections import deque
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -35,6 +47,10 @@ from models.signals import SENSOR_NAMES
 
 SCHEMA_VERSION = 1
 SEQ_BLOCK = 256
+#: after a failed write, further writes fail at once for this long, s (wall clock)
+RETRY_AFTER_S = 5.0
+#: cycles kept in memory while the database fails
+MAX_PENDING_CYCLES = 10000
 
 _SCHEMA = f"""
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -120,16 +136,31 @@ def _nan(x: float | None) -> float:
 
 
 class Store:
-    """The SQLite store; thread-safe (one connection, one lock)."""
+    """The SQLite store; thread-safe (one connection, one lock).
 
-    def __init__(self, path: str | Path, *, max_page_count: int | None = None) -> None:
+    Parameters
+    ----------
+    path : the database file (created with its folder if missing)
+    max_page_count : SQLite's limit on the file's pages; tests simulate a full disk with it
+    busy_timeout_s : how long a write waits for a lock held by another connection, s
+    retry_after_s : after a failed write, writes fail at once for this long, s
+    """
+
+    def __init__(self, path: str | Path, *, max_page_count: int | None = None,
+                 busy_timeout_s: float = 2.0, retry_after_s: float = RETRY_AFTER_S) -> None:
         self.path = Path(path)
-        self._lock = threading.Lock()
+        self.retry_after_s = retry_after_s
+        self._lock = threading.RLock()
+        self._failed_at: float | None = None
+        self._failure = ""
+        self._pending: deque[tuple[str, GridRow | None, DecisionRecord | None]] = deque()
+        #: cycles dropped from the pending queue because it was full
+        self.dropped_cycles = 0
         try:
             if str(path) != ":memory:":
                 self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._db = sqlite3.connect(str(path), check_same_thread=False, timeout=2.0,
-                                       isolation_level=None)
+            self._db = sqlite3.connect(str(path), check_same_thread=False,
+                                       timeout=busy_timeout_s, isolation_level=None)
             self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute("PRAGMA synchronous=NORMAL")
             self._db.execute("PRAGMA foreign_keys=ON")
@@ -152,12 +183,20 @@ class Store:
     @contextmanager
     def _transaction(self) -> Iterator[sqlite3.Connection]:
         with self._lock:
+            if self._failed_at is not None:
+                waited = time.monotonic() - self._failed_at
+                if waited < self.retry_after_s:
+                    raise StoreError(f"{self._failure} (next try in "
+                                     f"{self.retry_after_s - waited:.1f} s)")
             try:
                 self._db.execute("BEGIN IMMEDIATE")
                 try:
                     yield self._db
                 except BaseException:
-                    self._db.execute("ROLLBACK")
+                    # SQLite has already rolled back after some errors (a full disk): an
+                    # unconditional ROLLBACK would raise and hide the error that matters
+                    if self._db.in_transaction:
+                        self._db.execute("ROLLBACK")
                     raise
                 self._db.execute("COMMIT")
             except sqlite3.Error as exc:
@@ -166,7 +205,10 @@ class Store:
                         self._db.execute("ROLLBACK")
                     except sqlite3.Error:
                         pass
-                raise StoreError(f"store {self.path}: {exc}") from None
+                self._failed_at = time.monotonic()
+                self._failure = f"store {self.path}: {exc}"
+                raise StoreError(self._failure) from None
+            self._failed_at = None
 
     def _query(self, sql: str, args: Sequence[Any] = ()) -> list[Any]:
         with self._lock:
@@ -177,15 +219,34 @@ class Store:
 
     # -- a cycle ---------------------------------------------------------------------------
     def record_cycle(self, room: str, row: GridRow | None, decision: DecisionRecord | None) -> None:
-        """The cycle's grid row and decision, in one transaction."""
-        with self._transaction() as db:
-            if row is not None:
-                db.execute(
-                    f"INSERT OR REPLACE INTO readings VALUES (?, ?, {', '.join('?' * 5)})",
-                    (room, int(row.time_s), *(_nullable(v) for v in row.values())),
-                )
-            if decision is not None:
-                self._insert_decision(db, decision)
+        """The cycle's grid row and decision, in one transaction with any cycles still pending.
+
+        On StoreError the cycle stays pending (see the module docstring).
+        """
+        with self._lock:
+            self._pending.append((room, row, decision))
+            while len(self._pending) > MAX_PENDING_CYCLES:
+                self._pending.popleft()
+                self.dropped_cycles += 1
+            with self._transaction() as db:
+                for pending_room, pending_row, pending_decision in self._pending:
+                    self._insert_cycle(db, pending_room, pending_row, pending_decision)
+            self._pending.clear()
+
+    @property
+    def pending_cycles(self) -> int:
+        """Cycles waiting in memory for the database to accept them."""
+        return len(self._pending)
+
+    def _insert_cycle(self, db: sqlite3.Connection, room: str, row: GridRow | None,
+                      decision: DecisionRecord | None) -> None:
+        if row is not None:
+            db.execute(
+                f"INSERT OR REPLACE INTO readings VALUES (?, ?, {', '.join('?' * 5)})",
+                (room, int(row.time_s), *(_nullable(v) for v in row.values())),
+            )
+        if decision is not None:
+            self._insert_decision(db, decision)
 
     @staticmethod
     def _insert_decision(db: sqlite3.Connection, d: DecisionRecord) -> None:
@@ -232,6 +293,11 @@ class Store:
             db.execute("INSERT OR REPLACE INTO state VALUES (?, 'seq_end', ?)",
                        (room, str(first + block)))
         return first, first + block
+
+    def seq_end(self, room: str) -> int:
+        """The end of the last block handed out (a read: it works while writes fail)."""
+        rows = self._query("SELECT value FROM state WHERE room = ? AND key = 'seq_end'", (room,))
+        return int(rows[0][0]) if rows else 0
 
     # -- overrides and audit -----------------------------------------------------------------
     def set_override(self, override: Override, now_s: float) -> None:

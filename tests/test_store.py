@@ -4,9 +4,11 @@ StoreError (not a crash), retention prunes."""
 from __future__ import annotations
 
 import math
+import sqlite3
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import pytest
@@ -79,7 +81,7 @@ def test_a_full_disk_is_a_store_error_and_loses_nothing_committed(tmp_path: Path
     Store(path).close()
     store = Store(path, max_page_count=12)
     written = 0
-    with pytest.raises(StoreError, match="full"):
+    with pytest.raises(StoreError, match="database or disk is full"):
         for k in range(1, 10000):
             _cycle(store, "a", k * 1200)
             written = k
@@ -103,3 +105,41 @@ def test_a_newer_schema_is_refused(tmp_path: Path) -> None:
     store.close()
     with pytest.raises(StoreError, match="schema version 99"):
         Store(path)
+
+
+def test_a_locked_store_fails_fast_keeps_the_cycles_and_writes_them_later(tmp_path: Path) -> None:
+    path = tmp_path / "s.sqlite"
+    store = Store(path, busy_timeout_s=0.2, retry_after_s=0.5)
+    _cycle(store, "a", 1200)
+    other = sqlite3.connect(path, isolation_level=None)
+    other.execute("BEGIN EXCLUSIVE")
+    started = time.monotonic()
+    with pytest.raises(StoreError, match="database is locked"):
+        _cycle(store, "a", 2400)
+    waited = time.monotonic() - started
+    for k in (3, 4, 5):  # a hundred rooms would not wait 0.2 s each
+        started = time.monotonic()
+        with pytest.raises(StoreError, match="next try in"):
+            _cycle(store, "b", k * 1200)
+        assert time.monotonic() - started < 0.05 < waited
+    assert store.pending_cycles == 4 and not store.writable()
+    assert len(Store(path).decisions("a", 0, 10**10)) == 1  # readers are not blocked
+    other.execute("ROLLBACK")
+    other.close()
+    time.sleep(0.5)
+    _cycle(store, "a", 6 * 1200)
+    assert store.pending_cycles == 0
+    assert [d.time_s for d in store.decisions("a", 0, 10**10)] == [1200, 2400, 7200]
+    assert [d.time_s for d in store.decisions("b", 0, 10**10)] == [3600, 4800, 6000]
+
+
+def test_reads_of_the_sequence_work_while_writes_fail(tmp_path: Path) -> None:
+    path = tmp_path / "s.sqlite"
+    store = Store(path, busy_timeout_s=0.1)
+    assert store.reserve_seq("a") == (0, 256)
+    other = sqlite3.connect(path, isolation_level=None)
+    other.execute("BEGIN EXCLUSIVE")
+    with pytest.raises(StoreError):
+        store.reserve_seq("a")
+    assert store.seq_end("a") == 256 and store.seq_end("b") == 0
+    other.close()

@@ -1,0 +1,141 @@
+"""The store fails under a running ``serve``: another process holds the database's write lock,
+then the disk is full (SQLite's ``max_page_count``). Every cycle still publishes its command, the
+error shows in /status and /metrics, nothing committed before is lost, and the cycles of the lock
+are written once it is released."""
+
+from __future__ import annotations
+
+import sqlite3
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from conftest import Broker
+from contract_gateway import ContractGateway
+from models.timebase import parse_utc
+from service.store import Store
+from service_harness import (
+    Recorder,
+    Serve,
+    TimeBase,
+    free_port,
+    seed_history,
+    wait_for,
+    write_config,
+)
+
+SPEED = 600.0
+PERIOD_S = 1200
+PERIOD_WALL_S = PERIOD_S / SPEED
+BASE = "icnn-mpc/storefault/r"
+
+
+@dataclass
+class Site:
+    broker: Broker
+    clock: TimeBase
+    store: Path
+    tmp: Path
+    models: list[Path]
+    recorder: Recorder
+    api_port: int
+
+    def serve(self, log: str, **store: object) -> Serve:
+        config = write_config(
+            self.tmp / f"{log}.toml", broker_port=self.broker.port, api_port=self.api_port,
+            store=self.store, site="storefault",
+            # half a second of waiting for a lock keeps a cycle well inside a 2 s period
+            sections={"store": {"busy_timeout_s": 0.5, **store}},
+            rooms=[{"name": "r", "base": BASE, "models": [str(p) for p in self.models],
+                    "max_heat_kwh": 0.25, "sensor_interval_s": 60}])
+        serve = Serve(config, self.clock, self.api_port, self.tmp / f"{log}.log")
+        serve.wait_healthy()
+        return serve
+
+    def mpc_commands_after(self, sim_s: float) -> list[dict[str, object]]:
+        return [c for c in self.recorder.commands()
+                if c["mode"] == "mpc" and parse_utc(str(c["ts"])) > sim_s]
+
+
+def _decisions(path: Path) -> list[int]:
+    store = Store(path)
+    times = [d.time_s for d in store.decisions("r", 0, 2**40)]
+    store.close()
+    return times
+
+
+@pytest.fixture
+def site(mosquitto_broker: Broker, model_pair: list[Path], tmp_path: Path) -> Iterator[Site]:
+    clock = TimeBase.now("2021-07-05T10:00:00Z", SPEED)
+    store = tmp_path / "store.sqlite"
+    seed_history(store, "r", clock.start_s, ambient_c=ContractGateway.ambient_c,
+                 solar_w_m2=ContractGateway.solar_w_m2)
+    recorder = Recorder(mosquitto_broker.host, mosquitto_broker.port, [f"{BASE}/valve/command"])
+    gateway = ContractGateway(mosquitto_broker.host, mosquitto_broker.port, BASE, clock.start_s,
+                              SPEED, clock.anchor_wall_s).start()
+    try:
+        yield Site(mosquitto_broker, clock, store, tmp_path, model_pair, recorder, free_port())
+    finally:
+        gateway.stop()
+        recorder.close()
+
+
+def test_a_locked_then_full_store_never_stops_a_command(site: Site) -> None:
+    serve = site.serve("serve-1")
+    try:
+        wait_for(lambda: len(_decisions(site.store)) >= 2, 6 * PERIOD_WALL_S + 10,
+                 "two recorded cycles")
+        before = _decisions(site.store)
+        # another process takes the write lock and keeps it for three periods
+        locker = sqlite3.connect(site.store, isolation_level=None)
+        locker.execute("BEGIN EXCLUSIVE")
+        locked_at = site.clock.now_s()
+        wait_for(lambda: len(site.mpc_commands_after(locked_at)) >= 3, 4 * PERIOD_WALL_S + 5,
+                 "three MPC commands while the store is locked")
+        status = serve.status("r")
+        metrics = serve.metrics()
+        ready = serve.http.get("/ready")
+        locker.execute("ROLLBACK")
+        locker.close()
+        assert "database is locked" in str(status["store_error"]), status["store_error"]
+        assert "kept to write later" in str(status["store_error"])
+        assert metrics['icnn_mpc_store_errors_total{operation="record_cycle"}'] >= 1
+        assert metrics["icnn_mpc_store_pending_cycles"] >= 1
+        assert ready.status_code == 503 and ready.json()["store_writable"] is False
+        # released: the next cycle writes the ones kept meanwhile, the error clears
+        wait_for(lambda: serve.status("r")["store_error"] is None, 2 * PERIOD_WALL_S + 8,
+                 "the store error to clear")
+        assert serve.metrics()["icnn_mpc_store_pending_cycles"] == 0
+    finally:
+        assert serve.stop() == 0, serve.output()[-2000:]
+    after_lock = _decisions(site.store)
+    assert after_lock[: len(before)] == before
+    assert after_lock == list(range(after_lock[0], after_lock[-1] + 1, PERIOD_S)), after_lock
+    locked_cycles = [t for t in after_lock if t > locked_at]
+    assert len(locked_cycles) >= 3
+
+    # a full disk: the file may not grow beyond its present size
+    db = sqlite3.connect(site.store)
+    pages = int(db.execute("PRAGMA page_count").fetchone()[0])
+    db.close()
+    serve = site.serve("serve-2", max_page_count=pages)
+    try:
+        wait_for(lambda: "database or disk is full" in str(serve.status("r")["store_error"]),
+                 20 * PERIOD_WALL_S, "the disk to be full")
+        full_at = site.clock.now_s()
+        wait_for(lambda: len(site.mpc_commands_after(full_at)) >= 2, 3 * PERIOD_WALL_S + 5,
+                 "MPC commands with a full disk")
+        metrics = serve.metrics()
+        assert metrics['icnn_mpc_store_errors_total{operation="record_cycle"}'] >= 1
+    finally:
+        assert serve.stop() == 0, serve.output()[-2000:]
+    db = sqlite3.connect(site.store)
+    assert db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    db.close()
+    final = _decisions(site.store)
+    assert final[: len(after_lock)] == after_lock  # nothing committed before is lost
+    seqs = [int(c["seq"]) for c in site.recorder.commands()]  # type: ignore[call-overload]
+    assert len(set(seqs)) == len(seqs)  # not even across the restart with a full disk
+    assert "Traceback" not in serve.output()
