@@ -12,8 +12,14 @@ fallback takes over within the sensor's maximum age rather than at the next cycl
 Safety rules:
 
 - every published duty is a finite number in [0, 1] (the decision and the payload check it);
-- the decision runs in a worker with a hard time limit (the solver's limit plus a grace); a solve
-  that raises or overruns leaves the thermostat in charge, and the next cycle tries again;
+- the decision runs on a thread of its own with a hard time limit (the solver's limit plus a
+  grace); a solve that raises or overruns leaves the thermostat in charge, and the next cycle
+  tries the MPC again on a new thread. A solve that hangs is left behind (Python cannot stop a
+  thread); at most :data:`MAX_ABANDONED_SOLVES` of them per room are left running, after which
+  the thermostat decides ("busy") until one ends. A solver hanging in C code that holds the
+  interpreter lock would stop the whole process: then the last will and the expiry of the
+  retained command hand the room to the gateway's thermostat, and the process supervisor
+  restarts the controller (the ``kill -9`` case);
 - a store failure never stops a command: the cycle publishes first and records after, and the
   error shows in ``/status`` and ``/metrics``;
 - without a fresh room temperature the thermostat keeps its valve state for one period, then
@@ -32,10 +38,10 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import asdict, dataclass
-from typing import Any, Literal, Protocol
+from typing import Any, Literal, Protocol, TypeVar
 
 import numpy as np
 
@@ -66,6 +72,8 @@ HISTORY_PERIODS = 25 * 3600 // BASE_PERIOD_S + 1
 THERMOSTAT_PERIOD_S = 60
 #: added to the solver's own time limit before the decision counts as hung, s (wall clock)
 SOLVE_GRACE_S = 2.0
+#: hung decisions of one room left running before the next cycles stop starting new ones
+MAX_ABANDONED_SOLVES = 2
 
 
 class Publisher(Protocol):
@@ -87,6 +95,29 @@ class PublishedCommand:
     queued: bool
 
 
+_T = TypeVar("_T")
+
+
+def _on_thread(name: str, fn: Callable[[], _T]) -> Future[_T]:
+    """Run ``fn`` on a new daemon thread; its result or exception arrives in the future.
+
+    A thread per decision (about 0.1 ms to start) rather than a pool: a hung decision must not
+    hold a worker that the next cycle, or another room, needs.
+    """
+    future: Future[_T] = Future()
+
+    def target() -> None:
+        if not future.set_running_or_notify_cancel():
+            return
+        try:
+            future.set_result(fn())
+        except BaseException as exc:
+            future.set_exception(exc)
+
+    threading.Thread(target=target, name=name, daemon=True).start()
+    return future
+
+
 class RoomController:
     """One room's controller; thread-safe (cycles, minutes, MQTT and the API call in)."""
 
@@ -102,7 +133,6 @@ class RoomController:
         *,
         speed: float = 1.0,
         availability_topic: str = "",
-        executor: ThreadPoolExecutor | None = None,
         wall_time: Callable[[], float] = time.perf_counter,
     ) -> None:
         self.name = settings.name
@@ -114,7 +144,6 @@ class RoomController:
         self.metrics = metrics
         self.speed = speed
         self.availability_topic = availability_topic
-        self._executor = executor or ThreadPoolExecutor(max_workers=1)
         self._wall = wall_time
         band = settings.comfort_band(timezone)
         self.decision_settings = DecisionSettings(band, MPCSettings(
@@ -141,7 +170,7 @@ class RoomController:
         self.store_error: str | None = None
         self._seq_next = 0
         self._seq_end = 0
-        self._pending: Future[tuple[Decision, Thermostat]] | None = None
+        self._abandoned: list[Future[tuple[Decision, Thermostat]]] = []
         self._last_fresh_room_s = -math.inf
 
     # -- start-up ------------------------------------------------------------------------------
@@ -249,18 +278,22 @@ class RoomController:
 
     def _decide(self, snapshot: Snapshot,
                 thermostat: Thermostat) -> tuple[Decision, Thermostat | None, float | None]:
-        """The decision step in a worker with a hard time limit."""
-        if self._pending is not None and not self._pending.done():
-            return Decision("thermostat", 0.0, "busy: the last solve is still running"), None, None
+        """The decision step on a thread of its own, with a hard time limit."""
+        self._abandoned = [f for f in self._abandoned if not f.done()]
+        if len(self._abandoned) >= MAX_ABANDONED_SOLVES:
+            return (Decision("thermostat", 0.0, f"busy: {len(self._abandoned)} earlier solves "
+                             "still running"), None, None)
         started = self._wall()
-        future = self._executor.submit(
-            lambda: (decide(snapshot, self.model, self.decision_settings, thermostat), thermostat))
-        self._pending = future
+        model = self.model
+        future = _on_thread(f"decide-{self.name}", lambda: (
+            decide(snapshot, model, self.decision_settings, thermostat), thermostat))
         limit = self.settings.solve_time_limit_s + SOLVE_GRACE_S
         try:
             decision, after = future.result(timeout=limit)
         except FutureTimeout:
-            log.error("room %s: the decision did not finish within %.1f s", self.name, limit)
+            self._abandoned.append(future)
+            log.error("room %s: the decision did not finish within %.1f s; left behind (%d "
+                      "running)", self.name, limit, len(self._abandoned))
             return (Decision("thermostat", 0.0, f"timeout: no decision within {limit:.1f} s"),
                     None, None)
         except Exception as exc:

@@ -10,7 +10,6 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -97,7 +96,6 @@ class Runtime:
     started_wall_s: float = field(default_factory=time.time)
     reload_error: str | None = None
     _by_base: dict[str, RoomController] = field(default_factory=dict)
-    _executor: ThreadPoolExecutor | None = None
     _rejections: RateLimitedLog = field(default_factory=lambda: RateLimitedLog(log))
 
     # -- building --------------------------------------------------------------------------
@@ -116,13 +114,12 @@ class Runtime:
             raise ConfigError(f"store: {exc}") from None
         metrics = Metrics()
         metrics.store_pending.set_function(lambda: store.pending_cycles)
-        executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="decide")
-        runtime = cls(settings, clock, store, {}, metrics, _executor=executor)
+        runtime = cls(settings, clock, store, {}, metrics)
         for room in settings.rooms:
             controller = RoomController(
                 room, settings.site, settings.timezone, models[room.name], store,
                 runtime, metrics, speed=clock.speed,
-                availability_topic=settings.availability_topic, executor=executor)
+                availability_topic=settings.availability_topic)
             runtime.rooms[room.name] = controller
             runtime._by_base[controller.topics.base] = controller
         if connect:
@@ -149,8 +146,6 @@ class Runtime:
             self.scheduler.shutdown()
         if self.link is not None:
             self.link.stop([room.topics for room in self.rooms.values()])
-        if self._executor is not None:
-            self._executor.shutdown(wait=False, cancel_futures=True)
         self.store.close()
         log.info("controller stopped")
 
