@@ -152,6 +152,8 @@ def test_refuses_wrong_shapes_and_missing_keys(tmp_path: Path) -> None:
 
 def test_refuses_what_is_not_an_artifact(tmp_path: Path) -> None:
     assert "not valid JSON" in refused(tmp_path, "{'pickle': True}")
+    assert "not valid JSON" in refused(tmp_path, "[" * 100_000)  # nested too deep
+    assert "not valid JSON" in refused(tmp_path, '{"format_version": ' + "9" * 5000 + "}")
     assert "expected a JSON object" in refused(tmp_path, "[1, 2]")
     assert "key 'format'" in refused(tmp_path, {"format_version": 1})
     doc = document(tmp_path)

@@ -316,9 +316,11 @@ def load(path: str | Path) -> LoadedModel:
         raise ArtifactError(f"{where}: not a UTF-8 text file") from None
     try:
         doc = json.loads(text, parse_constant=_reject_constant)
-    except json.JSONDecodeError as exc:
-        raise ArtifactError(f"{where}: not valid JSON ({exc})") from None
-    except ArtifactError as exc:
+    except ArtifactError as exc:  # a NaN or an Infinity
         raise ArtifactError(f"{where}: {exc}") from None
+    # ValueError: besides JSONDecodeError, an integer of more than 4300 digits;
+    # RecursionError: arrays or objects nested too deep
+    except (ValueError, RecursionError) as exc:
+        raise ArtifactError(f"{where}: not valid JSON ({str(exc)[:120]})") from None
     model, meta = from_document(doc, where)
     return LoadedModel(icnn=model, metadata=meta, path=where)
