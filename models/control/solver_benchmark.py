@@ -192,10 +192,12 @@ def _finite_or_none(value: float) -> float | None:
 
 
 def _relative(cost: NDArray[np.float64], reference: NDArray[np.float64]) -> NDArray[np.float64]:
-    """(cost - reference) / max(|reference|, COST_FLOOR); inf where a solver gave no plan."""
+    """(cost - reference) / max(|reference|, COST_FLOOR); inf where a solver gave no plan, NaN
+    where no solver did (inf / inf: the gap is undefined and reported as null)."""
     with np.errstate(invalid="ignore"):
         diff = np.where(np.isinf(cost), np.inf, cost - reference)
-    return diff / np.maximum(np.abs(reference), COST_FLOOR)
+        gap: NDArray[np.float64] = diff / np.maximum(np.abs(reference), COST_FLOOR)
+    return gap
 
 
 def times_ms(results: Sequence[Sequence[CaseResult]]) -> dict[str, NDArray[np.float64]]:
