@@ -282,7 +282,9 @@ def load_settings(path: str | Path | None) -> Settings:
 def _first_problem(exc: ValidationError) -> str:
     err = exc.errors()[0]
     where = ".".join(str(p) for p in err["loc"]) or "settings"
-    got = "" if err["type"] == "missing" else f" (got {err.get('input')!r})"
+    shown = repr(err.get("input"))
+    shown = shown if len(shown) <= 80 else shown[:77] + "..."  # one short line, even for 1 MB
+    got = "" if err["type"] == "missing" else f" (got {shown})"
     msg = err["msg"].removeprefix("Value error, ")
     more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
     if "token" in where or "password" in where:
