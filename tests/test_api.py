@@ -159,3 +159,27 @@ def test_mqtt_input_is_checked_and_counted(api: tuple[TestClient, Runtime]) -> N
             in metrics, (kind, reason)
     assert 'icnn_mpc_accepted_payloads_total{kind="sensor"} 1.0' in metrics
     assert runtime.rooms["r1"].inputs.latest("room_temperature").value == 24.0  # type: ignore[union-attr]
+
+
+def test_refusals_match_the_documented_schemas(api: tuple[TestClient, Runtime]) -> None:
+    client, _ = api
+    # every 422 has FastAPI's validation shape, the routes' own ones too
+    for response in (client.get("/history", params={"room": "r1", "since": "2021-07-03T00:00:00Z",
+                                                     "until": "2021-07-02T00:00:00Z"}),
+                     client.put("/rooms/r1/override", json={"until": "2021-07-01T14:00:00"},
+                                headers=AUTH),
+                     client.put("/rooms/r1/override", json={"until": 5}, headers=AUTH)):
+        assert response.status_code == 422
+        detail = response.json()["detail"]
+        assert isinstance(detail, list) and {"loc", "msg", "type"} <= set(detail[0])
+    # the end of the datetime range is refused, not a 500 when it is shown
+    far = client.put("/rooms/r1/override", json={"until": "9999-12-31T23:59:59-14:00"},
+                     headers=AUTH)
+    assert far.status_code == 422 and "within" in far.json()["detail"][0]["msg"]
+    body = client.put("/rooms/r1/override", content=b"\xff{", headers={
+        **AUTH, "Content-Type": "application/json"})
+    assert body.status_code in (400, 422)
+    schema = client.get("/openapi.json").json()
+    put = schema["paths"]["/rooms/{room}/override"]["put"]["responses"]
+    assert {"400", "401", "403", "404", "422", "429", "503"} <= set(put)
+    assert put["401"]["content"]["application/json"]["schema"]["$ref"].endswith("/Problem")

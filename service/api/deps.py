@@ -3,12 +3,32 @@
 from __future__ import annotations
 
 from datetime import UTC, datetime
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import Depends, Header, HTTPException, Request, status
 
+from service.api.schemas import Problem
 from service.api.security import AuthLimiter, token_matches
 from service.runtime import Runtime
+
+#: the documented refusals of a route that needs the token (bodies: schemas.Problem)
+AUTH_RESPONSES: dict[int | str, dict[str, Any]] = {
+    401: {"description": "missing or wrong token"},
+    403: {"description": "no token configured"},
+    429: {"description": "too many failed token checks from this address"},
+}
+
+
+def problems(responses: dict[int | str, dict[str, Any]]) -> dict[int | str, dict[str, Any]]:
+    """``responses`` with the Problem body on each (422 keeps FastAPI's validation body)."""
+    return {code: (spec if code == 422 else {"model": Problem, **spec})
+            for code, spec in responses.items()}
+
+
+def unprocessable(where: tuple[str, ...], message: str) -> HTTPException:
+    """A 422 shaped like FastAPI's own validation errors, so one schema describes every 422."""
+    return HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT,
+                         [{"loc": list(where), "msg": message, "type": "value_error"}])
 
 
 def get_runtime(request: Request) -> Runtime:

@@ -12,6 +12,12 @@ class _Schema(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+class Problem(_Schema):
+    """The body of a refusal (401, 403, 404, 429, 503, and 400 for a body that is not JSON)."""
+
+    detail: str
+
+
 class Health(_Schema):
     status: str
     uptime_s: float

@@ -8,7 +8,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Query, status
 
-from service.api.deps import RuntimeDep, sim_datetime
+from service.api.deps import RuntimeDep, problems, sim_datetime, unprocessable
 from service.api.schemas import HistoryDecision, HistoryPublic, HistoryReading
 from service.store import StoreError
 
@@ -21,9 +21,9 @@ def _opt(x: float) -> float | None:
 
 
 @router.get("/history", response_model=HistoryPublic,
-            responses={404: {"description": "no such room"},
-                       422: {"description": "bad range"},
-                       503: {"description": "the store failed"}})
+            responses=problems({404: {"description": "no such room"},
+                                422: {"description": "bad range"},
+                                503: {"description": "the store failed"}}))
 def history(
     runtime: RuntimeDep,
     room: Annotated[str, Query(description="room name")],
@@ -32,15 +32,14 @@ def history(
 ) -> HistoryPublic:
     if room not in runtime.rooms:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no room {room!r}")
-    for value in (since, until):
+    for key, value in (("since", since), ("until", until)):
         if value is not None and value.tzinfo is None:
-            raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT,
-                                "since and until need a time zone (e.g. 2026-07-01T00:00:00Z)")
+            raise unprocessable(("query", key), "needs a time zone (e.g. 2026-07-01T00:00:00Z)")
     end = until or sim_datetime(runtime.clock.now_s())
     assert end is not None
     start = since or end - timedelta(hours=24)
     if not start <= end or end - start > MAX_SPAN:
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT,
+        raise unprocessable(("query", "since"),
                             f"need since <= until and at most {MAX_SPAN.days} days between")
     try:
         s, e = int(start.timestamp()), int(end.timestamp())

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Response
 
-from service.api.deps import Caller, RuntimeDep
+from service.api.deps import AUTH_RESPONSES, Caller, RuntimeDep, problems
 from service.api.schemas import ReloadResult
 
 router = APIRouter(tags=["operations"])
@@ -17,10 +17,7 @@ def metrics(runtime: RuntimeDep) -> Response:
                     media_type="text/plain; version=0.0.4; charset=utf-8")
 
 
-@router.post("/reload", response_model=ReloadResult,
-             responses={401: {"description": "missing or wrong token"},
-                        403: {"description": "no token configured"},
-                        429: {"description": "too many failed token checks"}})
+@router.post("/reload", response_model=ReloadResult, responses=problems(AUTH_RESPONSES))
 def reload(runtime: RuntimeDep, caller: Caller) -> ReloadResult:
     """Load the configured model artifacts again; each is checked before it replaces the old."""
     return ReloadResult(rooms=runtime.reload_models())

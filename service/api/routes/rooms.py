@@ -9,18 +9,25 @@ from typing import Any
 
 from fastapi import APIRouter, HTTPException, status
 
-from service.api.deps import Caller, RuntimeDep, sim_datetime
+from service.api.deps import (
+    AUTH_RESPONSES,
+    Caller,
+    RuntimeDep,
+    problems,
+    sim_datetime,
+    unprocessable,
+)
 from service.api.schemas import OverrideCreate, OverridePublic, OverrideState
 from service.controller import RoomController
 from service.runtime import Runtime
 from service.store import StoreError
 
 router = APIRouter(prefix="/rooms", tags=["override"])
-_UNKNOWN: dict[int | str, dict[str, Any]] = {404: {"description": "no such room"}}
-_AUTH: dict[int | str, dict[str, Any]] = {401: {"description": "missing or wrong token"},
-         403: {"description": "no token configured"},
-         429: {"description": "too many failed token checks"},
-         503: {"description": "the store refused the change"}}
+_UNKNOWN: dict[int | str, dict[str, Any]] = problems({404: {"description": "no such room"}})
+_AUTH: dict[int | str, dict[str, Any]] = problems({
+    **AUTH_RESPONSES, 503: {"description": "the store refused the change"}})
+#: the latest ``until`` an override may have: a date the store and the API can still write
+MAX_OVERRIDE_DAYS = 3660
 
 
 def _room(runtime: Runtime, room: str) -> RoomController:
@@ -51,7 +58,9 @@ def get_override(room: str, runtime: RuntimeDep) -> OverrideState:
 
 
 @router.put("/{room}/override", response_model=OverrideState,
-            responses={**_UNKNOWN, **_AUTH, 422: {"description": "until is not in the future"}})
+            responses={**_UNKNOWN, **_AUTH,
+                       **problems({400: {"description": "the body is not JSON"},
+                                   422: {"description": "until is not in the future"}})})
 def put_override(room: str, body: OverrideCreate, runtime: RuntimeDep,
                  caller: Caller) -> OverrideState:
     """Force the thermostat fallback now; it publishes ``thermostat`` commands within a minute."""
@@ -60,12 +69,15 @@ def put_override(room: str, body: OverrideCreate, runtime: RuntimeDep,
     until_s = None
     if body.until is not None:
         if body.until.tzinfo is None:
-            raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT,
-                                "until needs a time zone (e.g. 2026-07-01T18:00:00Z)")
+            raise unprocessable(("body", "until"),
+                                "needs a time zone (e.g. 2026-07-01T18:00:00Z)")
         until_s = body.until.timestamp()
         if until_s <= now:
-            raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT,
-                                "until must be in the future (the controller's clock)")
+            raise unprocessable(("body", "until"),
+                                "must be in the future (the controller's clock)")
+        if until_s > now + MAX_OVERRIDE_DAYS * 86400:
+            raise unprocessable(("body", "until"), f"must be within {MAX_OVERRIDE_DAYS} days; "
+                                "omit it for an override without end")
     try:
         controller.set_override(body.reason, until_s, caller, now)
     except StoreError as exc:
