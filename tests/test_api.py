@@ -183,3 +183,11 @@ def test_refusals_match_the_documented_schemas(api: tuple[TestClient, Runtime]) 
     put = schema["paths"]["/rooms/{room}/override"]["put"]["responses"]
     assert {"400", "401", "403", "404", "422", "429", "503"} <= set(put)
     assert put["401"]["content"]["application/json"]["schema"]["$ref"].endswith("/Problem")
+
+
+def test_token_comparison_hides_the_length_too() -> None:
+    from service.api.security import token_matches
+
+    assert token_matches(TOKEN, TOKEN)
+    for wrong in ("", TOKEN[:-1], TOKEN + "x", "x" + TOKEN[1:], TOKEN * 10, "\udcff"):
+        assert not token_matches(wrong, TOKEN)

@@ -3,6 +3,7 @@ limit on repeated failures per client address."""
 
 from __future__ import annotations
 
+import hashlib
 import hmac
 import threading
 import time
@@ -35,5 +36,9 @@ class AuthLimiter:
 
 
 def token_matches(given: str, expected: str) -> bool:
-    """Constant-time comparison of two tokens (time independent of where they differ)."""
-    return hmac.compare_digest(given.encode("utf-8"), expected.encode("utf-8"))
+    """Constant-time comparison of two tokens: the time depends neither on where they differ
+    nor on the expected token's length (``compare_digest`` alone returns at once on a length
+    mismatch; comparing SHA-256 digests makes both sides 32 bytes). Measured by
+    ``benchmarks/bench_token_timing.py``."""
+    return hmac.compare_digest(hashlib.sha256(given.encode("utf-8", "surrogatepass")).digest(),
+                               hashlib.sha256(expected.encode("utf-8")).digest())
