@@ -98,3 +98,13 @@ def test_with_generated_headers(running: Serve) -> None:
     print("with generated headers:", dict(sorted(seen.items())))
     assert not failures, "\n\n".join(failures)
     assert seen[401] > 10
+
+
+def test_the_token_never_shows(running: Serve) -> None:
+    """After the runs above (right and wrong tokens by the hundred): not in any page of the API
+    (nor in the log, checked when the service stops)."""
+    http = running.http
+    for path in ("/status", "/metrics", "/openapi.json", "/docs", "/history?room=r1",
+                 "/rooms/r1/override", "/health", "/ready"):
+        text = http.get(path).text
+        assert TOKEN not in text and TOKEN[5:-5] not in text, path
