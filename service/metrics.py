@@ -56,6 +56,11 @@ class Metrics:
             "icnn_mpc_cycle_seconds", "Wall time from wake-up to the command handed to MQTT",
             buckets=(0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0, 2.0, 5.0, 10.0, 30.0),
             registry=r)
+        self.site_cycle_seconds = Histogram(
+            "icnn_mpc_site_cycle_seconds", "Wall time of one control cycle of every room, from "
+            "wake-up to the last room's command handed to MQTT (must stay well inside a period)",
+            buckets=(0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0, 600.0),
+            registry=r)
         self.duty = Gauge("icnn_mpc_duty", "Last published duty cycle", ["room"], registry=r)
 
     def render(self) -> bytes:

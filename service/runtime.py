@@ -161,11 +161,13 @@ class Runtime:
 
     # -- jobs ---------------------------------------------------------------------------------
     def run_cycle(self, t0_s: int, now_s: float) -> None:
+        started = time.perf_counter()
         for room in list(self.rooms.values()):
             try:
                 room.run_cycle(t0_s, now_s)
             except Exception:
                 log.exception("room %s: cycle %d failed", room.name, t0_s)
+        self.metrics.site_cycle_seconds.observe(time.perf_counter() - started)
 
     def run_minute(self, t_s: int, now_s: float) -> None:
         for room in list(self.rooms.values()):
