@@ -66,6 +66,10 @@ class RoomInputs:
         self._lock = threading.Lock()
         self._latest: dict[str, Reading] = {}
         self._recent: dict[str, deque[Reading]] = {n: deque(maxlen=256) for n in SENSOR_NAMES}
+        # what a grid row can still use: a period of interval readings, an instant reading up to
+        # its maximum age, and a period more for a cycle that runs late
+        self._keep_s = {n: max(BASE_PERIOD_S, self.max_age_s[n]) + BASE_PERIOD_S
+                        for n in SENSOR_NAMES}
         self._forecast: ForecastReading | None = None
         self._supply: tuple[SupplyMode, float, float] | None = None
 
@@ -94,7 +98,10 @@ class RoomInputs:
             if why is None:
                 reading = Reading(value, ts_s, now_s)
                 self._latest[name] = reading
-                self._recent[name].append(reading)
+                recent = self._recent[name]
+                recent.append(reading)
+                while recent[0].ts_s < ts_s - self._keep_s[name]:
+                    recent.popleft()
             return why
 
     def accept_forecast(self, payload: WeatherForecastPayload, now_s: float) -> str | None:

@@ -77,3 +77,17 @@ def test_forecasts_must_be_regular_and_current() -> None:
     irregular = [*good[:3], good[3] + 60, *good[4:]]
     assert inputs.accept_forecast(parse_forecast(payload(irregular)), T0) == "irregular"
     assert inputs.accept_forecast(parse_forecast(payload(good)), T0 + 10**6) == "stale"
+
+
+def test_only_the_readings_a_grid_row_can_use_are_kept() -> None:
+    inputs = _inputs()
+    for k in range(24 * 60):  # a day of readings, one a minute
+        t = T0 + 60 * k
+        assert inputs.accept_sensor("solar_irradiance", float(k % 100), t, t) is None
+    kept = inputs._recent["solar_irradiance"]
+    assert len(kept) == 2 * BASE_PERIOD_S // 60 + 1  # two periods, not the last 256
+    end = T0 + 60 * (24 * 60 - 1)
+    grid_t = end - end % BASE_PERIOD_S
+    expected = np.mean([float(k % 100) for k in range(24 * 60)
+                        if grid_t - BASE_PERIOD_S < T0 + 60 * k <= grid_t])
+    assert inputs.grid_row(grid_t).solar_irradiance == pytest.approx(expected)
