@@ -26,6 +26,8 @@ from schemathesis.specs.openapi.checks import (
 from conftest import Broker
 from service_harness import TOKEN, Serve, TimeBase, free_port, wait_for, write_config
 
+pytestmark = pytest.mark.slow  # a real serve or many generated files: 10-60 s
+
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance,
           response_headers_conformance, response_schema_conformance]
 EXAMPLES = settings(max_examples=40, deadline=None, database=None, derandomize=True,

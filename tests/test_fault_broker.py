@@ -20,6 +20,8 @@ import json
 from collections import defaultdict
 from pathlib import Path
 
+import pytest
+
 from contract_gateway import ContractGateway
 from models.timebase import parse_utc
 from service.store import Store
@@ -33,6 +35,8 @@ from service_harness import (
     wait_for,
     write_config,
 )
+
+pytestmark = pytest.mark.slow  # a real serve or many generated files: 10-60 s
 
 SPEED = 120.0
 BASE = "icnn-mpc/outage/r"

@@ -32,6 +32,8 @@ from service_harness import (
     write_config,
 )
 
+pytestmark = pytest.mark.slow  # a real serve or many generated files: 10-60 s
+
 SPEED = 240.0
 BASE = "icnn-mpc/solverfault/r"
 LIMIT_S = 1.0

@@ -26,6 +26,8 @@ from service_harness import (
     write_config,
 )
 
+pytestmark = pytest.mark.slow  # a real serve or many generated files: 10-60 s
+
 SPEED = 600.0
 PERIOD_S = 1200
 PERIOD_WALL_S = PERIOD_S / SPEED

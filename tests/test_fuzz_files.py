@@ -26,6 +26,8 @@ from hypothesis import strategies as st
 
 from service.cli import main
 
+pytestmark = pytest.mark.slow  # a real serve or many generated files: 10-60 s
+
 FAST = settings(max_examples=40, deadline=None, database=None, derandomize=True,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 NOT_UTF8 = (b"\xff\xfe\x00\x01", b"caf\xe9", b"\xc3\x28", b"\xed\xa0\x80")

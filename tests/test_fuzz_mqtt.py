@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import paho.mqtt.client as mqtt
+import pytest
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 from paho.mqtt.enums import CallbackAPIVersion
@@ -50,6 +51,8 @@ from service_harness import (
     wait_for,
     write_config,
 )
+
+pytestmark = pytest.mark.slow  # a real serve or many generated files: 10-60 s
 
 SPEED = 240.0
 BATCH = 100

@@ -15,6 +15,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 from conftest import Broker
 from contract_gateway import ContractGateway
 from service_harness import (
@@ -28,6 +30,8 @@ from service_harness import (
     wait_for,
     write_config,
 )
+
+pytestmark = pytest.mark.slow  # a real serve or many generated files: 10-60 s
 
 
 def _edit(doc: dict[str, Any], change: str) -> dict[str, Any]:
