@@ -101,8 +101,9 @@ def test_a_broker_outage_loses_and_doubles_nothing(model_pair: list[Path], tmp_p
     # and every recorded cycle's command is among them
     seqs = sorted(payloads)
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs))) and len(seqs) >= published
-    decisions = Store(store).decisions("r", int(first_mpc), 2**40)
-    assert {d.seq for d in decisions} <= set(seqs)
+    first_cycle = int(first_mpc) // PERIOD_S * PERIOD_S  # the command's ts is its publication
+    decisions = Store(store).decisions("r", first_cycle, 2**40)
+    assert decisions[0].mode == "mpc" and {d.seq for d in decisions} <= set(seqs)
     # the cycle in the outage may fall back; those around it are the MPC's
     around = [d for d in decisions if t_outage - PERIOD_S <= d.time_s <= t_outage + PERIOD_S]
     assert [d.time_s for d in around] == [t_outage - PERIOD_S, t_outage, t_outage + PERIOD_S]

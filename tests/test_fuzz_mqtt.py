@@ -194,7 +194,9 @@ def sensor_junk(draw: st.DrawFn) -> Junk:
         "unknown_field", "not_finite", "out_of_range", "out_of_range", "bad_timestamp",
         "bad_timestamp", "unknown_sensor", "stale", "future", "duplicate", "duplicate",
         "out_of_order"]))
-    if draw(st.integers(0, 299)) == 0:  # a megabyte each: a few dozen in a run
+    # a megabyte each: a few dozen in a run (hypothesis draws the ends of a range often, so the
+    # rare case is a value in the middle)
+    if draw(st.integers(0, 299)) == 137:
         reason = "oversized"
     if reason == "empty":
         return Junk("sensor", reason, topic, ("raw", b""))
@@ -289,7 +291,8 @@ def forecast_junk(draw: st.DrawFn) -> Junk:
     if reason == "not_json":
         return Junk("forecast", reason, topic, ("raw", _not_json(draw)))
     n = draw(st.integers(2, 30))
-    return Junk("forecast", reason, topic, ("forecast", n, draw(st.integers(0, 10**6))))
+    big = draw(st.integers(0, 39)) == 17  # 10,001 steps (300 kB): rarely
+    return Junk("forecast", reason, topic, ("forecast", n, draw(st.integers(0, 10**6)), big))
 
 
 JUNK = st.one_of(sensor_junk(), sensor_junk(), supply_junk(), forecast_junk())
@@ -315,7 +318,7 @@ def render(junk: Junk, source: Source, now_s: float) -> bytes:
         ts = {"future": now_s + 86400, "duplicate": source.supply_ts,
               "out_of_order": source.supply_ts - 1}[junk.reason]
         return supply_mode_payload("heating", ts)
-    _, n, seed = junk.spec
+    _, n, seed, big = junk.spec
     start = math.floor(now_s / 1200) * 1200
     ts = [start + 1200 * k for k in range(1, n + 1)]
     amb, sun = [20.0] * n, [100.0] * n
@@ -335,7 +338,7 @@ def render(junk: Junk, source: Source, now_s: float) -> bytes:
     elif r == "not_increasing":
         body["ts"][i], body["ts"][(i + 1) % n] = body["ts"][(i + 1) % n], body["ts"][i]
     elif r == "wrong_length":
-        body = {"ts": [], "ambient_temperature": [], "solar_irradiance": []} if seed % 20 else {
+        body = {"ts": [], "ambient_temperature": [], "solar_irradiance": []} if not big else {
             "ts": [format_utc(start + 1200 * k) for k in range(1, 10_002)],
             "ambient_temperature": [20.0] * 10_001, "solar_irradiance": [0.0] * 10_001}
     elif r == "out_of_range":
