@@ -69,6 +69,10 @@ class ApiSettings(_Section):
 class StoreSettings(_Section):
     path: Path = Path("icnn-mpc-store.sqlite")
     retention_days: float = Field(400.0, gt=0, le=36500)
+    #: how long a write waits for a lock held by another process, s
+    busy_timeout_s: float = Field(2.0, gt=0, le=60)
+    #: SQLite's page limit of the file (4 KiB pages); for tests that simulate a full disk
+    max_page_count: int | None = Field(None, ge=1)
 
 
 class ComfortSettings(_Section):
@@ -278,7 +282,9 @@ def load_settings(path: str | Path | None) -> Settings:
 def _first_problem(exc: ValidationError) -> str:
     err = exc.errors()[0]
     where = ".".join(str(p) for p in err["loc"]) or "settings"
-    got = "" if err["type"] == "missing" else f" (got {err.get('input')!r})"
+    shown = repr(err.get("input"))
+    shown = shown if len(shown) <= 80 else shown[:77] + "..."  # one short line, even for 1 MB
+    got = "" if err["type"] == "missing" else f" (got {shown})"
     msg = err["msg"].removeprefix("Value error, ")
     more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
     if "token" in where or "password" in where:

@@ -16,7 +16,7 @@ FALLBACK_KINDS = ("override", "no_model", "signals", "warming_up", "solver", "pr
 def fallback_kind(reason: str) -> str:
     """The label value of a fallback reason (``"warming up: 3.2 h of 9 h"`` -> ``warming_up``)."""
     head = reason.split(":", 1)[0].strip().replace(" ", "_")
-    return head if head in FALLBACK_KINDS else "other"
+    return next((kind for kind in FALLBACK_KINDS if head.startswith(kind)), "other")
 
 
 class Metrics:
@@ -44,6 +44,8 @@ class Metrics:
                                registry=r)
         self.store_errors = Counter("icnn_mpc_store_errors", "Store operations that failed",
                                     ["operation"], registry=r)
+        self.store_pending = Gauge("icnn_mpc_store_pending_cycles", "Cycles kept in memory "
+                                   "while the store refuses writes", registry=r)
         self.auth_failures = Counter("icnn_mpc_auth_failures", "Requests refused for a missing "
                                      "or wrong token", registry=r)
         self.solve_seconds = Histogram(
@@ -53,6 +55,11 @@ class Metrics:
         self.cycle_seconds = Histogram(
             "icnn_mpc_cycle_seconds", "Wall time from wake-up to the command handed to MQTT",
             buckets=(0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0, 2.0, 5.0, 10.0, 30.0),
+            registry=r)
+        self.site_cycle_seconds = Histogram(
+            "icnn_mpc_site_cycle_seconds", "Wall time of one control cycle of every room, from "
+            "wake-up to the last room's command handed to MQTT (must stay well inside a period)",
+            buckets=(0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0, 600.0),
             registry=r)
         self.duty = Gauge("icnn_mpc_duty", "Last published duty cycle", ["room"], registry=r)
 

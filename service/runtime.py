@@ -10,7 +10,6 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -30,6 +29,8 @@ from service.topics import PayloadError, parse_forecast, parse_sensor, parse_sup
 log = logging.getLogger(__name__)
 
 SECONDS_PER_DAY = 86400
+#: larger MQTT payloads are refused unread (a forecast of 10,000 steps is about 0.6 MB)
+MAX_PAYLOAD_BYTES = 1_000_000
 
 
 def load_room_model(room: RoomSettings) -> RoomModel | None:
@@ -95,7 +96,6 @@ class Runtime:
     started_wall_s: float = field(default_factory=time.time)
     reload_error: str | None = None
     _by_base: dict[str, RoomController] = field(default_factory=dict)
-    _executor: ThreadPoolExecutor | None = None
     _rejections: RateLimitedLog = field(default_factory=lambda: RateLimitedLog(log))
 
     # -- building --------------------------------------------------------------------------
@@ -108,17 +108,18 @@ class Runtime:
             log.warning("no API token configured (ICNN_MPC_API_TOKEN[_FILE]): every change of "
                         "state through the API is refused")
         try:
-            store = Store(settings.store.path)
+            store = Store(settings.store.path, max_page_count=settings.store.max_page_count,
+                          busy_timeout_s=settings.store.busy_timeout_s)
         except StoreError as exc:
             raise ConfigError(f"store: {exc}") from None
         metrics = Metrics()
-        executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="decide")
-        runtime = cls(settings, clock, store, {}, metrics, _executor=executor)
+        metrics.store_pending.set_function(lambda: store.pending_cycles)
+        runtime = cls(settings, clock, store, {}, metrics)
         for room in settings.rooms:
             controller = RoomController(
                 room, settings.site, settings.timezone, models[room.name], store,
                 runtime, metrics, speed=clock.speed,
-                availability_topic=settings.availability_topic, executor=executor)
+                availability_topic=settings.availability_topic)
             runtime.rooms[room.name] = controller
             runtime._by_base[controller.topics.base] = controller
         if connect:
@@ -145,8 +146,6 @@ class Runtime:
             self.scheduler.shutdown()
         if self.link is not None:
             self.link.stop([room.topics for room in self.rooms.values()])
-        if self._executor is not None:
-            self._executor.shutdown(wait=False, cancel_futures=True)
         self.store.close()
         log.info("controller stopped")
 
@@ -162,11 +161,13 @@ class Runtime:
 
     # -- jobs ---------------------------------------------------------------------------------
     def run_cycle(self, t0_s: int, now_s: float) -> None:
+        started = time.perf_counter()
         for room in list(self.rooms.values()):
             try:
                 room.run_cycle(t0_s, now_s)
             except Exception:
                 log.exception("room %s: cycle %d failed", room.name, t0_s)
+        self.metrics.site_cycle_seconds.observe(time.perf_counter() - started)
 
     def run_minute(self, t_s: int, now_s: float) -> None:
         for room in list(self.rooms.values()):
@@ -193,7 +194,12 @@ class Runtime:
             self.metrics.reconnects.inc()
 
     def on_message(self, topic: str, payload: bytes) -> None:
-        """Route, parse, check and keep one message; count and log every rejection."""
+        """Route, parse, check and keep one message; count and log every rejection.
+
+        Every message on a room's sensor, supply-mode or forecast topic is counted exactly once:
+        accepted, or rejected with a reason (a bounded label, see :data:`PAYLOAD_REASONS` and
+        :mod:`service.inputs`). Rejections are logged at most a few times a minute per reason.
+        """
         now = self.clock.now_s()
         if "/sensor/" in topic:
             base, name = topic.rsplit("/sensor/", 1)
@@ -205,7 +211,7 @@ class Runtime:
         room = self._by_base.get(base)
         if room is None:
             return
-        if len(payload) > 1_000_000:
+        if len(payload) > MAX_PAYLOAD_BYTES:
             self._reject(kind, "oversized", f"{topic}: {len(payload)} bytes")
             return
         try:
@@ -218,7 +224,11 @@ class Runtime:
             else:
                 why = room.inputs.accept_forecast(parse_forecast(payload), now)
         except PayloadError as exc:
-            self._reject(kind, _payload_reason(str(exc)), str(exc))
+            self._reject(kind, exc.reason, str(exc))
+            return
+        except Exception as exc:  # a bug of ours, never a reason to lose the message's count
+            self._reject(kind, "internal_error", f"{topic}: {type(exc).__name__}: {exc}")
+            log.debug("internal error on %s", topic, exc_info=True)
             return
         if why is not None:
             self._reject(kind, why, f"{topic}: rejected ({why})")
@@ -261,18 +271,3 @@ class Runtime:
 
     def next_cycle_s(self) -> float | None:
         return None if self.scheduler is None else self.scheduler.next_cycle_s()
-
-
-def _payload_reason(message: str) -> str:
-    """A bounded label for a payload error."""
-    text = message.lower()
-    for key, reason in (("not json", "not_json"), ("outside", "out_of_range"),
-                        ("finite", "not_finite"), ("nan", "not_finite"), ("inf", "not_finite"),
-                        ("timestamp", "bad_timestamp"), ("time zone", "bad_timestamp"),
-                        ("expected a number", "wrong_type"), ("missing", "missing_field"),
-                        ("extra", "unknown_field"), ("unknown sensor", "unknown_sensor"),
-                        ("increasing", "not_increasing"), ("values, ts has", "length_mismatch")):
-        if key in text:
-            return reason
-    return "invalid"
-

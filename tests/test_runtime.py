@@ -107,3 +107,14 @@ def test_many_rooms_share_one_process_and_each_gets_its_command(tmp_path: Path) 
     runtime.run_cycle(int(T0), T0 + 5)  # the same instant again: nothing
     assert len(recording.topics) == 12
     runtime.store.close()
+
+
+def test_every_fallback_reason_of_the_decision_step_has_its_label() -> None:
+    from service.metrics import fallback_kind
+
+    assert fallback_kind("no model loaded") == "no_model"
+    assert fallback_kind("warming up: 3.2 h of 8.0 h history") == "warming_up"
+    assert fallback_kind("signals: room_temperature missing") == "signals"
+    assert fallback_kind("override: cleaning") == "override"
+    assert fallback_kind("solver: time_limit, no plan (x)") == "solver"
+    assert fallback_kind("something new") == "other"

@@ -260,8 +260,12 @@ def _absolute(cost: NDArray[np.float64], reference: NDArray[np.float64]) -> NDAr
 
 
 def _relative(cost: NDArray[np.float64], reference: NDArray[np.float64]) -> NDArray[np.float64]:
-    """(cost - reference) / max(|reference|, COST_FLOOR); inf where a solver gave no plan."""
-    return _absolute(cost, reference) / np.maximum(np.abs(reference), COST_FLOOR)
+    """(cost - reference) / max(|reference|, COST_FLOOR); inf where a solver gave no plan, NaN
+    where no solver did (inf / inf: the gap is undefined and reported as null)."""
+    with np.errstate(invalid="ignore"):
+        gap: NDArray[np.float64] = _absolute(cost, reference) / np.maximum(np.abs(reference),
+                                                                           COST_FLOOR)
+    return gap
 
 
 def times_ms(results: Sequence[Sequence[CaseResult]]) -> dict[str, NDArray[np.float64]]:

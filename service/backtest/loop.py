@@ -36,7 +36,6 @@ import math
 import tempfile
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -428,17 +427,15 @@ def run_backtest(
         if path.exists():
             path.unlink()
         store = Store(path)
-        executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="backtest-decide")
         try:
             return _run(spec, weather, model if spec.controller == "mpc" else None, store,
-                        executor, progress)
+                        progress)
         finally:
-            executor.shutdown(wait=True)
             store.close()
 
 
 def _run(spec: BacktestSpec, weather: WeatherSource, model: RoomModel | None, store: Store,
-         executor: ThreadPoolExecutor, progress: ProgressFunction | None) -> BacktestRun:
+         progress: ProgressFunction | None) -> BacktestRun:
     wall = time.perf_counter()
     clock = [float(spec.start_s)]
     gateway = MemoryGateway(lambda: clock[0])
@@ -455,7 +452,7 @@ def _run(spec: BacktestSpec, weather: WeatherSource, model: RoomModel | None, st
         oracle = _OracleController(spec, weather, events, gateway, step_periods)
     else:
         controller = RoomController(spec.room, spec.site, spec.timezone, model, store, gateway,
-                                    Metrics(), speed=1.0, executor=executor)
+                                    Metrics(), speed=1.0)
     inputs = _Inputs(controller)
     room = _warm_up(spec, weather, local_thermostat, inputs, store, clock)
     if controller is not None:
