@@ -61,6 +61,9 @@ BAND_MARGIN_K = 1e-9
 MAX_UNITS_FOR_UNIT_BRANCHING = 6
 MAX_UNITS_ON_SMALL_BOX = 40
 MAX_WIDTH_FOR_UNIT_BRANCHING = 0.25
+#: A node with at most this many unstable units is settled by solving every sign pattern of them
+#: (each an exact QP on one piece of the rollout) instead of branching further.
+ENUMERATE_UNITS = 4
 PROBE_SLICES = 8
 PROBE_ROUNDS = 2
 DEMOTE_AFTER = 3

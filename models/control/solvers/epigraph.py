@@ -14,8 +14,10 @@ a variable. For those the relaxation adds the upper side of the ReLU's convex hu
 ``[l_j, h_j]``, the chord ``z <= h_j (a - l_j) / (h_j - l_j)``, and ``z <= max(h_j, 0)``. A node
 may also fix the sign of an unstable unit (``fixed``): ``a >= 0, z = a`` or ``a <= 0, z = 0``.
 The sign conditions are elastic (``a >= -e``, resp. ``a <= e``, with ``e >= 0`` at a cost of
-``ELASTIC_COST`` per unit): the QP is then never infeasible, an empty region simply gets a large
-bound, and no backend's claim of infeasibility needs trusting.
+``ELASTIC_COST (e + e^2 / 2)``): the QP is then never infeasible, an empty region simply gets a
+large bound, and no backend's claim of infeasibility needs trusting. (The quadratic part keeps
+the Hessian positive definite where no unit is left unstable, so that an active-set backend
+solves those QPs exactly.)
 Every true point of the node (u in the box, on the fixed sides, z = true activations) satisfies
 all of this, so the QP's optimal value is a valid lower bound on the node.
 
@@ -178,6 +180,7 @@ def relax(
     p_diag = np.zeros(n)
     p_diag[:s] = 2.0 * st.input_weight * problem.step_periods
     p_diag[s : 2 * s] = 2.0 * st.slack_weight * problem.step_periods
+    p_diag[2 * s + m :] = ELASTIC_COST
     q = np.zeros(n)
     q[s : 2 * s] = st.slack_linear_weight * problem.step_periods
     q[2 * s + m :] = ELASTIC_COST

@@ -37,7 +37,10 @@ class Incumbent:
         """Plans (S,) or (B, S), clipped to the input box and also snapped; True if one is best."""
         u_min, u_max = self.problem.settings.input_bounds_kwh
         plans = np.clip(np.atleast_2d(np.asarray(u_kwh, dtype=np.float64)), u_min, u_max)
-        plans = np.vstack([plans, snap_to_bounds(self.problem, plans)])
+        snapped = snap_to_bounds(self.problem, plans)
+        moved = np.any(snapped != plans, axis=1)
+        if moved.any():
+            plans = np.vstack([plans, snapped[moved]])
         return self.offer_batch(plans, self.graph.forward(plans)[0])
 
     def offer_batch(self, u_kwh: Array, temperature_c: Array) -> bool:

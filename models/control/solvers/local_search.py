@@ -25,7 +25,7 @@ from models.control.solvers.relu_graph import ReluGraph
 
 Array = NDArray[np.float64]
 
-MAX_ITERATIONS = 20
+MAX_ITERATIONS = 10
 RELATIVE_DECREASE = 1e-9
 #: The tangent is imposed this far inside the band, K (see ``branch_and_bound.BAND_MARGIN_K``).
 TANGENT_MARGIN_K = 1e-9

@@ -26,22 +26,17 @@ class ClarabelBackend:
         import clarabel
 
         n = qp.n
+        # Every finite one-sided bound becomes a row of G x + s = h, s >= 0: the rows of A (upper
+        # bounds, then lower ones), then the variable bounds.
+        up, low = np.isfinite(qp.upper), np.isfinite(qp.lower)
+        ub, lb = np.isfinite(qp.ub), np.isfinite(qp.lb)
+        keep = [up, low, ub, lb]
+        signs = (1.0, -1.0, 1.0, -1.0)
         eye = np.eye(n)
-        # Every finite one-sided bound becomes a row of G x + s = h, s >= 0.
-        blocks = [
-            (qp.A, qp.upper, 1.0),
-            (qp.A, qp.lower, -1.0),
-            (eye, qp.ub, 1.0),
-            (eye, qp.lb, -1.0),
-        ]
-        g_parts, h_parts, keep = [], [], []
-        for mat, bound, sign in blocks:
-            finite = np.isfinite(bound)
-            keep.append(finite)
-            g_parts.append(sign * mat[finite])
-            h_parts.append(sign * bound[finite])
-        g = sp.csc_matrix(np.vstack(g_parts))
-        h = np.concatenate(h_parts)
+        g = sp.csc_matrix(np.vstack([qp.A[up], -qp.A[low], eye[ub], -eye[lb]]))
+        h = np.concatenate([qp.upper[up], -qp.lower[low], qp.ub[ub], -qp.lb[lb]])
+        index = np.arange(n)
+        p = sp.csc_matrix((qp.p_diag, (index, index)), shape=(n, n))
         settings = clarabel.DefaultSettings()
         settings.verbose = False
         settings.time_limit = float(time_limit_s)
@@ -50,15 +45,13 @@ class ClarabelBackend:
         settings.tol_ktratio = 1e-8
         settings.static_regularization_constant = self.regularization
         settings.equilibrate_enable = self.equilibrate
-        solver = clarabel.DefaultSolver(
-            sp.csc_matrix(sp.diags(qp.p_diag)), qp.q, g, h, [clarabel.NonnegativeConeT(h.size)],
-            settings,
-        )
+        cones = [clarabel.NonnegativeConeT(h.size)]
+        solver = clarabel.DefaultSolver(p, qp.q, g, h, cones, settings)
         sol = solver.solve()
         z = np.asarray(sol.z)
         offsets = np.cumsum([0] + [int(k.sum()) for k in keep])
         parts = []
-        for i, (mask, (_, _, sign)) in enumerate(zip(keep, blocks, strict=True)):
+        for i, (mask, sign) in enumerate(zip(keep, signs, strict=True)):
             full = np.zeros(mask.size)
             full[mask] = sign * z[offsets[i] : offsets[i + 1]]
             parts.append(full)
