@@ -67,6 +67,8 @@ ENUMERATE_UNITS = 4
 PROBE_SLICES = 8
 PROBE_ROUNDS = 2
 DEMOTE_AFTER = 3
+#: Largest violation of a QP's constraints at which its point counts as feasible.
+FEASIBILITY_TOL = 1e-9
 
 
 def gap_tolerance(cost: float) -> float:
@@ -257,9 +259,13 @@ class BranchAndBound:
                 best_bound, best = max(bound, best_bound), result
             objective = exact_qp.objective(result.x)
             certified = objective - bound <= QP_GAP_REL * abs(objective) + QP_GAP_ABS
+            # A feasible point below the incumbent shows that even the exact bound of this node
+            # could not discard it: the node is branched on, a refined bound would be wasted.
+            feasible = max(residuals(primal_qp, result.x)) <= FEASIBILITY_TOL
+            useful = certified or (feasible and not self._closed(objective))
             if k == 0:
-                self._demote_first(certified)
-            if certified or self._closed(best_bound):
+                self._demote_first(useful)
+            if useful or self._closed(best_bound):
                 break
             warm = result
         return best_bound, best

@@ -32,14 +32,13 @@ TANGENT_MARGIN_K = 1e-9
 
 
 def starts(problem: MPCProblem, u_first: Array) -> list[Array]:
-    """Linearisation points: ``u_first`` (the root relaxation's plan) and every step at full heat.
+    """Linearisation points: ``u_first``, the root relaxation's plan.
 
-    The lower bound can have several local optima (heat early or late); the second start comes
-    from the side of the box where the lower bound is met (u_max: the rollout is non-decreasing
-    in u). More starts were measured to find better plans rarely; the search does the rest.
+    A second start at full heat (the side of the box where the lower bound is met) was measured
+    on the lower-bound problems of the tests and the population: it rarely found a better plan,
+    and the search finds the rest at less cost.
     """
-    u_up = problem.settings.input_bounds_kwh[1]
-    return [u_first, np.full(problem.n_steps, u_up)]
+    return [u_first]
 
 
 def convex_concave(

@@ -65,6 +65,7 @@ class ReluGraph:
                 first += int(c.shape[0])
         self.layers = tuple(layers)
         self.n_units = first
+        self._layer_starts = np.array([la.first for la in layers] + [first])
         self.unit_step = np.concatenate(
             [np.full(layer.width, layer.step, dtype=np.int64) for layer in layers]
         )
@@ -146,8 +147,9 @@ class ReluGraph:
         relaxed = np.flatnonzero(state == RELAXED)
         n = self.n_steps
         k = 1 + n + relaxed.size
-        column = np.full(self.n_units, -1, dtype=np.int64)
-        column[relaxed] = 1 + n + np.arange(relaxed.size)
+        active = (state == ACTIVE).astype(np.float64)
+        # the relaxed units of each layer: relaxed[first[i] : first[i + 1]]
+        first = np.searchsorted(relaxed, self._layer_starts)
         inputs = np.zeros((n, k))
         inputs[:, 1 : 1 + n] = np.eye(n)
         delta = np.zeros((n, k))
@@ -155,7 +157,7 @@ class ReluGraph:
         z = np.zeros((0, k))
         x = np.zeros((0, k))
         step = -1
-        for layer in self.layers:
+        for i, layer in enumerate(self.layers):
             if layer.step != step:
                 if step >= 0:
                     delta[step] = self._scale[step] * z[0]
@@ -164,16 +166,16 @@ class ReluGraph:
                 x = self._e_delta[step] @ delta + self._e_input[step] @ inputs
                 x[:, 0] += self._e0[step]
                 z = np.zeros((0, k))
-            units = slice(layer.first, layer.first + layer.width)
+            end = layer.first + layer.width
             value = layer.a @ z + layer.b @ x
             value[:, 0] += layer.c
-            pre[units] = value
-            st = state[units]
-            z = value * (st == ACTIVE)[:, None]
-            free = np.flatnonzero(st == RELAXED)
-            if free.size:
-                z[free] = 0.0
-                z[free, column[layer.first + free]] = 1.0
+            pre[layer.first : end] = value
+            z = value * active[layer.first : end, None]
+            a, b = first[i], first[i + 1]
+            if b > a:
+                rows = relaxed[a:b] - layer.first
+                z[rows] = 0.0
+                z[rows, 1 + n + np.arange(a, b)] = 1.0
         delta[step] = self._scale[step] * z[0]
         delta[step, 0] -= self._beta[step]
         temperature = np.cumsum(delta, axis=0)
