@@ -25,21 +25,20 @@ from models.control.solvers.relu_graph import ReluGraph
 
 Array = NDArray[np.float64]
 
-MAX_ITERATIONS = 20
+MAX_ITERATIONS = 10
 RELATIVE_DECREASE = 1e-9
 #: The tangent is imposed this far inside the band, K (see ``branch_and_bound.BAND_MARGIN_K``).
 TANGENT_MARGIN_K = 1e-9
 
 
 def starts(problem: MPCProblem, u_first: Array) -> list[Array]:
-    """Linearisation points: ``u_first`` (the root relaxation's plan) and every step at full heat.
+    """Linearisation points: ``u_first``, the root relaxation's plan.
 
-    The lower bound can have several local optima (heat early or late); the second start comes
-    from the side of the box where the lower bound is met (u_max: the rollout is non-decreasing
-    in u). More starts were measured to find better plans rarely; the search does the rest.
+    A second start at full heat (the side of the box where the lower bound is met) was measured
+    on the lower-bound problems of the tests and the population: it rarely found a better plan,
+    and the search finds the rest at less cost.
     """
-    u_up = problem.settings.input_bounds_kwh[1]
-    return [u_first, np.full(problem.n_steps, u_up)]
+    return [u_first]
 
 
 def convex_concave(
