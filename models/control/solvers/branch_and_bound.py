@@ -67,6 +67,8 @@ ENUMERATE_UNITS = 4
 PROBE_SLICES = 8
 PROBE_ROUNDS = 2
 DEMOTE_AFTER = 3
+#: Nodes between two true-cost descents from the most promising node's plan.
+DESCENT_EVERY = 25
 #: Largest violation of a QP's constraints at which its point counts as feasible.
 FEASIBILITY_TOL = 1e-9
 
@@ -85,6 +87,7 @@ class _Node:
     fixed: dict[int, int]
     bound: float
     branch_unit: int = -1
+    plan: Array | None = None  # the plan of the node's relaxation
 
 
 @dataclass
@@ -156,7 +159,15 @@ class BranchAndBound:
                 self.result.qps += local_search.convex_concave(
                     self.problem, self.graph, self.backends, self.incumbent, start, self.deadline
                 )
+            self._descend(self.incumbent.u_kwh)
+        last_descent = self.result.nodes
         while self._heap:
+            if self.result.nodes - last_descent >= DESCENT_EVERY:
+                # from the plan of the most promising node: where a better plan is likeliest
+                plan = self._heap[0][2].plan
+                if plan is not None:
+                    self._descend(plan)
+                last_descent = self.result.nodes
             bound, _, node = heapq.heappop(self._heap)
             if self._prune(bound):
                 # every open node's bound is at least this one's
@@ -167,12 +178,19 @@ class BranchAndBound:
                 self.result.timed_out = True
                 break
             self._branch(node)
+        if self.result.timed_out:
+            # stopped early: at least a locally optimal plan (a few milliseconds more)
+            self._descend(self.incumbent.u_kwh, deadline=time.perf_counter() + 0.05)
         open_bounds = [b for b, _, _ in self._heap]
         candidates = [*open_bounds, *self._unresolved_bounds, self._pruned_bound]
         candidates.append(self.incumbent.cost)
         self.result.lower_bound = float(min(candidates))
         self.result.unresolved = len(self._unresolved_bounds)
         return self.result
+
+    def _descend(self, u: Array, deadline: float | None = None) -> None:
+        end = self.deadline if deadline is None else deadline
+        self.incumbent.offer(local_search.descend(self.problem, u, deadline=end))
 
     def _closed(self, bound: float) -> bool:
         return bound >= self.incumbent.cost - gap_tolerance(self.incumbent.cost)
@@ -231,6 +249,8 @@ class BranchAndBound:
                 # exact on its region, yet not certified by any backend: keep its bound
                 self._unresolved_bounds.append(node.bound)
             return
+        if result is not None:
+            node.plan = relaxation.inputs(result.x).copy()
         choice = 0 if result is None else int(np.argmax(relaxation.branching_scores(result)))
         node.branch_unit = int(relaxation.relaxed[choice])
         heapq.heappush(self._heap, (node.bound, next(self._count), node))

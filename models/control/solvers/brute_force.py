@@ -2,10 +2,11 @@
 
 It shares nothing with the exact solver but the problem's true rollout: candidates are judged
 with the batched numeric ``models.icnn.rollout.rollout`` and ``MPCProblem.evaluate``; the best
-few are refined by a trust-region descent on the true cost (``_refine``) that uses the rollout's
-own (sub)gradient ``MPCProblem.rollout_jacobian``. (Powell's method on the penalised cost and
-SLSQP on paper eq. 8 were tried: both stop at the kinks of the rollout, 1 % to 10 % above the
-optimum.) It proves nothing; it finds very good plans, so
+few are refined by ``local_search.descend``, a trust-region descent on the true cost that uses
+the rollout's own (sub)gradient. (Powell's method on the penalised cost and SLSQP on paper eq. 8
+were tried: both stop at the kinks of the rollout, 1 % to 10 % above the optimum.) The exact
+solver uses the same descent to improve its plans; the check stays independent of what proves
+optimality there, the bounds. It proves nothing; it finds very good plans, so
 an exact solver's "optimal" must never be beaten by it, and its plans must never beat the
 exact solver's by more than the stated tolerance.
 
@@ -16,12 +17,12 @@ bound, where optima often sit: no heat in some steps), and a grid along the box'
 from __future__ import annotations
 
 import time
-from ctypes import c_int
 
 import numpy as np
 from numpy.typing import NDArray
 
 from models.control.mpc import MPCProblem, MPCSolution, SolveStatus, solution_from_plan
+from models.control.solvers.local_search import descend
 from models.icnn.rollout import RolloutWindow, rollout
 
 Array = NDArray[np.float64]
@@ -60,58 +61,6 @@ def candidates(problem: MPCProblem, samples: int, rng: np.random.Generator) -> A
     return np.concatenate([corners, points, diagonal])
 
 
-def _refine(problem: MPCProblem, u0: Array, iterations: int = 80) -> Array:
-    """Trust-region descent on the true cost from u0; the best plan it reached.
-
-    Each step solves paper eq. 8 with the rollout replaced by its linearisation at the current
-    plan, inside a box of radius r around it (a QP in (u, eps) with a positive definite
-    Hessian, by DAQP), and keeps the step only if the *true* cost decreases; r doubles after a
-    kept step and shrinks by 4 after a refused one. It handles the kinks of the piecewise-affine
-    rollout, where gradient methods stop early.
-    """
-    import daqp
-
-    n = problem.n_steps
-    st = problem.settings
-    u_min, u_max = st.input_bounds_kwh
-    width = u_max - u_min
-    # a zero input weight would leave DAQP a singular Hessian: 1e-12 is far below any cost here
-    h = np.diag(
-        np.array([2 * st.input_weight + 1e-12, 2 * st.slack_weight]).repeat(n)
-        * np.tile(problem.step_periods, 2)
-    )
-    f = np.concatenate([np.zeros(n), st.slack_linear_weight * problem.step_periods])
-    u = np.clip(u0, u_min, u_max)
-    cost = problem.evaluate(u)[2]
-    radius = 0.1 * width
-    eye = np.eye(n)
-    for _ in range(iterations):
-        if radius < 1e-10 * width:
-            break
-        t, jac = problem.rollout_jacobian(u)
-        rows = [np.hstack([jac, -eye])]
-        upper = [problem.upper_c - t + jac @ u]
-        lower = [np.full(n, -1e30)]
-        if st.enforce_lower_bound:
-            rows.append(np.hstack([jac, eye]))
-            upper.append(np.full(n, 1e30))
-            lower.append(problem.lower_c - t + jac @ u)
-        bu = np.concatenate([np.minimum(u + radius, u_max), np.full(n, 1e30), *upper])
-        bl = np.concatenate([np.maximum(u - radius, u_min), np.zeros(n), *lower])
-        x, _, flag, _ = daqp.solve(h, f, np.vstack(rows), bu, bl, np.zeros(bu.size, dtype=c_int))
-        if flag < 1:
-            radius /= 4.0
-            continue
-        step = np.clip(x[:n], u_min, u_max)
-        value = problem.evaluate(step)[2]
-        if value < cost:
-            u, cost = step, value
-            radius = min(2.0 * radius, width)
-        else:
-            radius /= 4.0
-    return u
-
-
 def brute_force(
     problem: MPCProblem, samples: int = 20000, refine: int = 24, hops: int = 12, seed: int = 0
 ) -> MPCSolution:
@@ -133,14 +82,14 @@ def brute_force(
         if all(np.max(np.abs(points[i] - s)) > 0.05 * (u_max - u_min) for s in starts):
             starts.append(points[i])
     for x0 in starts:
-        u = _refine(problem, x0)
+        u = descend(problem, x0)
         value = problem.evaluate(u)[2]
         if value < best:
             best, best_u = value, u
     for k in range(hops):
         radius = 0.1 * (u_max - u_min) * 0.7**k
         x0 = np.clip(best_u + rng.uniform(-radius, radius, problem.n_steps), u_min, u_max)
-        u = _refine(problem, x0)
+        u = descend(problem, x0)
         value = problem.evaluate(u)[2]
         if value < best:
             best, best_u = value, u

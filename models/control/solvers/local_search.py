@@ -1,18 +1,23 @@
-"""Good plans early: the convex-concave procedure on the epigraph QP, from a few starts.
+"""Good plans early: the convex-concave procedure on the epigraph QP, and a true-cost descent.
 
 A branch and bound prunes by comparing bounds with the best plan known, so it is only as fast as
 that plan is good. The convex-concave procedure finds good plans in a few QPs: at the point u_j
 the convex rollout lies above its tangent, ``T(u) >= T(u_j) + G_j (u - u_j)``, so imposing the
 lower comfort bound on the tangent is conservative; the upper bound stays on the epigraph
 relaxation (exact and conservative, see ``epigraph``). Every iterate is then feasible for the
-true model and the cost never increases (u_j is feasible for the next QP). It is local: the
-branch and bound, not this, proves optimality.
+true model and the cost never increases (u_j is feasible for the next QP).
+
+``descend`` is a trust-region descent on the true cost: it moves where the convex-concave steps
+cannot (across the kinks where a tangent underestimates the rollout), so the branch and bound
+runs it on the plans of promising nodes. Both are local: the branch and bound, not these, proves
+optimality.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from ctypes import c_int
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,6 +34,60 @@ MAX_ITERATIONS = 10
 RELATIVE_DECREASE = 1e-9
 #: The tangent is imposed this far inside the band, K (see ``branch_and_bound.BAND_MARGIN_K``).
 TANGENT_MARGIN_K = 1e-9
+
+
+def descend(
+    problem: MPCProblem, u0: Array, iterations: int = 80, deadline: float = np.inf
+) -> Array:
+    """Trust-region descent on the true cost from u0; the best plan it reached.
+
+    Each step solves paper eq. 8 with the rollout replaced by its linearisation at the current
+    plan, inside a box of radius r around it (a QP in (u, eps) with a positive definite
+    Hessian, by DAQP), and keeps the step only if the *true* cost decreases; r doubles after a
+    kept step and shrinks by 4 after a refused one. It handles the kinks of the piecewise-affine
+    rollout, where gradient methods stop early.
+    """
+    import daqp
+
+    n = problem.n_steps
+    st = problem.settings
+    u_min, u_max = st.input_bounds_kwh
+    width = u_max - u_min
+    # a zero input weight would leave DAQP a singular Hessian: 1e-12 is far below any cost here
+    h = np.diag(
+        np.array([2 * st.input_weight + 1e-12, 2 * st.slack_weight]).repeat(n)
+        * np.tile(problem.step_periods, 2)
+    )
+    f = np.concatenate([np.zeros(n), st.slack_linear_weight * problem.step_periods])
+    u = np.clip(u0, u_min, u_max)
+    cost = problem.evaluate(u)[2]
+    radius = 0.1 * width
+    eye = np.eye(n)
+    for _ in range(iterations):
+        if radius < 1e-10 * width or time.perf_counter() > deadline:
+            break
+        t, jac = problem.rollout_jacobian(u)
+        rows = [np.hstack([jac, -eye])]
+        upper = [problem.upper_c - t + jac @ u]
+        lower = [np.full(n, -1e30)]
+        if st.enforce_lower_bound:
+            rows.append(np.hstack([jac, eye]))
+            upper.append(np.full(n, 1e30))
+            lower.append(problem.lower_c - t + jac @ u)
+        bu = np.concatenate([np.minimum(u + radius, u_max), np.full(n, 1e30), *upper])
+        bl = np.concatenate([np.maximum(u - radius, u_min), np.zeros(n), *lower])
+        x, _, flag, _ = daqp.solve(h, f, np.vstack(rows), bu, bl, np.zeros(bu.size, dtype=c_int))
+        if flag < 1:
+            radius /= 4.0
+            continue
+        step = np.clip(x[:n], u_min, u_max)
+        value = problem.evaluate(step)[2]
+        if value < cost:
+            u, cost = step, value
+            radius = min(2.0 * radius, width)
+        else:
+            radius /= 4.0
+    return u
 
 
 def starts(problem: MPCProblem, u_first: Array) -> list[Array]:
