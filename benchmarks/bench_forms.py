@@ -96,6 +96,14 @@ def compare(forms_doc: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _plotted(metrics: dict[str, Any], metric: str) -> float | None:
+    """The median of ``metric``; at 24 h the better of a paper network's two models (its
+    20-minute one diverges by orders of magnitude)."""
+    values = [metrics.get(m, {}).get("median") for m in (metric, f"{metric}_180")]
+    finite = [v for v in values if v]
+    return min(finite) if finite else None
+
+
 def plot(doc: dict[str, Any], path: Path) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -108,12 +116,15 @@ def plot(doc: dict[str, Any], path: Path) -> None:
     width = 0.8 / len(names)
     for ax, metric in zip(axes, ("1h", "6h", "24h"), strict=True):
         for k, name in enumerate(names):
-            values = [r["forms"][name]["metrics"].get(metric, {}).get("median") for r in rooms]
+            values = [_plotted(r["forms"][name]["metrics"], metric) for r in rooms]
             xs = [i + (k - len(names) / 2) * width for i in range(len(rooms))]
             ax.bar(xs, [v if v else float("nan") for v in values], width, label=name)
         ax.set_yscale("log")
         ax.set_xticks(range(len(rooms)), [r["room"]["name"].split()[0] for r in rooms])
-        ax.set_title(f"{metric}: median MSE over the splits")
+        title = f"{metric}: median MSE over the splits"
+        if metric == "24h":
+            title += "\n(paper's networks: the better of 20 and 180 min)"
+        ax.set_title(title)
         ax.set_ylabel("MSE [K$^2$]")
         ax.grid(axis="y", alpha=0.3)
     axes[0].legend(fontsize=7)

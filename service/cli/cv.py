@@ -178,7 +178,11 @@ def plot(doc: dict[str, Any], path: Path) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    panels = [("1h", "1 hour"), ("6h", "6 hours"), ("24h", "24 hours, 20-minute model")]
+    panels = [
+        ("1h", "1 hour prediction"),
+        ("6h", "6 hour prediction"),
+        ("24h", "24 hour prediction, 20-minute model"),
+    ]
     fig = Figure(figsize=(4.2 * len(panels), 4.2), layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, len(panels))
@@ -196,7 +200,7 @@ def plot(doc: dict[str, Any], path: Path) -> None:
                 tick_labels=[LABELS.get(names[i], names[i]) for i in keep],
             )
             ax.set_yscale("log")
-        ax.set_title(f"{title} prediction")
+        ax.set_title(title)
         ax.set_ylabel("MSE [K$^2$]")
         ax.tick_params(axis="x", labelrotation=45)
         ax.grid(axis="y", alpha=0.3)
