@@ -31,13 +31,6 @@ pytestmark = pytest.mark.slow  # a real serve or many generated files: 10-60 s
 FAST = settings(max_examples=40, deadline=None, database=None, derandomize=True,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 NOT_UTF8 = (b"\xff\xfe\x00\x01", b"caf\xe9", b"\xc3\x28", b"\xed\xa0\x80")
-ISSUE_10 = pytest.mark.xfail(
-    reason="UnicodeDecodeError escapes models/icnn/dataset.py and models/weather/files.py as a "
-    "traceback for a file that is not UTF-8; their fix is on branch issue-10", strict=False)
-HUGE_FIELD = pytest.mark.xfail(
-    reason="_csv.Error 'field larger than field limit (131072)' escapes models/icnn/dataset.py "
-    "and models/weather/files.py as a traceback; those modules are being changed on branch "
-    "issue-10", strict=False)
 HUGE_FIELD_BYTES = 200_000
 
 
@@ -157,7 +150,6 @@ def test_train_on_generated_measurement_tables(table: str, scratch: Path,
     assert_one_line_or_success(*_train(path, scratch), "train")
 
 
-@ISSUE_10
 @pytest.mark.parametrize("junk", NOT_UTF8)
 def test_train_on_a_table_that_is_not_utf8(table: str, tmp_path: Path, junk: bytes) -> None:
     path = tmp_path / "table.csv"
@@ -165,7 +157,6 @@ def test_train_on_a_table_that_is_not_utf8(table: str, tmp_path: Path, junk: byt
     assert_one_line_or_success(*_train(path, tmp_path), "train")
 
 
-@HUGE_FIELD
 def test_train_on_a_table_with_a_huge_field(table: str, tmp_path: Path) -> None:
     path = tmp_path / "table.csv"
     head, rest = table.split("\n", 1)
@@ -208,7 +199,6 @@ def test_simulate_data_on_generated_weather_files(weather: str, scratch: Path,
     assert_one_line_or_success(*_simulate(path, scratch), "simulate-data")
 
 
-@ISSUE_10
 @pytest.mark.parametrize("junk", NOT_UTF8)
 def test_simulate_data_on_a_weather_file_that_is_not_utf8(weather: str, tmp_path: Path,
                                                           junk: bytes) -> None:
@@ -217,7 +207,6 @@ def test_simulate_data_on_a_weather_file_that_is_not_utf8(weather: str, tmp_path
     assert_one_line_or_success(*_simulate(path, tmp_path), "simulate-data")
 
 
-@HUGE_FIELD
 def test_simulate_data_on_a_weather_file_with_a_huge_field(weather: str, tmp_path: Path) -> None:
     path = tmp_path / "weather.csv"
     head, rest = weather.split("\n", 1)
