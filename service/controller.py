@@ -176,11 +176,18 @@ class RoomController:
         self._abandoned: list[Future[tuple[Decision, Thermostat]]] = []
         self._last_fresh_room_s = -math.inf
 
+    @property
+    def history_periods(self) -> int:
+        """Grid rows kept: a day and an hour, or more where the model's features reach further
+        back (the "mass" form's 36 hours)."""
+        need = 0 if self.model is None else self.model.horizon.history_periods + 2
+        return max(HISTORY_PERIODS, need)
+
     # -- start-up ------------------------------------------------------------------------------
     def restore(self, now_s: float) -> None:
         """History, override, last decision and sequence numbers from the store."""
         with self._lock:
-            since = int(now_s) - HISTORY_PERIODS * BASE_PERIOD_S
+            since = int(now_s) - self.history_periods * BASE_PERIOD_S
             last = None
             try:
                 for row in self.store.readings(self.name, since, int(now_s)):
@@ -220,7 +227,8 @@ class RoomController:
                                                             c.heating_below_c) else "heating"
 
     def history(self, t0_s: int) -> GridHistory:
-        rows = [self._history.get(t0_s - k * BASE_PERIOD_S) for k in range(HISTORY_PERIODS)][::-1]
+        rows = [self._history.get(t0_s - k * BASE_PERIOD_S)
+                for k in range(self.history_periods)][::-1]
         arrays = {n: np.array([math.nan if r is None else getattr(r, n) for r in rows])
                   for n in ("room_temperature", "neighbor_temperature", "ambient_temperature",
                             "solar_irradiance")}
@@ -237,7 +245,8 @@ class RoomController:
             self.last_cycle_s = t0_s
             row = self.inputs.grid_row(t0_s)
             self._history[t0_s] = row
-            for old in [t for t in self._history if t <= t0_s - HISTORY_PERIODS * BASE_PERIOD_S]:
+            keep = self.history_periods * BASE_PERIOD_S
+            for old in [t for t in self._history if t <= t0_s - keep]:
                 del self._history[old]
             self._expire_override(now_s)
             self._feed_changeover(now_s)
