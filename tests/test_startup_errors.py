@@ -43,7 +43,7 @@ def _edit(doc: dict[str, Any], change: str) -> dict[str, Any]:
     elif change == "negative_weight":
         doc["weights"]["wz"][1][0][0] = -0.5
     elif change == "version":
-        doc["format_version"] = 2
+        doc["format_version"] = 99
     return doc
 
 
@@ -53,8 +53,8 @@ def _bad_models(tmp: Path, model_pair: list[Path]) -> dict[str, tuple[list[Path]
     good = json.loads(m20.read_text())
     cases: dict[str, tuple[list[Path], str]] = {}
     for change, says in (("schema", "feature schema key 'names'"),
-                         ("variant", "the exact MPC needs the 'mpc' variant"),
-                         ("negative_weight", "negative"), ("version", "format_version 2")):
+                         ("variant", "not convex along rollouts"),
+                         ("negative_weight", "negative"), ("version", "format_version 99")):
         path = tmp / f"{change}.json"
         path.write_text(json.dumps(_edit(good, change)))
         cases[change] = ([path, m180], says)
@@ -166,7 +166,8 @@ def test_a_swapped_artifact_is_checked_before_it_is_used(
         doc["variant"] = "amos"
         m20.write_text(json.dumps(doc))
         serve.proc.send_signal(signal.SIGHUP)
-        wait_for(lambda: "'mpc' variant" in str(serve.http.get("/status").json()["reload_error"]),
+        wait_for(lambda: "not convex along rollouts" in str(
+                 serve.http.get("/status").json()["reload_error"]),
                  5, "the refused reload")
         swapped = clock.now_s()
         wait_for(lambda: mpc_after(swapped), 2 * 1200 / SPEED + 5, "the MPC with the old model")
