@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import pwd
 import shutil
 import signal
 import socket
@@ -274,14 +275,22 @@ def mosquitto_binary() -> str:
 class Mosquitto:
     """A mosquitto of a test's own on 127.0.0.1:``port`` that can be stopped and started again
     on the same port; with ``persistence`` it keeps sessions, queued and retained messages
-    across a restart (written on a clean stop)."""
+    across a restart (written on a clean stop).
+
+    Started as root, mosquitto drops to the user named by ``user`` (by default "mosquitto"),
+    which cannot write its persistence file into a test's private directory: the sessions were
+    then silently lost at every restart. ``user`` is therefore the user running the tests (a
+    non-root mosquitto ignores it), and :meth:`stop` checks that the file was written.
+    """
 
     def __init__(self, workdir: Path, port: int | None = None, persistence: bool = True) -> None:
         self.workdir = workdir
         self.port = port or free_port()
+        self.persistence = persistence
         self.config = workdir / "mosquitto.conf"
         self.config.write_text(
             f"listener {self.port} 127.0.0.1\nallow_anonymous true\n"
+            f"user {pwd.getpwuid(os.getuid()).pw_name}\n"
             f"persistence {'true' if persistence else 'false'}\n"
             f"persistence_location {workdir}/\nautosave_interval 0\n"
             "max_queued_messages 100000\nlog_dest stderr\nlog_type error\n"
@@ -310,6 +319,10 @@ class Mosquitto:
         if self.proc is not None and self.proc.poll() is None:
             self.proc.terminate()
             self.proc.wait(timeout=10)
+            if self.persistence:
+                assert (self.workdir / "mosquitto.db").is_file(), (
+                    "mosquitto wrote no persistence file: "
+                    + (self.workdir / "mosquitto.log").read_text(errors="replace")[-500:])
         self.proc = None
 
 
