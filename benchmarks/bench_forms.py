@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import torch
 from form_study import score, splits, summary
-from rooms import RoomCase, population, simulate_room
+from rooms import RoomCase, population, simulate_room, solver_population
 
 DEFAULT_FORMS = "picnn-amos,picnn-mpc,picnn-leak,picnn-stable,picnn-mass,armax"
 CONVEX = ("picnn-mpc", "picnn-leak", "picnn-stable", "picnn-mass", "armax")
@@ -138,10 +138,17 @@ def main() -> int:
     parser.add_argument("--forms", default=DEFAULT_FORMS)
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     parser.add_argument("--max-starts", type=int, default=None, help="validation rollouts cap")
+    parser.add_argument(
+        "--population",
+        choices=("spread", "lhs"),
+        default="spread",
+        help="spread: rooms.population (UMAR-like spread, blinds); lhs: the rooms of "
+        "models.room.population with a year of data (wider ranges)",
+    )
     parser.add_argument("--out", type=Path, default=Path("out/bench_forms.json"))
     args = parser.parse_args()
     names = [n.strip() for n in args.forms.split(",") if n.strip()]
-    cases = population(args.rooms)
+    cases = population(args.rooms) if args.population == "spread" else solver_population(args.rooms)
     start = time.perf_counter()
     with ProcessPoolExecutor(
         args.workers, mp_context=get_context("spawn"), initializer=_init
@@ -150,6 +157,7 @@ def main() -> int:
         rooms = [f.result() for f in futures]
     doc = {
         "forms": names,
+        "population": args.population,
         "repeats": args.repeats,
         "rooms": rooms,
         "seconds": round(time.perf_counter() - start, 1),

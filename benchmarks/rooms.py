@@ -130,6 +130,23 @@ def population(n: int, seed: int = 0) -> list[RoomCase]:
     return rooms
 
 
+def solver_population(n: int, seed: int = 0) -> list[RoomCase]:
+    """The first ``n`` rooms of ``models.room.population`` (the solver benchmarks' Latin
+    hypercube over wider ranges) that have a year of data: its Payerne rooms hold one June only,
+    too little for twelve monthly folds, and are skipped."""
+    from models.room.population import draw_rooms
+
+    out = []
+    for room in draw_rooms(3 * n, seed):
+        if room.climate == "payerne":
+            continue
+        climate = "plateau" if room.climate == "synthetic" else "basel-tmy"
+        out.append(RoomCase(f"lhs-{room.name}", room.params, climate, False, room.seed))
+        if len(out) == n:
+            break
+    return out
+
+
 def simulate_room(case: RoomCase, days: int = 365, start: str = "2021-01-01") -> BaseGrid:
     """A year of the room under its thermostat with exploratory excitation, 20-minute grid."""
     start_s = parse_utc(start)
