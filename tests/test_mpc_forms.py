@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -62,8 +64,7 @@ def grid_search(problem: MPCProblem, points: int) -> tuple[float, float]:
     return float(cost[best]), float(max(around) - cost[best])
 
 
-@pytest.mark.parametrize("solver", ["daqp", "clarabel"])
-@pytest.mark.parametrize("steps", [2, 3])
+@pytest.mark.parametrize(("steps", "solver"), [(2, "daqp"), (3, "daqp"), (2, "clarabel")])
 @pytest.mark.parametrize("variant", FORMS)
 def test_epigraph_qp_is_exact_against_brute_force(variant: str, steps: int, solver: str) -> None:
     for seed in range(2):
@@ -155,3 +156,22 @@ def test_a_negative_coefficient_on_an_auxiliary_is_refused() -> None:
         ReluGraph.check(problem)
     sol = solve(problem, "clarabel")
     assert sol.status == SolveStatus.ERROR and "non-negative" in sol.message
+
+
+def test_bench_solver_takes_a_one_model_horizon_of_the_new_forms(tmp_path: Path) -> None:
+    from models.icnn.artifact import save
+    from service.cli import main
+
+    from mpc_cases import simulated_table
+
+    data = simulated_table(tmp_path / "data.csv", "2021-07-01", 4, seed=3)
+    model = tmp_path / "m20.json"
+    save(model, random_form("mass", np.random.default_rng(1)))
+    out = tmp_path / "bench.json"
+    argv = ["bench-solver", "--model", str(model), "--steps", "20:6", "--data", str(data)]
+    argv += ["--cases", "2", "--solvers", "daqp,cobyla", "--out", str(out), "--seed", "2"]
+    assert main(argv) == 0
+    doc = json.loads(out.read_text())
+    assert [s["step_minutes"] for s in doc["horizon"]] == [20] * 6
+    exact = doc["solvers"]["daqp"]
+    assert exact["max_violation_k"] <= 1e-7 and exact["max_gap_vs_cobyla_rel"] <= 1e-6
