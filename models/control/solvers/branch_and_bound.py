@@ -39,7 +39,13 @@ from models.control.mpc import MPCProblem, SolveStatus
 from models.control.solvers import local_search
 from models.control.solvers.epigraph import Relaxation, relax
 from models.control.solvers.incumbent import Incumbent
-from models.control.solvers.qp import QPBackend, QPResult, dual_bound, residuals
+from models.control.solvers.qp import (
+    QPBackend,
+    QPResult,
+    dual_bound,
+    narrowed_bounds,
+    residuals,
+)
 from models.control.solvers.relu_graph import ReluGraph
 
 Array = NDArray[np.float64]
@@ -67,6 +73,11 @@ ENUMERATE_UNITS = 4
 PROBE_SLICES = 8
 PROBE_ROUNDS = 2
 DEMOTE_AFTER = 3
+#: A node's box is narrowed by its dual bound (``_narrow``) when that removes more than NARROW_MIN
+#: of its width in some input, and solved again on the narrowed box at most NARROW_ROUNDS times
+#: (0: its children start from the narrowed box; measured fastest).
+NARROW_ROUNDS = 0
+NARROW_MIN = 0.05
 #: Nodes between two true-cost descents from the most promising node's plan.
 DESCENT_EVERY = 25
 #: Largest violation of a QP's constraints at which its point counts as feasible.
@@ -159,7 +170,8 @@ class BranchAndBound:
                 self.result.qps += local_search.convex_concave(
                     self.problem, self.graph, self.backends, self.incumbent, start, self.deadline
                 )
-            self._descend(self.incumbent.u_kwh)
+        # Descents cost some 20 ms; they pay only in long searches (measured), so the first one
+        # comes after DESCENT_EVERY nodes.
         last_descent = self.result.nodes
         while self._heap:
             if self.result.nodes - last_descent >= DESCENT_EVERY:
@@ -190,7 +202,8 @@ class BranchAndBound:
 
     def _descend(self, u: Array, deadline: float | None = None) -> None:
         end = self.deadline if deadline is None else deadline
-        self.incumbent.offer(local_search.descend(self.problem, u, deadline=end))
+        cost = self.incumbent.costs
+        self.incumbent.offer(local_search.descend(self.problem, u, deadline=end, cost=cost))
 
     def _closed(self, bound: float) -> bool:
         return bound >= self.incumbent.cost - gap_tolerance(self.incumbent.cost)
@@ -235,25 +248,65 @@ class BranchAndBound:
         self._solve(_Node(lo, hi, pre[0], pre[1], {}, parent_bound), root=root)
 
     def _solve(self, node: _Node, root: bool = False) -> None:
-        self.result.nodes += 1
-        relaxation = relax(self.graph, node.lo, node.hi, node.pre_lo, node.pre_hi, node.fixed)
-        bound, result = self._bound(relaxation)
-        if root and result is not None:
-            self._record_root(relaxation, result, bound)
-            self._root_plan = np.clip(relaxation.inputs(result.x), node.lo, node.hi)
-        node.bound = max(node.bound, bound)
-        if self._prune(node.bound):
-            return
+        for _ in range(NARROW_ROUNDS + 1):
+            self.result.nodes += 1
+            relaxation = relax(self.graph, node.lo, node.hi, node.pre_lo, node.pre_hi, node.fixed)
+            bound, result = self._bound(relaxation)
+            if root and result is not None:
+                self._record_root(relaxation, result, bound)
+                self._root_plan = np.clip(relaxation.inputs(result.x), node.lo, node.hi)
+                root = False
+            node.bound = max(node.bound, bound)
+            if self._prune(node.bound):
+                return
+            change = "same" if result is None else self._narrow(node, relaxation, result)
+            if change == "empty":
+                return
+            if change == "same":
+                break
         if relaxation.relaxed.size == 0:
-            if node.fixed or result is not None:
-                # exact on its region, yet not certified by any backend: keep its bound
-                self._unresolved_bounds.append(node.bound)
+            # exact on its region, yet not certified by any backend: keep its bound
+            self._unresolved_bounds.append(node.bound)
             return
+        scores = np.ones(relaxation.relaxed.size)
         if result is not None:
             node.plan = relaxation.inputs(result.x).copy()
-        choice = 0 if result is None else int(np.argmax(relaxation.branching_scores(result)))
-        node.branch_unit = int(relaxation.relaxed[choice])
+            scores = relaxation.branching_scores(result)
+        # a narrowed box may have made some of the relaxation's units stable
+        still = (node.pre_lo[relaxation.relaxed] < 0) & (node.pre_hi[relaxation.relaxed] > 0)
+        if not still.any():
+            self._solve(node)  # every unit it branched on is settled on the narrowed box
+            return
+        node.branch_unit = int(relaxation.relaxed[int(np.argmax(np.where(still, scores, -1.0)))])
         heapq.heappush(self._heap, (node.bound, next(self._count), node))
+
+    def _narrow(self, node: _Node, relaxation: Relaxation, result: QPResult) -> str:
+        """Cut off inputs whose Lagrangian bound alone reaches the incumbent (``narrowed_bounds``).
+
+        "narrowed" if the box shrank by more than NARROW_MIN of its width in some input (the
+        node is then solved again on the smaller box, whose corners make more units stable),
+        "empty" if nothing of it is left, "same" otherwise.
+        """
+        if not self.problem.settings.input_weight > 0:
+            return "same"
+        cost = self.incumbent.cost
+        # half the tolerance: what is cut off keeps a bound strictly inside the tolerance
+        threshold = cost - 0.5 * gap_tolerance(cost)
+        s = self.problem.n_steps
+        narrowed = narrowed_bounds(relaxation.qp, result.y, threshold, slice(0, s))
+        if narrowed is None:
+            self._pruned_bound = min(self._pruned_bound, threshold)
+            return "empty"
+        lo, hi = narrowed
+        shrink = np.max(((lo - node.lo) + (node.hi - hi)) / np.maximum(node.hi - node.lo, 1e-300))
+        if not shrink > NARROW_MIN:
+            return "same"
+        self._pruned_bound = min(self._pruned_bound, threshold)
+        node.lo, node.hi = lo, hi
+        temperature, pre = self.graph.forward(np.vstack([lo, hi]))
+        self.incumbent.offer_batch(np.vstack([lo, hi]), temperature)
+        node.pre_lo, node.pre_hi = pre[0], pre[1]
+        return "narrowed"
 
     # -- one node's bound --------------------------------------------------------------------
     def _bound(self, relaxation: Relaxation) -> tuple[float, QPResult | None]:

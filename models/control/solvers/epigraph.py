@@ -37,7 +37,7 @@ from numpy.typing import NDArray
 
 from models.control.mpc import MPCProblem
 from models.control.solvers.qp import QP, QPResult
-from models.control.solvers.relu_graph import ACTIVE, INACTIVE, ReluGraph
+from models.control.solvers.relu_graph import ACTIVE, INACTIVE, RELAXED, ReluGraph
 
 Array = NDArray[np.float64]
 
@@ -105,6 +105,35 @@ class Relaxation:
         return scores
 
 
+TIGHTEN = True
+
+
+def _tighten(
+    graph: ReluGraph,
+    state: NDArray[np.int64],
+    hi: Array,
+    pre_hi: Array,
+    forms: tuple[Array, Array, NDArray[np.int64]],
+) -> tuple[Array, Array, NDArray[np.int64], Array]:
+    """Upper pre-activation bounds on a node whose signs are partly fixed.
+
+    The corner bound h_j holds on the whole box; on the node's region (the box and the fixed
+    signs) the unit's pre-activation expression, maximised over u <= hi and the relaxed outputs
+    z <= their h (every coefficient is non-negative), can be lower: an inactive fixed unit no
+    longer feeds it. A unit whose bound falls to zero is inactive on the region.
+    """
+    temperature, pre, relaxed = forms
+    for _ in range(2):
+        top = pre @ np.concatenate([[1.0], hi, np.maximum(pre_hi[relaxed], 0.0)])
+        pre_hi = np.minimum(pre_hi, top)
+        dead = (state == RELAXED) & (pre_hi <= 0.0)
+        if not dead.any():
+            break
+        state[dead] = INACTIVE
+        temperature, pre, relaxed = graph.affine(state)
+    return temperature, pre, relaxed, pre_hi
+
+
 def relax(
     graph: ReluGraph,
     lo: Array,
@@ -130,6 +159,10 @@ def relax(
     for unit, sign in fixed.items():
         state[unit] = ACTIVE if sign > 0 else INACTIVE
     temperature, pre, relaxed = graph.affine(state)
+    if fixed and TIGHTEN:
+        temperature, pre, relaxed, pre_hi = _tighten(
+            graph, state, hi, pre_hi, (temperature, pre, relaxed)
+        )
     m = relaxed.size
     signed = np.array(sorted(fixed), dtype=np.int64)
     f = signed.size

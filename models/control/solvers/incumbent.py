@@ -43,8 +43,12 @@ class Incumbent:
             plans = np.vstack([plans, snapped[moved]])
         return self.offer_batch(plans, self.graph.forward(plans)[0])
 
-    def offer_batch(self, u_kwh: Array, temperature_c: Array) -> bool:
-        """Plans (B, S) inside the input box with their true rollouts (B, S), already computed."""
+    def costs(self, u_kwh: Array) -> Array:
+        """True costs of plans (B, S) inside the input box, by the graph's batched rollout."""
+        plans = np.atleast_2d(u_kwh)
+        return self._costs(plans, self.graph.forward(plans)[0])
+
+    def _costs(self, u_kwh: Array, temperature_c: Array) -> Array:
         p = self.problem
         st = p.settings
         slack = np.maximum(temperature_c - p.upper_c, 0.0)
@@ -53,7 +57,12 @@ class Incumbent:
         stage = (
             st.input_weight * u_kwh**2 + st.slack_weight * slack**2 + st.slack_linear_weight * slack
         )
-        costs = stage @ p.step_periods
+        costs: Array = stage @ p.step_periods
+        return costs
+
+    def offer_batch(self, u_kwh: Array, temperature_c: Array) -> bool:
+        """Plans (B, S) inside the input box with their true rollouts (B, S), already computed."""
+        costs = self._costs(u_kwh, temperature_c)
         self.offers += costs.size
         best = int(np.argmin(costs))
         if not costs[best] < self.cost:

@@ -16,7 +16,7 @@ optimality.
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from ctypes import c_int
 
 import numpy as np
@@ -37,7 +37,11 @@ TANGENT_MARGIN_K = 1e-9
 
 
 def descend(
-    problem: MPCProblem, u0: Array, iterations: int = 80, deadline: float = np.inf
+    problem: MPCProblem,
+    u0: Array,
+    iterations: int = 80,
+    deadline: float = np.inf,
+    cost: Callable[[Array], Array] | None = None,
 ) -> Array:
     """Trust-region descent on the true cost from u0; the best plan it reached.
 
@@ -45,7 +49,8 @@ def descend(
     plan, inside a box of radius r around it (a QP in (u, eps) with a positive definite
     Hessian, by DAQP), and keeps the step only if the *true* cost decreases; r doubles after a
     kept step and shrinks by 4 after a refused one. It handles the kinks of the piecewise-affine
-    rollout, where gradient methods stop early.
+    rollout, where gradient methods stop early. ``cost`` (plans (B, S) -> costs (B,)) replaces
+    ``MPCProblem.evaluate`` where the caller has a faster evaluation of the same costs.
     """
     import daqp
 
@@ -59,8 +64,13 @@ def descend(
         * np.tile(problem.step_periods, 2)
     )
     f = np.concatenate([np.zeros(n), st.slack_linear_weight * problem.step_periods])
+    def true_cost(plan: Array) -> float:
+        if cost is not None:
+            return float(cost(plan[None, :])[0])
+        return problem.evaluate(plan)[2]
+
     u = np.clip(u0, u_min, u_max)
-    cost = problem.evaluate(u)[2]
+    value_u = true_cost(u)
     radius = 0.1 * width
     eye = np.eye(n)
     for _ in range(iterations):
@@ -81,9 +91,9 @@ def descend(
             radius /= 4.0
             continue
         step = np.clip(x[:n], u_min, u_max)
-        value = problem.evaluate(step)[2]
-        if value < cost:
-            u, cost = step, value
+        value = true_cost(step)
+        if value < value_u:
+            u, value_u = step, value
             radius = min(2.0 * radius, width)
         else:
             radius /= 4.0

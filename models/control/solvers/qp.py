@@ -111,6 +111,41 @@ def dual_bound(qp: QP, y: Array) -> float:
     return float(0.5 * np.sum(qp.p_diag * x * x) + c @ x - yy @ rhs)
 
 
+def narrowed_bounds(
+    qp: QP, y: Array, threshold: float, index: slice
+) -> tuple[Array, Array] | None:
+    """Bounds of the variables ``index`` beyond which ``dual_bound`` would reach ``threshold``.
+
+    With the multipliers y fixed, the dual bound is a sum of one term per variable (the Lagrangian
+    minimised over its own interval). Restricting variable i to a sub-interval changes only its
+    term, so the values of x_i whose term alone lifts the bound to ``threshold`` can be cut off:
+    no point with such an x_i has an objective below ``threshold``. For a variable with a
+    positive Hessian entry the values kept form an interval, returned as (low, high); None when
+    it is empty for some variable (nothing below ``threshold`` at all). Variables in ``index``
+    must have a positive Hessian entry.
+    """
+    yy = _sign_feasible(y, qp.lower, qp.upper)
+    rhs = np.where(yy > 0, qp.upper, np.where(yy < 0, qp.lower, 0.0))
+    c = qp.q + qp.A.T @ yy
+    x = _box_minimiser(qp.p_diag, c, qp.lb, qp.ub)
+    if x is None:
+        return qp.lb[index].copy(), qp.ub[index].copy()
+    terms = 0.5 * qp.p_diag * x * x + c * x
+    bound = float(np.sum(terms) - yy @ rhs)
+    p, ci = qp.p_diag[index], c[index]
+    # keep {x_i : 1/2 p x_i^2 + c_i x_i < kappa_i}; a little slack against rounding
+    kappa = threshold - bound + terms[index] + 1e-12 * (1.0 + abs(bound))
+    disc = ci * ci + 2.0 * p * kappa
+    if np.any(disc < 0.0):
+        return None
+    root = np.sqrt(disc)
+    low = np.maximum(qp.lb[index], (-ci - root) / p)
+    high = np.minimum(qp.ub[index], (-ci + root) / p)
+    if np.any(low > high):
+        return None
+    return low, high
+
+
 def _box_minimiser(p_diag: Array, c: Array, lb: Array, ub: Array) -> Array | None:
     """argmin of 1/2 p x^2 + c x over [lb, ub] per coordinate; None if unbounded below."""
     with np.errstate(divide="ignore", invalid="ignore"):
