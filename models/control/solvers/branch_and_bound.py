@@ -18,6 +18,13 @@ incumbent's cost. The bound uses monotonicity only: on a slice ``u_i in [a, b]``
 on the slice. This is where the monotone bound ``T(u) <= T(u_box_max)`` does its work; it costs
 one batched rollout.
 
+After its relaxation, a node's box is narrowed by the relaxation's own certificate: with the
+multipliers fixed the dual bound is a sum of one term per variable, and the values of an input
+whose term alone lifts the bound to the incumbent's cost are cut off exactly
+(``qp.narrowed_bounds``). This is what makes the search short: near the optimum the cost grows
+quadratically in every input, so a small gap confines each input to a narrow interval, and a
+narrow box leaves few units unstable.
+
 Branching: while many units are unstable on a box the box is halved along its widest input
 (relative to the input range), which makes most units stable; once few are left, the unit whose
 hull gap costs the bound most is fixed to either side, which makes the relaxation exact once no
