@@ -37,7 +37,7 @@ import heapq
 import itertools
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -74,9 +74,7 @@ BAND_MARGIN_K = 1e-9
 MAX_UNITS_FOR_UNIT_BRANCHING = 6
 MAX_UNITS_ON_SMALL_BOX = 40
 MAX_WIDTH_FOR_UNIT_BRANCHING = 0.25
-#: A node with at most this many unstable units is settled by solving every sign pattern of them
-#: (each an exact QP on one piece of the rollout) instead of branching further.
-ENUMERATE_UNITS = 4
+#: Probing: slices per input and rounds per box (more were measured not to pay).
 PROBE_SLICES = 8
 PROBE_ROUNDS = 2
 DEMOTE_AFTER = 3
@@ -122,7 +120,6 @@ class SearchResult:
     root_duality_gap: float = float("nan")
     root_primal_residual: float = float("nan")
     root_dual_residual: float = float("nan")
-    root_slack_k: Array = field(default_factory=lambda: np.zeros(0))
 
     def status(self, incumbent_cost: float) -> SolveStatus:
         if incumbent_cost - self.lower_bound <= gap_tolerance(incumbent_cost):
@@ -365,7 +362,6 @@ class BranchAndBound:
         self.result.root_duality_gap = objective - bound
         self.result.root_primal_residual = max(rows, box)
         self.result.root_dual_residual = float(np.max(np.abs(stationarity), initial=0.0))
-        self.result.root_slack_k = relaxation.slack(result.x).copy()
 
     # -- probing -------------------------------------------------------------------------------
     def _probe(self, lo: Array, hi: Array) -> tuple[Array, Array] | None:

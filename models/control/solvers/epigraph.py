@@ -72,9 +72,6 @@ class Relaxation:
     def inputs(self, x: Array) -> Array:
         return x[: self.n_steps]
 
-    def slack(self, x: Array) -> Array:
-        return x[self.n_steps : 2 * self.n_steps]
-
     def primal_qp(self, margin_k: float) -> QP:
         """The QP with the comfort rows tightened by ``margin_k``."""
         if margin_k == 0.0:
@@ -105,6 +102,7 @@ class Relaxation:
         return scores
 
 
+#: Tighten unit bounds from their expressions on nodes with fixed signs (see ``_tighten``).
 TIGHTEN = True
 
 
