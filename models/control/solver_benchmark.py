@@ -97,6 +97,7 @@ class CaseResult:
     time_s: float
     solution: MPCSolution
     violation_k: float
+    case_type: str
 
 
 def run_cases(
@@ -120,7 +121,8 @@ def run_cases(
             problem = _problem(grid, horizon, comfort, settings, case.start_index)
             sol = solve(problem, name)
             elapsed = time.perf_counter() - begin
-            row.append(CaseResult(name, elapsed, sol, sol.band_violation_k(problem)))
+            kind = case_type(problem, sol)
+            row.append(CaseResult(name, elapsed, sol, sol.band_violation_k(problem), kind))
         results.append(row)
         if progress is not None:
             progress(i + 1, len(cases))
@@ -141,8 +143,7 @@ def summarise(
     costs = np.array([[r.solution.cost for r in row] for row in results])  # (cases, solvers)
     # each case's type as the first exact solver saw it, so that every solver is split alike
     reference = next((j for j, name in enumerate(solvers) if name in EXACT_SOLVERS), None)
-    types = [case_type(row[reference].solution) if reference is not None else "other"
-             for row in results]  # fmt: skip
+    types = [row[reference].case_type if reference is not None else "other" for row in results]
     finite = np.where(np.isfinite(costs), costs, np.inf)
     best = finite.min(axis=1)
     out: dict[str, dict[str, object]] = {}
@@ -220,15 +221,26 @@ def case_record(result: CaseResult, best_cost: float) -> dict[str, object]:
     return record
 
 
-def case_type(solution: MPCSolution) -> str:
-    """"trivial" (no heat, proven without a QP), "upper only" (settled by the epigraph QP of
-    the whole box), "lower bound" (needed the branch and bound), or "other" (no certificate)."""
+#: A lower comfort bound counts as active within this of the predicted temperature, K.
+ACTIVE_BOUND_K = 1e-6
+
+
+def case_type(problem: MPCProblem, solution: MPCSolution) -> str:
+    """What kind of problem ``solution`` answered, by its certificate and its plan.
+
+    "trivial": no heat, proven without a QP; "lower bound": the lower comfort bound is active at
+    the plan (or held it up: the solver needed its branch and bound); "upper only": the rest,
+    settled by the epigraph QP of the whole box; "other": no certificate (COBYLA alone).
+    """
     cert = solution.certificate
     if cert is None:
         return "other"
     if cert.nodes == 0:
         return "trivial"
-    return "upper only" if cert.nodes == 1 else "lower bound"
+    lower_active = problem.settings.enforce_lower_bound and bool(
+        np.any(solution.room_temperature_c <= problem.lower_c + ACTIVE_BOUND_K)
+    )
+    return "lower bound" if lower_active or cert.nodes > 1 else "upper only"
 
 
 def _times_by_type(times_ms: NDArray[np.float64], types: Sequence[str]) -> dict[str, object]:

@@ -160,7 +160,7 @@ def check_case(
         "mode": case.mode,
         "start_index": case.start_index,
         "binding": case.binding,
-        "case_type": case_type(sol),
+        "case_type": case_type(problem, sol),
         "cost": sol.cost,
         "status": str(sol.status),
         "message": sol.message,
