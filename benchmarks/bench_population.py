@@ -5,7 +5,9 @@ picnn-mpc 20/180 trained on each, 50 states per room (cooling and heating, bindi
 1,000 problems. Claims checked (``models.control.solver_population``): the default solver is
 never worse than COBYLA or the brute-force check by more than 1e-6 relative + 1e-9 absolute;
 every "optimal" is confirmed by the brute force; the median speed-up over COBYLA is at least 50;
-times by case type (trivial, upper only, lower bound), including building the problem.
+times by case type (trivial, upper only, lower bound), including building the problem. COBYLA's
+times are cached with its answers; every tenth case times both again back to back
+(``same_run``), for a speed-up measured under one machine load.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_population.py \\
         [--rooms 20] [--states 50] [--out out/bench_population.json] [--work out/population]
@@ -45,6 +47,10 @@ def main() -> int:
     parser.add_argument("--weather-dir", type=Path, default=WEATHER_DIR)
     parser.add_argument("--solver", default=DEFAULT_SOLVER)
     parser.add_argument("--brute-samples", type=int, default=20000)
+    parser.add_argument(
+        "--retime-every", type=int, default=10,
+        help="time the solver and COBYLA again on every k-th case, back to back (0: never)",
+    )  # fmt: skip
     args = parser.parse_args()
     if not args.weather_dir.is_dir():
         print(f"bench: the reference weather folder {args.weather_dir} is missing", file=sys.stderr)
@@ -59,7 +65,7 @@ def main() -> int:
 
         result = run_room(
             room, args.weather_dir, args.work, args.states, solver=args.solver,
-            brute_samples=args.brute_samples, progress=say,
+            brute_samples=args.brute_samples, retime_every=args.retime_every, progress=say,
         )  # fmt: skip
         rooms.append(result)
     figures = summarise(rooms)

@@ -189,9 +189,14 @@ def run_room(
     brute_samples: int = 20000,
     with_cobyla: bool = True,
     solver: str = DEFAULT_SOLVER,
+    retime_every: int = 0,
     progress: Callable[[str], None] | None = None,
 ) -> Record:
     """Simulate, train and check one room: its description, metrics and case records.
+
+    With ``retime_every = k``, every k-th case also times the solver and COBYLA again, one
+    right after the other (``record["same_run"]``), so that a speed-up can be measured under the
+    same machine load even when the cached COBYLA times come from an earlier run.
 
     ``workdir`` keeps what does not depend on the solver (the measurement table, the model
     artifacts, COBYLA's and the brute force's answers), so a second run checks a changed solver
@@ -227,7 +232,11 @@ def run_room(
                 grid, horizon, case, brute_samples=brute_samples, with_cobyla=with_cobyla
             )
             cache.write_text(json.dumps(known, allow_nan=False))
-        records.append(check_case(grid, horizon, case, known[key], solver))
+        record = check_case(grid, horizon, case, known[key], solver)
+        if retime_every and i % retime_every == 0:
+            record["same_run"] = {name: _timed(grid, horizon, case, name)
+                                  for name in (solver, "cobyla")}  # fmt: skip
+        records.append(record)
         if (i + 1) % 10 == 0 or i + 1 == len(cases):
             say(f"{room.name}: {i + 1}/{len(cases)} cases ({time.perf_counter() - started:.0f} s)")
     return {
@@ -236,6 +245,13 @@ def run_room(
         "cases": records,
         "seconds": time.perf_counter() - started,
     }
+
+
+def _timed(grid: BaseGrid, horizon: Horizon, case: RoomCase, solver: str) -> float:
+    """Milliseconds to build the case's problem and solve it."""
+    begin = time.perf_counter()
+    solve(build(grid, horizon, case), solver)
+    return (time.perf_counter() - begin) * 1e3
 
 
 def _percentiles(values: NDArray[np.float64]) -> dict[str, float | int]:
@@ -287,6 +303,17 @@ def summarise(rooms: Sequence[Record]) -> Record:
             "p5": float(np.percentile(ratio, 5)),
         }
         doc["max_gap_vs_cobyla"] = _max_gap(with_baseline, "cobyla")
+    retimed = [r["same_run"] for r in records if "same_run" in r]
+    if retimed:
+        solver_name = next(k for k in retimed[0] if k != "cobyla")
+        ours = np.array([t[solver_name] for t in retimed])
+        theirs = np.array([t["cobyla"] for t in retimed])
+        doc["same_run"] = {
+            "cases": len(retimed),
+            "median_ms": float(np.median(ours)),
+            "cobyla_median_ms": float(np.median(theirs)),
+            "median_speedup_vs_cobyla": float(np.median(theirs) / np.median(ours)),
+        }
     doc["max_gap_vs_brute_force"] = _max_gap(records, "brute_force")
     return doc
 
