@@ -14,8 +14,10 @@ a variable. For those the relaxation adds the upper side of the ReLU's convex hu
 ``[l_j, h_j]``, the chord ``z <= h_j (a - l_j) / (h_j - l_j)``, and ``z <= max(h_j, 0)``. A node
 may also fix the sign of an unstable unit (``fixed``): ``a >= 0, z = a`` or ``a <= 0, z = 0``.
 The sign conditions are elastic (``a >= -e``, resp. ``a <= e``, with ``e >= 0`` at a cost of
-``ELASTIC_COST`` per unit): the QP is then never infeasible, an empty region simply gets a large
-bound, and no backend's claim of infeasibility needs trusting.
+``ELASTIC_COST (e + e^2 / 2)``): the QP is then never infeasible, an empty region simply gets a
+large bound, and no backend's claim of infeasibility needs trusting. (The quadratic part keeps
+the Hessian positive definite where no unit is left unstable, so that an active-set backend
+solves those QPs exactly.)
 Every true point of the node (u in the box, on the fixed sides, z = true activations) satisfies
 all of this, so the QP's optimal value is a valid lower bound on the node.
 
@@ -35,7 +37,7 @@ from numpy.typing import NDArray
 
 from models.control.mpc import MPCProblem
 from models.control.solvers.qp import QP, QPResult
-from models.control.solvers.relu_graph import ACTIVE, INACTIVE, ReluGraph
+from models.control.solvers.relu_graph import ACTIVE, INACTIVE, RELAXED, ReluGraph
 
 Array = NDArray[np.float64]
 
@@ -70,9 +72,6 @@ class Relaxation:
     def inputs(self, x: Array) -> Array:
         return x[: self.n_steps]
 
-    def slack(self, x: Array) -> Array:
-        return x[self.n_steps : 2 * self.n_steps]
-
     def primal_qp(self, margin_k: float) -> QP:
         """The QP with the comfort rows tightened by ``margin_k``."""
         if margin_k == 0.0:
@@ -103,6 +102,36 @@ class Relaxation:
         return scores
 
 
+#: Tighten unit bounds from their expressions on nodes with fixed signs (see ``_tighten``).
+TIGHTEN = True
+
+
+def _tighten(
+    graph: ReluGraph,
+    state: NDArray[np.int64],
+    hi: Array,
+    pre_hi: Array,
+    forms: tuple[Array, Array, NDArray[np.int64]],
+) -> tuple[Array, Array, NDArray[np.int64], Array]:
+    """Upper pre-activation bounds on a node whose signs are partly fixed.
+
+    The corner bound h_j holds on the whole box; on the node's region (the box and the fixed
+    signs) the unit's pre-activation expression, maximised over u <= hi and the relaxed outputs
+    z <= their h (every coefficient is non-negative), can be lower: an inactive fixed unit no
+    longer feeds it. A unit whose bound falls to zero is inactive on the region.
+    """
+    temperature, pre, relaxed = forms
+    for _ in range(2):
+        top = pre @ np.concatenate([[1.0], hi, np.maximum(pre_hi[relaxed], 0.0)])
+        pre_hi = np.minimum(pre_hi, top)
+        dead = (state == RELAXED) & (pre_hi <= 0.0)
+        if not dead.any():
+            break
+        state[dead] = INACTIVE
+        temperature, pre, relaxed = graph.affine(state)
+    return temperature, pre, relaxed, pre_hi
+
+
 def relax(
     graph: ReluGraph,
     lo: Array,
@@ -128,6 +157,10 @@ def relax(
     for unit, sign in fixed.items():
         state[unit] = ACTIVE if sign > 0 else INACTIVE
     temperature, pre, relaxed = graph.affine(state)
+    if fixed and TIGHTEN:
+        temperature, pre, relaxed, pre_hi = _tighten(
+            graph, state, hi, pre_hi, (temperature, pre, relaxed)
+        )
     m = relaxed.size
     signed = np.array(sorted(fixed), dtype=np.int64)
     f = signed.size
@@ -178,6 +211,7 @@ def relax(
     p_diag = np.zeros(n)
     p_diag[:s] = 2.0 * st.input_weight * problem.step_periods
     p_diag[s : 2 * s] = 2.0 * st.slack_weight * problem.step_periods
+    p_diag[2 * s + m :] = ELASTIC_COST
     q = np.zeros(n)
     q[s : 2 * s] = st.slack_linear_weight * problem.step_periods
     q[2 * s + m :] = ELASTIC_COST

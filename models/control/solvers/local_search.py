@@ -1,18 +1,23 @@
-"""Good plans early: the convex-concave procedure on the epigraph QP, from a few starts.
+"""Good plans early: the convex-concave procedure on the epigraph QP, and a true-cost descent.
 
 A branch and bound prunes by comparing bounds with the best plan known, so it is only as fast as
 that plan is good. The convex-concave procedure finds good plans in a few QPs: at the point u_j
 the convex rollout lies above its tangent, ``T(u) >= T(u_j) + G_j (u - u_j)``, so imposing the
 lower comfort bound on the tangent is conservative; the upper bound stays on the epigraph
 relaxation (exact and conservative, see ``epigraph``). Every iterate is then feasible for the
-true model and the cost never increases (u_j is feasible for the next QP). It is local: the
-branch and bound, not this, proves optimality.
+true model and the cost never increases (u_j is feasible for the next QP).
+
+``descend`` is a trust-region descent on the true cost: it moves where the convex-concave steps
+cannot (across the kinks where a tangent underestimates the rollout), so the branch and bound
+runs it on the plans of promising nodes. Both are local: the branch and bound, not these, proves
+optimality.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from ctypes import c_int
 
 import numpy as np
 from numpy.typing import NDArray
@@ -25,21 +30,84 @@ from models.control.solvers.relu_graph import ReluGraph
 
 Array = NDArray[np.float64]
 
-MAX_ITERATIONS = 20
+MAX_ITERATIONS = 10
 RELATIVE_DECREASE = 1e-9
 #: The tangent is imposed this far inside the band, K (see ``branch_and_bound.BAND_MARGIN_K``).
 TANGENT_MARGIN_K = 1e-9
 
 
-def starts(problem: MPCProblem, u_first: Array) -> list[Array]:
-    """Linearisation points: ``u_first`` (the root relaxation's plan) and every step at full heat.
+def descend(
+    problem: MPCProblem,
+    u0: Array,
+    iterations: int = 80,
+    deadline: float = np.inf,
+    cost: Callable[[Array], Array] | None = None,
+) -> Array:
+    """Trust-region descent on the true cost from u0; the best plan it reached.
 
-    The lower bound can have several local optima (heat early or late); the second start comes
-    from the side of the box where the lower bound is met (u_max: the rollout is non-decreasing
-    in u). More starts were measured to find better plans rarely; the search does the rest.
+    Each step solves paper eq. 8 with the rollout replaced by its linearisation at the current
+    plan, inside a box of radius r around it (a QP in (u, eps) with a positive definite
+    Hessian, by DAQP), and keeps the step only if the *true* cost decreases; r doubles after a
+    kept step and shrinks by 4 after a refused one. It handles the kinks of the piecewise-affine
+    rollout, where gradient methods stop early. ``cost`` (plans (B, S) -> costs (B,)) replaces
+    ``MPCProblem.evaluate`` where the caller has a faster evaluation of the same costs.
     """
-    u_up = problem.settings.input_bounds_kwh[1]
-    return [u_first, np.full(problem.n_steps, u_up)]
+    import daqp
+
+    n = problem.n_steps
+    st = problem.settings
+    u_min, u_max = st.input_bounds_kwh
+    width = u_max - u_min
+    # a zero input weight would leave DAQP a singular Hessian: 1e-12 is far below any cost here
+    h = np.diag(
+        np.array([2 * st.input_weight + 1e-12, 2 * st.slack_weight]).repeat(n)
+        * np.tile(problem.step_periods, 2)
+    )
+    f = np.concatenate([np.zeros(n), st.slack_linear_weight * problem.step_periods])
+    def true_cost(plan: Array) -> float:
+        if cost is not None:
+            return float(cost(plan[None, :])[0])
+        return problem.evaluate(plan)[2]
+
+    u = np.clip(u0, u_min, u_max)
+    value_u = true_cost(u)
+    radius = 0.1 * width
+    eye = np.eye(n)
+    for _ in range(iterations):
+        if radius < 1e-10 * width or time.perf_counter() > deadline:
+            break
+        t, jac = problem.rollout_jacobian(u)
+        rows = [np.hstack([jac, -eye])]
+        upper = [problem.upper_c - t + jac @ u]
+        lower = [np.full(n, -1e30)]
+        if st.enforce_lower_bound:
+            rows.append(np.hstack([jac, eye]))
+            upper.append(np.full(n, 1e30))
+            lower.append(problem.lower_c - t + jac @ u)
+        bu = np.concatenate([np.minimum(u + radius, u_max), np.full(n, 1e30), *upper])
+        bl = np.concatenate([np.maximum(u - radius, u_min), np.zeros(n), *lower])
+        x, _, flag, _ = daqp.solve(h, f, np.vstack(rows), bu, bl, np.zeros(bu.size, dtype=c_int))
+        if flag < 1:
+            radius /= 4.0
+            continue
+        step = np.clip(x[:n], u_min, u_max)
+        value = true_cost(step)
+        if value < value_u:
+            u, value_u = step, value
+            radius = min(2.0 * radius, width)
+        else:
+            radius /= 4.0
+    return u
+
+
+def starts(problem: MPCProblem, u_first: Array) -> list[Array]:
+    """Linearisation points: ``u_first``, the root relaxation's plan.
+
+    A second start at full heat (the side of the box where the lower bound is met) was measured
+    on the lower-bound problems of the tests and the population: it rarely found a better plan,
+    and the search finds the rest at less cost.
+    """
+    return [u_first]
 
 
 def convex_concave(
