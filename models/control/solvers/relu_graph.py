@@ -19,7 +19,7 @@ Two facts of "mpc" networks carry the whole solver (``ReluGraph.check`` refuses 
 The leak forms and the linear baseline add a linear term to each step's change,
 ``dT_s = linear_s @ x_s + sigma_s z_s - beta_s`` (a linear model's step has no unit at all); it
 feeds a unit's output to later rows through coefficients that the leak can make smaller but,
-with lagged-level features, never negative (``models.icnn.output_basis``). ``check`` measures
+with lagged-level features, never negative. ``check`` measures
 it: under the pattern that leaves every unit free, no unit may reach a later pre-activation or a
 temperature with a negative coefficient.
 """
@@ -74,7 +74,6 @@ class ReluGraph:
                 first += int(c.shape[0])
         self.layers = tuple(layers)
         self.n_units = first
-        self._layer_starts = np.array([la.first for la in layers] + [first])
         self.unit_step = np.concatenate(
             [np.zeros(0, dtype=np.int64)]
             + [np.full(layer.width, layer.step, dtype=np.int64) for layer in layers]
@@ -173,9 +172,8 @@ class ReluGraph:
         relaxed = np.flatnonzero(state == RELAXED)
         n = self.n_steps
         k = 1 + n + relaxed.size
-        active = (state == ACTIVE).astype(np.float64)
-        # the relaxed units of each layer: relaxed[first[i] : first[i + 1]]
-        first = np.searchsorted(relaxed, self._layer_starts)
+        column = np.full(self.n_units, -1, dtype=np.int64)
+        column[relaxed] = 1 + n + np.arange(relaxed.size)
         inputs = np.zeros((n, k))
         inputs[:, 1 : 1 + n] = np.eye(n)
         delta = np.zeros((n, k))
