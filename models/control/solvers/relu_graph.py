@@ -19,7 +19,7 @@ Two facts of "mpc" networks carry the whole solver (``ReluGraph.check`` refuses 
 The leak forms and the linear baseline add a linear term to each step's change,
 ``dT_s = linear_s @ x_s + sigma_s z_s - beta_s`` (a linear model's step has no unit at all); it
 feeds a unit's output to later rows through coefficients that the leak can make smaller but,
-with lagged-level features, never negative (``models.icnn.output_basis``). ``check`` measures
+with lagged-level features, never negative. ``check`` measures
 it: under the pattern that leaves every unit free, no unit may reach a later pre-activation or a
 temperature with a negative coefficient.
 """
@@ -84,7 +84,10 @@ class ReluGraph:
         self._linear = [
             np.zeros(n_features) if st.linear is None else st.linear for st in problem.stacks
         ]
-        self._step_layers = [[la for la in layers if la.step == s] for s in range(self.n_steps)]
+        #: indices into self.layers of each step's layers
+        self._step_layers = [
+            [i for i, la in enumerate(layers) if la.step == s] for s in range(self.n_steps)
+        ]
         n = self.n_steps
         self._e0 = [e[:, 0] for e in problem.expressions]
         self._e_delta = [e[:, 1 : 1 + n] for e in problem.expressions]
@@ -134,7 +137,8 @@ class ReluGraph:
             x = x + u @ self._e_input[step].T
             delta[:, step] = x @ self._linear[step] - self._beta[step]
             z = np.zeros((batch, 0))
-            for layer in self._step_layers[step]:
+            for i in self._step_layers[step]:
+                layer = self.layers[i]
                 value = z @ layer.a.T + x @ layer.b.T + layer.c
                 pre[:, layer.first : layer.first + layer.width] = value
                 z = np.maximum(value, 0.0)
@@ -180,17 +184,18 @@ class ReluGraph:
             delta[step] = self._linear[step] @ x
             delta[step, 0] -= self._beta[step]
             z = np.zeros((0, k))
-            for layer in self._step_layers[step]:
-                units = slice(layer.first, layer.first + layer.width)
+            for i in self._step_layers[step]:
+                layer = self.layers[i]
+                end = layer.first + layer.width
                 value = layer.a @ z + layer.b @ x
                 value[:, 0] += layer.c
-                pre[units] = value
-                st = state[units]
-                z = value * (st == ACTIVE)[:, None]
-                free = np.flatnonzero(st == RELAXED)
-                if free.size:
-                    z[free] = 0.0
-                    z[free, column[layer.first + free]] = 1.0
+                pre[layer.first : end] = value
+                z = value * active[layer.first : end, None]
+                lo, hi = first[i], first[i + 1]
+                if hi > lo:
+                    rows = relaxed[lo:hi] - layer.first
+                    z[rows] = 0.0
+                    z[rows, 1 + n + np.arange(lo, hi)] = 1.0
             if z.shape[0]:
                 delta[step] += self._scale[step] * z[0]
         temperature = np.cumsum(delta, axis=0)
