@@ -110,7 +110,7 @@ def _plot(rooms: list[dict[str, object]], path: Path) -> None:
     ax_g.set_yscale("symlog", linthresh=1e-9)
     ax_g.set_xlabel("problems, sorted")
     ax_g.set_ylabel("(J_default - J_ref) / J_ref")
-    ax_g.set_title("relative gap to each reference (dashed: the 1e-6 claim)")
+    ax_g.set_title("relative gap to each reference (dashed: 1e-6)")
     ax_g.legend()
     ax_g.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
