@@ -73,6 +73,7 @@ class ReluGraph:
                 layers.append(_Layer(s, first, a, b, c))
                 first += int(c.shape[0])
         self.layers = tuple(layers)
+        self._layer_starts = np.array([la.first for la in layers] + [first], dtype=np.int64)
         self.n_units = first
         self.unit_step = np.concatenate(
             [np.zeros(0, dtype=np.int64)]
@@ -172,8 +173,9 @@ class ReluGraph:
         relaxed = np.flatnonzero(state == RELAXED)
         n = self.n_steps
         k = 1 + n + relaxed.size
-        column = np.full(self.n_units, -1, dtype=np.int64)
-        column[relaxed] = 1 + n + np.arange(relaxed.size)
+        active = (state == ACTIVE).astype(np.float64)
+        # the relaxed units of layer i: relaxed[first[i] : first[i + 1]]
+        first = np.searchsorted(relaxed, self._layer_starts)
         inputs = np.zeros((n, k))
         inputs[:, 1 : 1 + n] = np.eye(n)
         delta = np.zeros((n, k))
