@@ -191,3 +191,23 @@ def test_token_comparison_hides_the_length_too() -> None:
     assert token_matches(TOKEN, TOKEN)
     for wrong in ("", TOKEN[:-1], TOKEN + "x", "x" + TOKEN[1:], TOKEN * 10, "\udcff"):
         assert not token_matches(wrong, TOKEN)
+
+
+def test_the_api_reference_is_served_offline(api: tuple[TestClient, Runtime]) -> None:
+    """/docs lists every operation of the schema, says which need the token, and loads nothing
+    from elsewhere (FastAPI's Swagger UI and ReDoc pages come from a CDN and are off)."""
+    client, _ = api
+    page = client.get("/docs")
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+    assert "default-src 'none'" in page.headers["content-security-policy"]
+    html = page.text
+    assert "<script" not in html and "<link" not in html and "https://" not in html
+    schema = client.get("/openapi.json").json()
+    for path, item in schema["paths"].items():
+        for method in item:
+            assert f"<code>{method.upper()} {path}</code>" in html, (method, path)
+    override = html.split("<code>PUT /rooms/{room}/override</code>", 1)[1].split("</section>")[0]
+    assert "(needs the token)" in override
+    health = html.split("<code>GET /health</code>", 1)[1].split("</section>")[0]
+    assert "(needs the token)" not in health
+    assert client.get("/redoc").status_code == 404

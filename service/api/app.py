@@ -11,7 +11,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
-from service.api.routes import dashboard, health, history, metrics, rooms, status
+from service.api.routes import dashboard, docs, health, history, metrics, rooms, status
 from service.api.security import AuthLimiter
 from service.runtime import Runtime
 
@@ -29,12 +29,14 @@ def create_app(runtime: Runtime, *, manage: bool = True) -> FastAPI:
             if manage:
                 runtime.stop()
 
+    # FastAPI's /docs and /redoc load their scripts from a CDN: off, replaced by routes/docs.py
     app = FastAPI(title="icnn-mpc", version="0.1.0", lifespan=lifespan,
+                  docs_url=None, redoc_url=None,
                   description="Supervisory building MPC with input convex neural networks: "
                   "status, override, history, metrics; the dashboard at /.")
     app.state.runtime = runtime
     app.state.token = runtime.settings.token()
     app.state.auth_limiter = AuthLimiter(runtime.settings.api.max_auth_failures_per_minute)
-    for module in (health, status, rooms, history, metrics, dashboard):
+    for module in (health, status, rooms, history, metrics, dashboard, docs):
         app.include_router(module.router)
     return app
