@@ -36,6 +36,7 @@ from numpy.typing import NDArray
 from models.control.comfort import ComfortBand
 from models.icnn.network import AffineStack
 from models.icnn.rollout import Horizon, RolloutWindow, feature_expressions
+from models.room.valve import duty_from_heat
 
 Array = NDArray[np.float64]
 Mode = Literal["cooling", "heating"]
@@ -302,13 +303,11 @@ class MPCSolution:
         return self.u_kwh.size > 0 and bool(np.all(np.isfinite(self.u_kwh)))
 
     def duty(self, settings: MPCSettings) -> float:
-        """Valve duty cycle in [0, 1] from the first input; 0 when there is no plan."""
+        """Valve duty cycle in [0, 1] from the first input (the rule of
+        :func:`models.room.valve.duty_from_heat`); 0 when there is no plan."""
         if not self.has_plan:
             return 0.0
-        u_min, u_max = settings.input_bounds_kwh
-        bound = u_min if settings.mode == "cooling" else u_max
-        duty = float(self.u_kwh[0] / bound)
-        return float(np.clip(duty, 0.0, 1.0)) if np.isfinite(duty) else 0.0
+        return duty_from_heat(float(self.u_kwh[0]), settings.mode, settings.max_heat_kwh)
 
 
 def solution_from_plan(
