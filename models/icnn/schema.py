@@ -42,6 +42,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.errors import ArtifactError
+from models.icnn.features import CONVEX_FEATURES, FEATURE_NAMES
 
 Array = NDArray[np.float64]
 SchemaName = Literal["paper", "levels", "levels-mass"]
@@ -190,20 +191,8 @@ class FeatureSchema:
 
 PAPER = FeatureSchema(
     name="paper",
-    names=(
-        "solar_k",
-        "solar_k1",
-        "solar_k2",
-        "time_sin",
-        "time_cos",
-        "room_minus_neighbor",
-        "room_minus_ambient",
-        "delta_k",
-        "delta_k1",
-        "delta_k2",
-        "heat_energy",
-    ),
-    convex=("room_minus_ambient", "delta_k", "delta_k1", "delta_k2", "heat_energy"),
+    names=FEATURE_NAMES,  # the paper's features are defined once, in models.icnn.features
+    convex=CONVEX_FEATURES,
     lags=4,
 )
 
