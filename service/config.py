@@ -26,6 +26,7 @@ from models.control.comfort import ComfortBand
 from models.control.horizon import parse_steps
 from models.control.solvers import SOLVERS
 from models.errors import ConfigError
+from models.room.valve import DEFAULT_PWM_PERIOD_S
 from models.signals import SENSOR_NAMES
 from models.timebase import BASE_PERIOD_S
 from service.topics import Topics
@@ -106,6 +107,9 @@ class RoomSettings(_Section):
     models: list[Path] = Field(default_factory=list, max_length=4)
     steps: str | None = None
     max_heat_kwh: float = Field(0.25, gt=0, le=100)
+    #: pulse-width period of the MPC's valve commands, s: a whole number of minutes dividing the
+    #: 20-minute cycle; each command stays valid for two cycles whatever its period
+    pwm_period_s: int = Field(DEFAULT_PWM_PERIOD_S, ge=60, le=BASE_PERIOD_S)
     supply_mode: Literal["auto", "cooling", "heating"] = "auto"
     solver: str = "clarabel"
     solve_time_limit_s: float = Field(10.0, gt=0, le=600)
@@ -113,6 +117,11 @@ class RoomSettings(_Section):
     slack_weight: float = Field(100.0, gt=0)
     slack_linear_weight: float = Field(1000.0, ge=0)
     enforce_lower_bound: bool = True
+    #: the MPC plans against the comfort band narrowed by this margin on both sides, K (0: the
+    #: band itself, as in the paper); comfort is still judged, shown and kept by the thermostat
+    #: against the band itself. 0.2 K covers the temperature's ripple within a 20-minute pulse
+    #: and the model's error (docs/backtest-and-experiment.md has the measured trade-off)
+    planning_margin_k: float = Field(0.2, ge=0, le=2)
     #: usual time between two readings of a sensor; a reading is stale after twice that
     sensor_interval_s: float = Field(60.0, gt=0, le=86400)
     max_age_s: dict[str, float] = Field(default_factory=dict)
@@ -125,6 +134,9 @@ class RoomSettings(_Section):
     def _consistent(self) -> RoomSettings:
         if self.steps is not None:
             parse_steps(self.steps)
+        if self.pwm_period_s % 60 or BASE_PERIOD_S % self.pwm_period_s:
+            raise ValueError(f"pwm_period_s must be whole minutes dividing {BASE_PERIOD_S} s, "
+                             f"got {self.pwm_period_s}")
         if self.solver not in SOLVERS:
             raise ValueError(f"solver {self.solver!r} unknown; choose from {sorted(SOLVERS)}")
         unknown = sorted(set(self.max_age_s) - set(SENSOR_NAMES))

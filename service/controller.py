@@ -149,11 +149,16 @@ class RoomController:
         self.availability_topic = availability_topic
         self._wall = wall_time
         band = settings.comfort_band(timezone)
-        self.decision_settings = DecisionSettings(band, MPCSettings(
+        #: the room's comfort band (what the dashboard shows and the thermostat keeps)
+        self.band = band
+        mpc_settings = MPCSettings(
             input_weight=settings.input_weight, slack_weight=settings.slack_weight,
             slack_linear_weight=settings.slack_linear_weight, max_heat_kwh=settings.max_heat_kwh,
             enforce_lower_bound=settings.enforce_lower_bound,
-            time_limit_s=settings.solve_time_limit_s))
+            time_limit_s=settings.solve_time_limit_s)
+        #: the MPC plans against the band narrowed by the planning margin
+        self.decision_settings = DecisionSettings(band.tightened(settings.planning_margin_k),
+                                                  mpc_settings)
         self.inputs = RoomInputs({n: settings.max_age_of(n) for n in SENSOR_NAMES},
                                  settings.forecast_max_age_s, future_tolerance_s=60.0 + speed)
         self.thermostat = Thermostat(band, open_margin_k=settings.thermostat.open_margin_k,
@@ -269,7 +274,7 @@ class RoomController:
             if decision.plan is not None:
                 self.plan = asdict(decision.plan)
             self.last_solve_ms = solve_ms
-            period = BASE_PERIOD_S if decision.mode == "mpc" else THERMOSTAT_PERIOD_S
+            period = self.settings.pwm_period_s if decision.mode == "mpc" else THERMOSTAT_PERIOD_S
             command = self._publish(decision.duty, decision.mode, period, now_s)
             self.metrics.cycles.labels(self.name).inc()
             if decision.mode != "mpc" and not decision.reason.startswith("supply off"):
@@ -396,6 +401,9 @@ class RoomController:
         return seq
 
     def _publish(self, duty: float, mode: str, period_s: int, now_s: float) -> PublishedCommand:
+        """Publish ``duty`` with pulse-width period ``period_s``. An MPC command stays valid for
+        two cycles (it is renewed every cycle), a thermostat command for two of its periods (it
+        is renewed every minute)."""
         if not (math.isfinite(duty) and 0.0 <= duty <= 1.0):  # never a bad valve command
             log.error("room %s: refusing to publish duty %r; publishing 0", self.name, duty)
             duty = 0.0
@@ -403,10 +411,11 @@ class RoomController:
         if self.last_command is not None and ts < self.last_command.time_s:
             ts = self.last_command.time_s  # never a timestamp before the last command's
         seq = self._next_seq()
-        valid_until = ts + 2 * period_s
+        renewal_s = BASE_PERIOD_S if mode == "mpc" else period_s
+        valid_until = ts + 2 * renewal_s
         payload = valve_command_payload(duty, period_s, mode, seq, ts, valid_until)
         queued = self.publisher.publish_command(self.topics, payload,
-                                                command_expiry_s(period_s, self.speed))
+                                                command_expiry_s(renewal_s, self.speed))
         if not queued:
             self.metrics.publish_failures.labels(self.name).inc()
         self.metrics.commands.labels(self.name, mode).inc()

@@ -126,6 +126,27 @@ def test_in_heating_the_duty_follows_positive_heat(hz: Horizon) -> None:
     assert decision.duty == pytest.approx(min(1.0, decision.plan.u_kwh[0] / 0.25))
 
 
+def test_a_planning_margin_heats_where_the_band_alone_needs_none(hz: Horizon) -> None:
+    rng = np.random.default_rng(2)
+    grid = _grid(120, rng)
+    history, forecast = _history_and_forecast(grid, 40, hz.forecast_periods)
+    window = rollout_window(history, forecast, history.end_s, hz)
+    free = MPCProblem.build(hz, window, SETTINGS.comfort, SETTINGS.mpc).rollout(np.zeros(5))
+    lower = float(free.min()) - 0.05  # the free-floating room meets this band by 0.05 K
+    upper = float(free.max()) + 20.0  # far above what full heat reaches
+    band = ComfortBand(lower_c=lower, upper_day_c=upper, upper_night_c=upper)
+    plans = {}
+    for margin_k in (0.0, 0.1):
+        settings = DecisionSettings(band.tightened(margin_k), SETTINGS.mpc)
+        decision = decide(_snapshot(history, forecast, supply_mode="heating"), RoomModel(hz),
+                          settings, Thermostat(band))
+        assert decision.mode == "mpc" and decision.plan is not None
+        plans[margin_k] = decision.plan
+    assert max(plans[0.0].u_kwh) == 0.0  # the trivial optimum: no heat
+    assert max(plans[0.1].u_kwh) > 0.0
+    assert min(plans[0.1].room_temperature_c) >= lower + 0.1 - 1e-6
+
+
 def test_checks_come_in_order_and_each_says_why(hz: Horizon) -> None:
     rng = np.random.default_rng(4)
     history, forecast = _history_and_forecast(_grid(120, rng), 40, hz.forecast_periods)

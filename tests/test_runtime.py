@@ -118,3 +118,55 @@ def test_every_fallback_reason_of_the_decision_step_has_its_label() -> None:
     assert fallback_kind("override: cleaning") == "override"
     assert fallback_kind("solver: time_limit, no plan (x)") == "solver"
     assert fallback_kind("something new") == "other"
+
+
+def test_an_mpc_command_lives_two_cycles_whatever_its_pulse_period(tmp_path: Path) -> None:
+    """A 5-minute pulse period must not let the MPC's command expire before the next cycle
+    renews it (validity and MQTT expiry are two 20-minute cycles); a thermostat command, renewed
+    every minute, lives two of its minutes."""
+    import json
+
+    class Recording:
+        def __init__(self) -> None:
+            self.sent: list[tuple[dict[str, object], int]] = []
+
+        def publish_command(self, topics: object, payload: bytes, expiry_s: int) -> bool:
+            self.sent.append((json.loads(payload), expiry_s))
+            return True
+
+        def publish_status(self, topics: object, payload: bytes) -> None:
+            pass
+
+    settings = Settings(site="t", store=StoreSettings(path=tmp_path / "s.sqlite"),
+                        rooms=[RoomSettings(name="r", pwm_period_s=300)])
+    runtime = _create(settings)
+    room = runtime.rooms["r"]
+    recording = Recording()
+    room.publisher = recording
+    room._publish(0.5, "mpc", room.settings.pwm_period_s, T0)
+    room._publish(1.0, "thermostat", 60, T0 + 60)
+    (mpc, mpc_expiry_s), (thermostat, thermostat_expiry_s) = recording.sent
+    assert mpc["period_s"] == 300 and mpc_expiry_s == 2400
+    assert mpc["valid_until"] == "2021-07-01T12:40:00Z"
+    assert thermostat["period_s"] == 60 and thermostat_expiry_s == 120
+    assert thermostat["valid_until"] == "2021-07-01T12:03:00Z"
+    runtime.store.close()
+
+
+@pytest.mark.parametrize("pwm_period_s", [0, 30, 90, 700, 1800])
+def test_a_pulse_period_must_divide_the_cycle_in_whole_minutes(pwm_period_s: int) -> None:
+    with pytest.raises(ValueError, match="pwm_period_s"):
+        RoomSettings(name="r", pwm_period_s=pwm_period_s)
+
+
+def test_the_mpc_plans_inside_the_margin_and_the_band_itself_is_shown(tmp_path: Path) -> None:
+    settings = Settings(site="t", store=StoreSettings(path=tmp_path / "s.sqlite"),
+                        rooms=[RoomSettings(name="r", planning_margin_k=0.3)])
+    runtime = _create(settings)
+    room = runtime.rooms["r"]
+    assert room.band.lower_c == 22.0 and room.band.upper_day_c == 25.0
+    planned = room.decision_settings.comfort
+    assert (planned.lower_c, planned.upper_day_c, planned.upper_night_c) == pytest.approx(
+        (22.3, 24.7, 22.7))
+    assert room.thermostat.band == room.band
+    runtime.store.close()

@@ -7,7 +7,8 @@ constraints and the closed-loop figures.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from zoneinfo import ZoneInfo
 
@@ -73,6 +74,15 @@ class ComfortBand:
         local_s = flat + offsets[inverse]
         hours: NDArray[np.float64] = (np.mod(local_s, 86400.0) / 3600.0).reshape(t.shape)
         return hours
+
+    def tightened(self, margin_k: float) -> ComfortBand:
+        """The band narrowed by ``margin_k`` (K, >= 0) on both sides: what a controller plans
+        against to keep a margin for model error and the ripple within a period."""
+        if not (math.isfinite(margin_k) and margin_k >= 0.0):
+            raise ConfigError(f"comfort band: margin must be >= 0 K, got {margin_k!r}")
+        return replace(self, lower_c=self.lower_c + margin_k,
+                       upper_day_c=self.upper_day_c - margin_k,
+                       upper_night_c=self.upper_night_c - margin_k)
 
     def bounds(self, time_s: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(lower_c, upper_c) at UTC epoch seconds ``time_s``; both arrays of its shape."""

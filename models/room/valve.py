@@ -19,6 +19,9 @@ from typing import Literal
 from models.errors import ConfigError
 from models.timebase import BASE_PERIOD_S
 
+#: Pulse-width period of the MPC's valve commands unless a room sets ``pwm_period_s``, s.
+DEFAULT_PWM_PERIOD_S = BASE_PERIOD_S
+
 
 def duty_from_heat(
     u0_kwh: float, mode: Literal["cooling", "heating"], max_heat_kwh: float

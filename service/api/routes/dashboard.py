@@ -105,7 +105,7 @@ def band(
                             f"need since <= until and at most {MAX_BAND_SPAN.days} days between")
     start = int(since.timestamp()) // BAND_STEP_S * BAND_STEP_S
     times = np.arange(start, int(until.timestamp()) + BAND_STEP_S, BAND_STEP_S, dtype=np.int64)
-    comfort = controller.decision_settings.comfort
+    comfort = controller.band
     lower, upper = comfort.bounds(times)
     return ComfortBandSeries(room=room, timezone=comfort.timezone, step_s=BAND_STEP_S,
                              time_s=times.tolist(), lower_c=lower.tolist(),
