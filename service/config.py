@@ -24,7 +24,7 @@ from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, Settings
 
 from models.control.comfort import ComfortBand
 from models.control.horizon import parse_steps
-from models.control.solvers import SOLVERS
+from models.control.solvers import DEFAULT_SOLVER, SOLVERS
 from models.errors import ConfigError
 from models.room.valve import DEFAULT_PWM_PERIOD_S
 from models.signals import SENSOR_NAMES
@@ -111,7 +111,7 @@ class RoomSettings(_Section):
     #: 20-minute cycle; each command stays valid for two cycles whatever its period
     pwm_period_s: int = Field(DEFAULT_PWM_PERIOD_S, ge=60, le=BASE_PERIOD_S)
     supply_mode: Literal["auto", "cooling", "heating"] = "auto"
-    solver: str = "clarabel"
+    solver: str = DEFAULT_SOLVER
     solve_time_limit_s: float = Field(10.0, gt=0, le=600)
     input_weight: float = Field(1.0, ge=0)
     slack_weight: float = Field(100.0, gt=0)
