@@ -71,7 +71,11 @@ def test_three_days_in_closed_loop_stay_near_the_band(
         assert serve.stop() == 0, serve.output()[-3000:]
         room.stop()
         recorder.close()
-    measured_from = clock.start_s + WARMUP_H * 3600 + 3600
+    # from the first MPC cycle on: before it the controller warms up its history (the sensors'
+    # first readings come a little after the clock's start, so that is not exactly WARMUP_H)
+    after_warmup_s = clock.start_s + WARMUP_H * 3600 + 3600
+    first_mpc = min(parse_utc(d["ts"]) for d in history["decisions"] if d["mode"] == "mpc")
+    measured_from = max(after_warmup_s, first_mpc)
     readings = [json.loads(p) for p, _ in recorder.on("/sensor/room_temperature")]
     t = np.array([parse_utc(r["ts"]) for r in readings], dtype=np.float64)
     temp = np.array([r["value"] for r in readings])
@@ -81,10 +85,14 @@ def test_three_days_in_closed_loop_stay_near_the_band(
     cooling_kwh = -sum(e["value"] for e in energy if parse_utc(e["ts"]) >= measured_from)
     decisions = [d for d in history["decisions"] if parse_utc(d["ts"]) >= measured_from]
     mpc_share = np.mean([d["mode"] == "mpc" for d in decisions])
+    print("non-MPC cycles:", [(d["ts"], d["reason"]) for d in decisions if d["mode"] != "mpc"])
     print(f"closed loop {DAYS} days at {SPEED:g}x: comfort violation {violation_kh:.2f} Kh, "
           f"worst {worst_k:.2f} K, cooling {cooling_kwh:.2f} kWh, {len(decisions)} cycles, "
           f"MPC share {mpc_share:.3f}, last reason {status['reason']!r}")
-    assert len(decisions) >= DAYS * 72 - 3
+    assert first_mpc <= after_warmup_s + 2 * 3600  # history complete within 2 h of its need
+    # a cycle every 20 minutes, none lost
+    assert len([d for d in history["decisions"] if parse_utc(d["ts"]) >= after_warmup_s]) >= (
+        DAYS * 72 - 3)
     assert mpc_share > 0.95, [d["reason"] for d in decisions if d["mode"] != "mpc"][:5]
     assert cooling_kwh > 1.0  # summer: the controller did cool
     assert worst_k < 1.0 and violation_kh < 3.0 * DAYS
