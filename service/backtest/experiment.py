@@ -18,7 +18,11 @@ so that every kind of event is in the test (the draw does not depend on the cont
 Controllers: PICNN-MPC and FICNN-MPC ("mpc" networks of 20 and 180 minutes, the paper's horizon),
 the thermostat (the controller without a model, which is ``serve``'s fallback), the oracle, and
 the oracle with the MPC's pulse-width period of 1200 s ("oracle-1200s"; the oracle's own is one
-minute, see :mod:`service.backtest.loop`).
+minute, see :mod:`service.backtest.loop`). Beside the paper's, MPCs on a horizon of one model
+(:data:`MPC_CONTROLLERS`): the stable "mass" form and the linear baseline ``armax``, 20-minute
+models alone over 21 steps (7 h, "picnn-mass-7h", "armax-7h") or 72 steps (24 h, "-24h"), and
+the "mass" form on the paper's two-model horizon ("picnn-mass-paper"), which tells the effect of
+the form from that of the horizon. The oracle keeps the paper's horizon in every comparison.
 
 Training data. The networks of a season are trained on a simulated season of the same room under
 the built-in synthetic weather (:mod:`models.weather.synthetic`, Swiss plateau), May to September
@@ -53,6 +57,7 @@ from typing import Any, Literal, cast
 
 import numpy as np
 
+from models.control.solvers import DEFAULT_SOLVER, SOLVERS
 from models.errors import ConfigError
 from models.room.disturbances import DisturbanceProcess, Disturbances
 from models.timebase import format_utc
@@ -70,9 +75,44 @@ SCENARIOS: dict[str, tuple[str, bool]] = {  # name -> (forecast, events)
     "noisy": ("noisy", False),
     "events": ("perfect", True),
 }
+#: the networks a season may train: name -> (arch, variant, sampling minutes); the file is
+#: ``models/<season>/<name>.json``. The leak forms train on K-step rollouts (``train``'s default
+#: for them: 6 steps at 20 minutes, 2 at 180), the paper's forms on one step.
+NETWORKS: dict[str, tuple[str, str, int]] = {
+    **{f"{arch}-mpc-{m}": (arch, "mpc", m) for arch in ("picnn", "ficnn") for m in (20, 180)},
+    "picnn-mass-20": ("picnn", "mass", 20),
+    "picnn-mass-180": ("picnn", "mass", 180),
+    "armax-20": ("armax", "physics", 20),
+}
+
+
+@dataclass(frozen=True)
+class MPCController:
+    """An MPC of the experiment: its networks (names of :data:`NETWORKS`) and its horizon
+    (``RoomSettings.steps``; None: the paper's 3 x 20 min + 2 x 180 min)."""
+
+    networks: tuple[str, ...]
+    steps: str | None = None
+
+
+#: the one-model horizons: 21 x 20 min (7 h, the paper's length) and 72 x 20 min (24 h)
+ONE_MODEL_7H = "20:21"
+ONE_MODEL_24H = "20:72"
+MPC_CONTROLLERS: dict[str, MPCController] = {
+    "picnn-mpc": MPCController(("picnn-mpc-20", "picnn-mpc-180")),
+    "ficnn-mpc": MPCController(("ficnn-mpc-20", "ficnn-mpc-180")),
+    "picnn-mass-paper": MPCController(("picnn-mass-20", "picnn-mass-180")),
+    "picnn-mass-7h": MPCController(("picnn-mass-20",), ONE_MODEL_7H),
+    "armax-7h": MPCController(("armax-20",), ONE_MODEL_7H),
+    "picnn-mass-24h": MPCController(("picnn-mass-20",), ONE_MODEL_24H),
+    "armax-24h": MPCController(("armax-20",), ONE_MODEL_24H),
+}
 #: "oracle-1200s" is the oracle with the MPC's pulse-width period (1200 s instead of 60 s): the
 #: share of a gap in comfort that comes from the coarser modulation, not from the model
-CONTROLLERS = ("picnn-mpc", "ficnn-mpc", "thermostat", "oracle", "oracle-1200s")
+CONTROLLERS = (*MPC_CONTROLLERS, "thermostat", "oracle", "oracle-1200s")
+#: what a run without ``--controller`` backtests: all but the 24-hour horizons (72 decisions per
+#: cycle; name them to run them)
+DEFAULT_CONTROLLERS = tuple(c for c in CONTROLLERS if not c.endswith("-24h"))
 #: the rates of the events scenario: per day, what the paper's first experiment met in five
 PAPER_BLINDS_PER_DAY = 0.2
 PAPER_CONNECTION_LOSS_PER_DAY = 0.6
@@ -118,7 +158,8 @@ class ExperimentConfig:
     warmup_days: float = 2.0
     scenarios: tuple[str, ...] = tuple(SCENARIOS)
     periods: tuple[str, ...] = ("payerne-hot", "basel-hot", "basel-cold")
-    controllers: tuple[str, ...] = CONTROLLERS
+    controllers: tuple[str, ...] = DEFAULT_CONTROLLERS
+    solver: str = DEFAULT_SOLVER
     training: dict[str, TrainingRecipe] = field(default_factory=lambda: {
         "cooling": TrainingRecipe("cooling", "2021-05-01", 153),
         "heating": TrainingRecipe("heating", "2020-11-01", 151),
@@ -139,6 +180,9 @@ class ExperimentConfig:
         unknown = sorted(set(self.periods) - {"payerne-hot", "basel-hot", "basel-cold"})
         if unknown:
             raise ConfigError(f"experiment: unknown periods {unknown}")
+        if self.solver not in SOLVERS:
+            raise ConfigError(f"experiment: unknown solver {self.solver!r}; choose from "
+                              f"{sorted(SOLVERS)}")
         if not 1 <= self.days <= 20:
             raise ConfigError(f"experiment: days must be in 1..20, got {self.days}")
 
@@ -232,42 +276,58 @@ def _quiet_main(argv: list[str], log_path: Path) -> None:
                           f"{log_path}")
 
 
-def train_season(recipe: TrainingRecipe, root: Path,
-                 say: Callable[[str], None]) -> tuple[dict[str, list[Path]], float]:
-    """The season's networks ({"picnn-mpc": [m20, m180], "ficnn-mpc": [...]}) and the panel
-    capacity from its training table; reused from ``root`` when the recipe is unchanged."""
+def networks_for(controllers: Sequence[str]) -> list[str]:
+    """The networks (names of :data:`NETWORKS`) the controllers need, in catalogue order."""
+    need = {n for c in controllers if c in MPC_CONTROLLERS for n in MPC_CONTROLLERS[c].networks}
+    return [n for n in NETWORKS if n in need]
+
+
+def train_season(recipe: TrainingRecipe, root: Path, say: Callable[[str], None],
+                 networks: Sequence[str] = tuple(NETWORKS)) -> tuple[dict[str, Path], float]:
+    """The season's networks (name -> artifact) and the panel capacity from its training table.
+
+    The table and every network are reused from ``root`` when the recipe is unchanged; networks
+    missing there are trained (and a changed recipe trains all of them again).
+    """
     from models.control.horizon import capacity_from_data
     from models.icnn.dataset import load_base_grid
 
+    unknown = sorted(set(networks) - set(NETWORKS))
+    if unknown:
+        raise ConfigError(f"experiment: unknown networks {unknown}")
     folder = root / recipe.season
     folder.mkdir(parents=True, exist_ok=True)
     manifest = folder / "recipe.json"
     data = folder / "data.csv"
-    models = {arch: [folder / f"{arch}-mpc-{m}.json" for m in (20, 180)]
-              for arch in ("picnn", "ficnn")}
-    done = manifest.is_file() and json.loads(manifest.read_text()).get("key") == recipe.key()
-    if not (done and data.is_file() and all(p.is_file() for ps in models.values() for p in ps)):
+    paths = {name: folder / f"{name}.json" for name in networks}
+    done = (manifest.is_file() and json.loads(manifest.read_text()).get("key") == recipe.key()
+            and data.is_file())
+    log_path = folder / "training.log"
+    if not done:
         manifest.unlink(missing_ok=True)
-        log_path = folder / "training.log"
+        for stale in folder.glob("*.json"):
+            stale.unlink()
         say(f"training the {recipe.season} networks: simulating {recipe.days} days from "
             f"{recipe.start} (synthetic weather, seed {recipe.seed})")
         _quiet_main(["simulate-data", "--out", str(data), "--start", recipe.start, "--days",
                      str(recipe.days), "--seed", str(recipe.seed), "--mode", recipe.season],
                     log_path)
-        for arch, paths in models.items():
-            for minutes, path in zip((20, 180), paths, strict=True):
-                started = time.perf_counter()
-                argv = ["train", "--data", str(data), "--arch", arch, "--variant", "mpc",
-                        "--step-minutes", str(minutes), "--out", str(path)]
-                if recipe.epochs is not None:
-                    argv += ["--epochs", str(recipe.epochs)]
-                _quiet_main(argv, log_path)
-                say(f"trained {arch}-mpc {minutes} min for {recipe.season} in "
-                    f"{time.perf_counter() - started:.0f} s")
         manifest.write_text(json.dumps({"key": recipe.key(), **asdict(recipe)}, indent=1))
+    for name, path in paths.items():
+        if path.is_file():
+            continue
+        arch, variant, minutes = NETWORKS[name]
+        started = time.perf_counter()
+        argv = ["train", "--data", str(data), "--arch", arch, "--variant", variant,
+                "--step-minutes", str(minutes), "--out", str(path) + ".part"]
+        if recipe.epochs is not None and arch != "armax":
+            argv += ["--epochs", str(recipe.epochs)]
+        _quiet_main(argv, log_path)
+        Path(str(path) + ".part").replace(path)  # a run cut short leaves no half-trained file
+        say(f"trained {name} for {recipe.season} in {time.perf_counter() - started:.0f} s")
     grid = load_base_grid(data).grid
     capacity = capacity_from_data(grid.heat_energy_kwh, recipe.season)
-    return {f"{arch}-mpc": paths for arch, paths in models.items()}, capacity
+    return paths, capacity
 
 
 # --------------------------------------------------------------------------------------------
@@ -288,6 +348,8 @@ class RunTask:
     warmup_days: float
     out: str
     event_rates: tuple[float, float] = (PAPER_BLINDS_PER_DAY, PAPER_CONNECTION_LOSS_PER_DAY)
+    steps: str | None = None  # the MPC's horizon (RoomSettings.steps); None: the paper's
+    solver: str = DEFAULT_SOLVER
 
     def key(self) -> str:
         digest = hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode())
@@ -316,9 +378,9 @@ def run_task(task: RunTask) -> dict[str, Any]:
             return cached
     forecast, events = SCENARIOS[task.scenario]
     room = RoomSettings(name="room", models=[Path(p) for p in task.models],
-                        max_heat_kwh=task.max_heat_kwh)
+                        max_heat_kwh=task.max_heat_kwh, steps=task.steps, solver=task.solver)
     model = load_room_model(room) if task.models else None
-    kind = cast(ControllerKind, "mpc" if task.controller.endswith("-mpc") else
+    kind = cast(ControllerKind, "mpc" if is_mpc(task.controller) else
                 task.controller.split("-")[0])
     spec = BacktestSpec(kind, task.start_s, float(task.days), room, RoomParameters(),
                         cast(ForecastKind, forecast), events, task.seed, task.warmup_days,
@@ -333,8 +395,13 @@ def run_task(task: RunTask) -> dict[str, Any]:
     return kpi
 
 
+def is_mpc(controller: str) -> bool:
+    """Whether the experiment's controller of that name is a learned MPC."""
+    return controller in MPC_CONTROLLERS
+
+
 def tasks_for(config: ExperimentConfig, periods: Sequence[Period],
-              models: dict[str, dict[str, list[Path]]],
+              models: dict[str, dict[str, Path]],
               capacity: dict[str, float]) -> list[RunTask]:
     tasks = []
     seeds = {name: event_seed(config.seed, config.days, paper_events()) if events
@@ -342,13 +409,15 @@ def tasks_for(config: ExperimentConfig, periods: Sequence[Period],
     for period in periods:
         for scenario in config.scenarios:
             for controller in config.controllers:
-                paths = models[period.season].get(controller, [])
+                mpc = MPC_CONTROLLERS.get(controller)
+                paths = () if mpc is None else tuple(str(models[period.season][n])
+                                                     for n in mpc.networks)
                 tasks.append(RunTask(
                     period.name, scenario, controller,
                     str(config.weather_dir / period.weather_file), period.start_s, period.days,
-                    tuple(str(p) for p in paths), capacity[period.season], seeds[scenario],
-                    config.warmup_days,
-                    str(config.out / "runs" / period.name / scenario / controller)))
+                    paths, capacity[period.season], seeds[scenario], config.warmup_days,
+                    str(config.out / "runs" / period.name / scenario / controller),
+                    steps=None if mpc is None else mpc.steps, solver=config.solver))
     return tasks
 
 
@@ -364,11 +433,12 @@ def run_experiment(config: ExperimentConfig,
         say(f"period {p.name}: {format_utc(p.start_s)} + {p.days} days ({p.season}, mean "
             f"ambient {p.mean_ambient_c:.1f} C, {p.weather_file})")
     seasons = sorted({p.season for p in periods})
-    models: dict[str, dict[str, list[Path]]] = {}
+    models: dict[str, dict[str, Path]] = {}
     capacity: dict[str, float] = {}
     for season in seasons:
         models[season], capacity[season] = train_season(config.training[season],
-                                                        config.out / "models", say)
+                                                        config.out / "models", say,
+                                                        networks_for(config.controllers))
         say(f"{season}: panel capacity from the training data {capacity[season]:.4f} kWh per "
             "20 minutes")
     tasks = tasks_for(config, periods, models, capacity)

@@ -528,7 +528,10 @@ def _warm_up(spec: BacktestSpec, weather: WeatherSource, thermostat: Thermostat,
     room = Room(spec.params)
     controller = inputs.controller
     start = spec.start_s - round(spec.warmup_days * 1440) * STEP_S
-    keep_from = spec.start_s - HISTORY_PERIODS * BASE_PERIOD_S
+    # the rows the controller restores: a day and an hour, or what its model reads further back
+    # (the "mass" form's 36 hours), so that it decides from the first cycle
+    history = HISTORY_PERIODS if controller is None else controller.history_periods
+    keep_from = spec.start_s - history * BASE_PERIOD_S
     t = start
     while t < spec.start_s:
         mode = room.supply_mode_at(t)

@@ -82,7 +82,9 @@ def _targets(period: Period, scenario: str, rows: dict[str, dict[str, Any]]) -> 
             "oracle_violation_kh": ref["comfort_violation_kh"],
             "comparable_comfort": comparable,
             "met": excess is not None and abs(excess) <= ORACLE_TARGET and comparable}
-    mpc = [r for r in rows.values() if r["controller"].endswith("-mpc")]
+    from service.backtest.experiment import is_mpc
+
+    mpc = [r for r in rows.values() if is_mpc(r["controller"])]
     out["solver_fallbacks"] = {"value": sum(r["solver_fallbacks"] for r in mpc),
                                "met": all(r["solver_fallbacks"] == 0 for r in mpc)}
     out["solve_p95_ms"] = {r["controller"]: r["solve_time_ms"]["p95"] for r in mpc}

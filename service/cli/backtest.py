@@ -24,6 +24,8 @@ if TYPE_CHECKING:
 
 
 def register(subparsers: Any) -> None:
+    from models.control.solvers import DEFAULT_SOLVER, SOLVERS
+
     parser = subparsers.add_parser(
         "backtest",
         help="run a controller against the simulated room in accelerated time",
@@ -62,7 +64,8 @@ def register(subparsers: Any) -> None:
                         "room default, 0.25; `experiment` takes it from the training data)")
     parser.add_argument("--steps", default=None,
                         help="steps per model, e.g. '20:3,180:2' (default: the paper's)")
-    parser.add_argument("--solver", default="clarabel", help="MPC solver (default: %(default)s)")
+    parser.add_argument("--solver", default=DEFAULT_SOLVER, choices=sorted(SOLVERS),
+                        help="MPC solver (default: %(default)s, the project's)")
     parser.add_argument("--oracle-pwm-period", type=int, default=60, metavar="SECONDS",
                         help="pulse-width period of the oracle's commands (default: %(default)s; "
                         "the MPC's is 1200)")

@@ -1,7 +1,8 @@
 """``icnn-mpc experiment``: the paper's experiment in one command.
 
-Trains the PICNN and FICNN networks it needs on simulated seasons (cached in DIR), then backtests
-PICNN-MPC, FICNN-MPC, the thermostat and the oracle on five-day periods of real weather (the
+Trains the networks it needs on simulated seasons (cached in DIR), then backtests PICNN-MPC,
+FICNN-MPC, MPCs on a horizon of one 20-minute model (the stable "mass" form and the linear
+baseline, 7 h or 24 h), the thermostat and the oracle on five-day periods of real weather (the
 hottest days of the Payerne June record and of the Basel typical year, the coldest Basel days in
 heating), with perfect and noisy forecasts and with the room's events, and writes the comparison
 (DIR/results.json, DIR/results.md) and one figure per period and scenario. See
@@ -18,7 +19,13 @@ from typing import Any
 
 
 def register(subparsers: Any) -> None:
-    from service.backtest.experiment import CONTROLLERS, DEFAULT_WEATHER_DIR, SCENARIOS
+    from models.control.solvers import DEFAULT_SOLVER, SOLVERS
+    from service.backtest.experiment import (
+        CONTROLLERS,
+        DEFAULT_CONTROLLERS,
+        DEFAULT_WEATHER_DIR,
+        SCENARIOS,
+    )
 
     parser = subparsers.add_parser(
         "experiment",
@@ -46,7 +53,11 @@ def register(subparsers: Any) -> None:
                         choices=("payerne-hot", "basel-hot", "basel-cold"), default=None,
                         help="only this period (repeatable; default: all)")
     parser.add_argument("--controller", action="append", choices=CONTROLLERS, default=None,
-                        help="only this controller (repeatable; default: all)")
+                        help="only this controller (repeatable; default: "
+                        f"{', '.join(DEFAULT_CONTROLLERS)}; the 24-hour horizons only when "
+                        "named)")
+    parser.add_argument("--solver", default=DEFAULT_SOLVER, choices=sorted(SOLVERS),
+                        help="the MPCs' solver (default: %(default)s)")
     parser.add_argument("--epochs", type=int, default=None,
                         help="training epochs (default: the paper's Table 1)")
     parser.add_argument("--training-days", type=int, default=None,
@@ -61,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     from service.backtest.experiment import ExperimentConfig, run_experiment
 
     config = ExperimentConfig(out=args.out, weather_dir=args.weather_dir, days=args.days,
-                              seed=args.seed, workers=args.workers)
+                              seed=args.seed, workers=args.workers, solver=args.solver)
     if args.scenario:
         config = replace(config, scenarios=tuple(dict.fromkeys(args.scenario)))
     if args.period:
