@@ -22,7 +22,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, model_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
-from models.control.comfort import ComfortBand
+from models.control.comfort import DEFAULT_PLANNING_MARGIN_K, ComfortBand
 from models.control.horizon import parse_steps
 from models.control.solvers import DEFAULT_SOLVER, SOLVERS
 from models.errors import ConfigError
@@ -121,7 +121,7 @@ class RoomSettings(_Section):
     #: band itself, as in the paper); comfort is still judged, shown and kept by the thermostat
     #: against the band itself. 0.2 K covers the temperature's ripple within a 20-minute pulse
     #: and the model's error (docs/backtest-and-experiment.md has the measured trade-off)
-    planning_margin_k: float = Field(0.2, ge=0, le=2)
+    planning_margin_k: float = Field(DEFAULT_PLANNING_MARGIN_K, ge=0, le=2)
     #: usual time between two readings of a sensor; a reading is stale after twice that
     sensor_interval_s: float = Field(60.0, gt=0, le=86400)
     max_age_s: dict[str, float] = Field(default_factory=dict)

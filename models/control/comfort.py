@@ -23,6 +23,10 @@ def _utc_offset_s(time_s: float, zone: ZoneInfo) -> float:
     return 0.0 if offset is None else offset.total_seconds()
 
 
+#: How far inside the band the MPC plans unless a room says otherwise, K (see ``tightened``).
+DEFAULT_PLANNING_MARGIN_K = 0.2
+
+
 @dataclass(frozen=True)
 class ComfortBand:
     """Lower and upper room temperature bounds in C; the upper one steps at day and night.

@@ -57,6 +57,7 @@ from typing import Any, Literal, cast
 
 import numpy as np
 
+from models.control.comfort import DEFAULT_PLANNING_MARGIN_K
 from models.control.solvers import DEFAULT_SOLVER, SOLVERS
 from models.errors import ConfigError
 from models.room.disturbances import DisturbanceProcess, Disturbances
@@ -160,6 +161,8 @@ class ExperimentConfig:
     periods: tuple[str, ...] = ("payerne-hot", "basel-hot", "basel-cold")
     controllers: tuple[str, ...] = DEFAULT_CONTROLLERS
     solver: str = DEFAULT_SOLVER
+    #: how far inside the band the MPCs plan, K (the oracle plans on the band itself)
+    planning_margin_k: float = DEFAULT_PLANNING_MARGIN_K
     training: dict[str, TrainingRecipe] = field(default_factory=lambda: {
         "cooling": TrainingRecipe("cooling", "2021-05-01", 153),
         "heating": TrainingRecipe("heating", "2020-11-01", 151),
@@ -183,6 +186,9 @@ class ExperimentConfig:
         if self.solver not in SOLVERS:
             raise ConfigError(f"experiment: unknown solver {self.solver!r}; choose from "
                               f"{sorted(SOLVERS)}")
+        if not 0.0 <= self.planning_margin_k <= 2.0:
+            raise ConfigError(f"experiment: planning margin must be in 0..2 K, got "
+                              f"{self.planning_margin_k}")
         if not 1 <= self.days <= 20:
             raise ConfigError(f"experiment: days must be in 1..20, got {self.days}")
 
@@ -350,6 +356,7 @@ class RunTask:
     event_rates: tuple[float, float] = (PAPER_BLINDS_PER_DAY, PAPER_CONNECTION_LOSS_PER_DAY)
     steps: str | None = None  # the MPC's horizon (RoomSettings.steps); None: the paper's
     solver: str = DEFAULT_SOLVER
+    planning_margin_k: float = DEFAULT_PLANNING_MARGIN_K
 
     def key(self) -> str:
         digest = hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode())
@@ -378,7 +385,8 @@ def run_task(task: RunTask) -> dict[str, Any]:
             return cached
     forecast, events = SCENARIOS[task.scenario]
     room = RoomSettings(name="room", models=[Path(p) for p in task.models],
-                        max_heat_kwh=task.max_heat_kwh, steps=task.steps, solver=task.solver)
+                        max_heat_kwh=task.max_heat_kwh, steps=task.steps, solver=task.solver,
+                        planning_margin_k=task.planning_margin_k)
     model = load_room_model(room) if task.models else None
     kind = cast(ControllerKind, "mpc" if is_mpc(task.controller) else
                 task.controller.split("-")[0])
@@ -417,7 +425,8 @@ def tasks_for(config: ExperimentConfig, periods: Sequence[Period],
                     str(config.weather_dir / period.weather_file), period.start_s, period.days,
                     paths, capacity[period.season], seeds[scenario], config.warmup_days,
                     str(config.out / "runs" / period.name / scenario / controller),
-                    steps=None if mpc is None else mpc.steps, solver=config.solver))
+                    steps=None if mpc is None else mpc.steps, solver=config.solver,
+                    planning_margin_k=config.planning_margin_k))
     return tasks
 
 

@@ -119,6 +119,8 @@ def results_document(config: ExperimentConfig, periods: Sequence[Period],
                          "weather": "synthetic", "epochs": r.epochs or "Table 1"}
                      for s, r in config.training.items() if s in capacity},
         "seed": config.seed,
+        "solver": config.solver,
+        "planning_margin_k": config.planning_margin_k,
         "runs": rows,
         "targets": targets,
         "wall_s": round(wall_s, 1),

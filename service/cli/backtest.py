@@ -68,7 +68,13 @@ def register(subparsers: Any) -> None:
                         help="MPC solver (default: %(default)s, the project's)")
     parser.add_argument("--oracle-pwm-period", type=int, default=60, metavar="SECONDS",
                         help="pulse-width period of the oracle's commands (default: %(default)s; "
-                        "the MPC's is 1200)")
+                        "the MPC's is --pwm-period)")
+    parser.add_argument("--pwm-period", dest="pwm_period_s", type=int, default=None,
+                        metavar="SECONDS", help="pulse-width period of the MPC's commands "
+                        "(default: the service's room default, 1200)")
+    parser.add_argument("--planning-margin", dest="planning_margin_k", type=float, default=None,
+                        metavar="K", help="the MPC plans this far inside the comfort band "
+                        "(default: the service's room default, 0.2; 0 for the paper's problem)")
     for flag, key, default in (("--input-weight", "R", 1.0), ("--slack-weight", "lambda", 100.0),
                                ("--slack-linear-weight", "mu", 1000.0)):
         parser.add_argument(flag, type=float, default=None,
@@ -91,7 +97,8 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError("--controller mpc needs --model FILE (a 20- and a 180-minute model)")
     room_fields: dict[str, Any] = {"name": "room", "models": args.model, "steps": args.steps,
                                    "solver": args.solver}
-    for key in ("max_heat_kwh", "input_weight", "slack_weight", "slack_linear_weight"):
+    for key in ("max_heat_kwh", "input_weight", "slack_weight", "slack_linear_weight",
+                "pwm_period_s", "planning_margin_k"):
         if getattr(args, key) is not None:
             room_fields[key] = getattr(args, key)
     try:

@@ -19,6 +19,7 @@ from typing import Any
 
 
 def register(subparsers: Any) -> None:
+    from models.control.comfort import DEFAULT_PLANNING_MARGIN_K
     from models.control.solvers import DEFAULT_SOLVER, SOLVERS
     from service.backtest.experiment import (
         CONTROLLERS,
@@ -58,6 +59,9 @@ def register(subparsers: Any) -> None:
                         "named)")
     parser.add_argument("--solver", default=DEFAULT_SOLVER, choices=sorted(SOLVERS),
                         help="the MPCs' solver (default: %(default)s)")
+    parser.add_argument("--planning-margin", type=float, default=DEFAULT_PLANNING_MARGIN_K,
+                        metavar="K", help="the MPCs plan this far inside the comfort band "
+                        "(default: %(default)s, the service's; 0 for the paper's problem)")
     parser.add_argument("--epochs", type=int, default=None,
                         help="training epochs (default: the paper's Table 1)")
     parser.add_argument("--training-days", type=int, default=None,
@@ -72,7 +76,8 @@ def run(args: argparse.Namespace) -> int:
     from service.backtest.experiment import ExperimentConfig, run_experiment
 
     config = ExperimentConfig(out=args.out, weather_dir=args.weather_dir, days=args.days,
-                              seed=args.seed, workers=args.workers, solver=args.solver)
+                              seed=args.seed, workers=args.workers, solver=args.solver,
+                              planning_margin_k=args.planning_margin)
     if args.scenario:
         config = replace(config, scenarios=tuple(dict.fromkeys(args.scenario)))
     if args.period:
