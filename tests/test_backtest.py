@@ -296,3 +296,18 @@ def test_backtest_command_writes_kpi_and_figure(tmp_path: Path,
     assert json.loads((out / "kpi.json").read_text())["cycles"] == 36
     assert main(["backtest", "--controller", "mpc", "--start", START, "--days", "1",
                  "--out", str(out)]) == 2
+
+
+def test_the_oracle_plans_with_the_mpcs_margin() -> None:
+    """The oracle solves the MPC's problem with the true room: the same planning margin inside
+    the band. Judged on the band itself, the margin buys comfort with energy."""
+    figures = {}
+    for margin_k in (0.0, 0.4):
+        room = RoomSettings(name="room", max_heat_kwh=0.2, planning_margin_k=margin_k)
+        spec = BacktestSpec("oracle", parse_utc(START), 1.0, room, warmup_days=1.0)
+        kpi = closed_loop_figures(run_backtest(spec, WeatherSource(None, 0), None))
+        figures[margin_k] = (kpi["upper_violation_kh"], kpi["cooling_energy_kwh"])
+    (violation_0, energy_0), (violation_m, energy_m) = figures[0.0], figures[0.4]
+    print("oracle without and with a 0.4 K margin:", figures)
+    assert violation_0 > 0.01  # a day on which the upper bound binds
+    assert violation_m < 0.5 * violation_0 and energy_m > energy_0

@@ -343,7 +343,9 @@ class _OracleController:
         self.events = events
         self.gateway = gateway
         self.step_periods = step_periods
-        self.band = room.comfort_band(spec.timezone)
+        # the MPC's problem: the same planning margin inside the band (comfort is judged on the
+        # band itself, for both)
+        self.band = room.comfort_band(spec.timezone).tightened(room.planning_margin_k)
         self.settings = MPCSettings(
             input_weight=room.input_weight, slack_weight=room.slack_weight,
             slack_linear_weight=room.slack_linear_weight, max_heat_kwh=room.max_heat_kwh,
