@@ -206,3 +206,45 @@ def test_at_the_time_limit_the_best_plan_comes_with_its_gap() -> None:
     assert cert is not None and cert.lower_bound <= sol.cost and np.isfinite(cert.gap)
     if sol.status == SolveStatus.TIME_LIMIT:
         assert "gap" in sol.message
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_box_implied_by_fixed_signs_keeps_every_point_of_the_region(seed: int) -> None:
+    # _sign_box shrinks a node's box from its fixed unit signs (monotone pre-activations): every
+    # sampled plan of the box on the fixed sides must lie in the shrunk box, and an emptied box
+    # must hold no such plan.
+    from models.control.solvers.branch_and_bound import _Node
+
+    problem = random_problem(seed, HEATING, upper_fraction=None, lower_fraction=0.5)
+    graph = ReluGraph(problem)
+    search = BranchAndBound(
+        problem, graph, [ClarabelBackend()], Incumbent(problem, graph), time.perf_counter() + 30
+    )
+    rng = np.random.default_rng(seed)
+    u_min, u_max = problem.settings.input_bounds_kwh
+    n = problem.n_steps
+    samples = rng.uniform(u_min, u_max, size=(20000, n))
+    pre_samples = graph.forward(samples)[1]
+    lo, hi = np.full(n, u_min), np.full(n, u_max)
+    pre = graph.forward(np.vstack([lo, hi]))[1]
+    unstable = np.flatnonzero((pre[0] < 0) & (pre[1] > 0))
+    assert unstable.size >= 3
+    shrunk = emptied = 0
+    for _ in range(30):
+        units = rng.choice(unstable, size=int(rng.integers(1, 4)), replace=False)
+        fixed = {int(j): int(rng.choice([-1, 1])) for j in units}
+        node = _Node(lo.copy(), hi.copy(), pre[0], pre[1], fixed, -np.inf)
+        inside = np.all([pre_samples[:, j] * sign >= 0 for j, sign in fixed.items()], axis=0)
+        if not search._sign_box(node):
+            emptied += 1
+            assert not inside.any()
+            continue
+        assert np.all(node.lo <= node.hi)
+        kept = samples[inside]
+        assert np.all(kept >= node.lo - 1e-12) and np.all(kept <= node.hi + 1e-12)
+        shrunk += int(np.any(node.lo > lo) or np.any(node.hi < hi))
+        # the node's corner pre-activations are those of its (new) box
+        assert np.allclose(
+            graph.forward(np.vstack([node.lo, node.hi]))[1], [node.pre_lo, node.pre_hi]
+        )
+    assert shrunk + emptied > 0  # the test exercises the mechanism

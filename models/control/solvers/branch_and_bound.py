@@ -87,6 +87,8 @@ NARROW_MIN = 0.05
 DESCENT_EVERY = 25
 #: Largest violation of a QP's constraints at which its point counts as feasible.
 FEASIBILITY_TOL = 1e-9
+#: Slices per input of the box tightening implied by fixed signs (``_sign_box``; 0: off).
+SIGN_BOX_SLICES = 8
 
 
 def gap_tolerance(cost: float) -> float:
@@ -237,7 +239,62 @@ class BranchAndBound:
             fixed = dict(node.fixed)
             fixed[node.branch_unit] = sign
             child = _Node(node.lo, node.hi, node.pre_lo, node.pre_hi, fixed, node.bound)
+            if SIGN_BOX_SLICES and not self._sign_box(child):
+                self.result.probed_away += 1
+                continue
             self._solve(child)
+
+    def _sign_box(self, node: _Node) -> bool:
+        """Shrink the node's box to what its fixed signs allow; False if nothing is left.
+
+        Every pre-activation is non-decreasing in every input. On the node's region a unit fixed
+        inactive has ``a_j(u) <= 0``, and ``a_j(u) >= a_j(lo with u_i = u_i)``: so u_i is below
+        the first slice point t at which ``a_j(lo with u_i = t) > 0``. A unit fixed active has
+        ``a_j(u) >= 0`` and ``a_j(u) <= a_j(hi with u_i = u_i)``: so u_i is above the last slice
+        point at which ``a_j(hi with u_i = t) < 0``. The box keeps every point of the region; its
+        corners are rolled out again, which makes more units stable.
+        """
+        units = np.array(list(node.fixed), dtype=np.int64)
+        signs = np.array(list(node.fixed.values()))
+        down, up = units[signs < 0], units[signs > 0]
+        lo, hi = node.lo, node.hi
+        n = self.problem.n_steps
+        k = SIGN_BOX_SLICES
+        t = lo[:, None] + (hi - lo)[:, None] * np.linspace(0.0, 1.0, k + 1)[None, :]  # (S, k+1)
+        low_pts = np.repeat(lo[None, None, :], n * (k + 1), axis=0).reshape(n, k + 1, n)
+        high_pts = np.repeat(hi[None, None, :], n * (k + 1), axis=0).reshape(n, k + 1, n)
+        for i in range(n):
+            low_pts[i, :, i] = t[i]
+            high_pts[i, :, i] = t[i]
+        points = np.concatenate([low_pts.reshape(-1, n), high_pts.reshape(-1, n)])
+        temperature, pre = self.graph.forward(points)
+        self.incumbent.offer_batch(points, temperature)
+        pre_low = pre[: n * (k + 1)].reshape(n, k + 1, -1)
+        pre_high = pre[n * (k + 1) :].reshape(n, k + 1, -1)
+        new_lo, new_hi = lo.copy(), hi.copy()
+        for i in range(n):
+            if down.size:
+                # monotone in t: True up to some slice, False after
+                over = np.flatnonzero(np.any(pre_low[i][:, down] > 0.0, axis=1))
+                if over.size:
+                    if over[0] == 0:
+                        return False
+                    new_hi[i] = t[i, over[0]]
+            if up.size:
+                under = np.flatnonzero(np.any(pre_high[i][:, up] < 0.0, axis=1))
+                if under.size:
+                    if under[-1] == k:
+                        return False
+                    new_lo[i] = t[i, under[-1]]
+        if np.any(new_lo > new_hi):
+            return False  # the two kinds of signs exclude each other
+        if np.array_equal(new_lo, lo) and np.array_equal(new_hi, hi):
+            return True
+        corners = np.vstack([new_lo, new_hi])
+        temperature, pre = self.graph.forward(corners)
+        self.incumbent.offer_batch(corners, temperature)
+        node.lo, node.hi, node.pre_lo, node.pre_hi = new_lo, new_hi, pre[0], pre[1]
+        return True
 
     def _box_node(self, lo: Array, hi: Array, parent_bound: float, root: bool = False) -> None:
         # Not at the root: there the incumbent is only no heat or full heat, probing rarely
@@ -335,7 +392,10 @@ class BranchAndBound:
             if bound > best_bound or best is None:
                 best_bound, best = max(bound, best_bound), result
             objective = exact_qp.objective(result.x)
-            certified = objective - bound <= QP_GAP_REL * abs(objective) + QP_GAP_ABS
+            # a negative gap means the point is outside the QP's feasible set (its objective
+            # bounds nothing), not that the bound is tight: the next backend is tried
+            tolerance = QP_GAP_REL * abs(objective) + QP_GAP_ABS
+            certified = -tolerance <= objective - bound <= tolerance
             # A feasible point below the incumbent shows that even the exact bound of this node
             # could not discard it: the node is branched on, a refined bound would be wasted.
             feasible = max(residuals(primal_qp, result.x)) <= FEASIBILITY_TOL
