@@ -77,7 +77,7 @@ MAX_WIDTH_FOR_UNIT_BRANCHING = 0.25
 #: Probing: slices per input and rounds per box (more were measured not to pay).
 PROBE_SLICES = 8
 PROBE_ROUNDS = 2
-DEMOTE_AFTER = 3
+DEMOTE_AFTER = 10
 #: A node's box is narrowed by its dual bound (``_narrow``) when that removes more than NARROW_MIN
 #: of its width in some input, and solved again on the narrowed box at most NARROW_ROUNDS times
 #: (0: its children start from the narrowed box; measured fastest).

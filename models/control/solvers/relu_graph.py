@@ -94,6 +94,30 @@ class ReluGraph:
         self._e_delta = [e[:, 1 : 1 + n] for e in problem.expressions]
         # features per unit of input u (heat q = p u)
         self._e_input = [e[:, 1 + n :] * problem.step_periods[None, :] for e in problem.expressions]
+        # the same data laid out for the batched rollout, once: a small graph is evaluated many
+        # times per problem, and looking the pieces up each time cost as much as the arithmetic
+        self._e_delta_t = [np.ascontiguousarray(e.T) for e in self._e_delta]
+        self._e_input_t = [np.ascontiguousarray(e.T) for e in self._e_input]
+        # per step: the feature weights of all its layers side by side (one product per step),
+        # and each layer's slice of them with its weights on the previous layer
+        self._step_b = [
+            np.ascontiguousarray(np.vstack([layers[i].b for i in idx]).T)
+            if idx
+            else np.zeros((n_features, 0))
+            for idx in self._step_layers
+        ]
+        self._step_c = [
+            np.concatenate([layers[i].c for i in idx]) if idx else np.zeros(0)
+            for idx in self._step_layers
+        ]
+        self._step_plan = [
+            [
+                (la.first, la.first + la.width, la.first - layers[idx[0]].first,
+                 np.ascontiguousarray(la.a.T))
+                for la in (layers[i] for i in idx)
+            ]
+            for idx in self._step_layers
+        ]  # fmt: skip
 
     @staticmethod
     def check(problem: MPCProblem) -> None:
@@ -134,16 +158,24 @@ class ReluGraph:
         delta = np.zeros((batch, self.n_steps))
         pre = np.empty((batch, self.n_units))
         for step in range(self.n_steps):
-            x = self._e0[step][None, :] + delta @ self._e_delta[step].T
-            x = x + u @ self._e_input[step].T
+            x = self._e0[step][None, :] + delta @ self._e_delta_t[step]
+            x = x + u @ self._e_input_t[step]
             delta[:, step] = x @ self._linear[step] - self._beta[step]
-            z = np.zeros((batch, 0))
-            for i in self._step_layers[step]:
-                layer = self.layers[i]
-                value = z @ layer.a.T + x @ layer.b.T + layer.c
-                pre[:, layer.first : layer.first + layer.width] = value
+            plan = self._step_plan[step]
+            if not plan:
+                continue
+            first_unit = plan[0][0]
+            block = pre[:, first_unit : plan[-1][1]]
+            # every layer's feature part at once; the layers then add their previous layer's part
+            np.matmul(x, self._step_b[step], out=block)
+            block += self._step_c[step]
+            z: Array | None = None
+            for first, end, offset, a_t in plan:
+                value = block[:, offset : offset + end - first]
+                if z is not None:
+                    value += z @ a_t
                 z = np.maximum(value, 0.0)
-            if z.shape[1]:
+            if z is not None:
                 delta[:, step] += self._scale[step] * z[:, 0]
         return self.problem.initial_temperature_c + np.cumsum(delta, axis=1), pre
 
