@@ -25,10 +25,15 @@ whose term alone lifts the bound to the incumbent's cost are cut off exactly
 quadratically in every input, so a small gap confines each input to a narrow interval, and a
 narrow box leaves few units unstable.
 
-Branching: while many units are unstable on a box the box is halved along its widest input
-(relative to the input range), which makes most units stable; once few are left, the unit whose
+Branching: while many units are unstable on a box the box is halved, which makes most units
+stable, along the input whose width costs the bound most: each unstable unit's hull-gap score
+(below) spread over the inputs by its pre-activation's slope in each, times the input's width
+(among the inputs at least half as wide as the widest; the widest where the node has no
+relaxation). Once few units are left, the unit whose
 hull gap costs the bound most is fixed to either side, which makes the relaxation exact once no
-unstable unit is left (a leaf is one QP on one linear piece of the rollout).
+unstable unit is left (a leaf is one QP on one linear piece of the rollout). A child with a
+fixed sign first shrinks its box to what the sign allows (``_sign_box``). Any split is valid;
+these choices only decide how soon the bounds meet the incumbent.
 """
 
 from __future__ import annotations
@@ -89,6 +94,8 @@ DESCENT_EVERY = 25
 FEASIBILITY_TOL = 1e-9
 #: Slices per input of the box tightening implied by fixed signs (``_sign_box``; 0: off).
 SIGN_BOX_SLICES = 8
+#: A box is halved along one of the inputs at least this share of its widest input's width.
+SPLIT_WIDTH_SHARE = 0.5
 
 
 def gap_tolerance(cost: float) -> float:
@@ -106,6 +113,7 @@ class _Node:
     bound: float
     branch_unit: int = -1
     plan: Array | None = None  # the plan of the node's relaxation
+    input_scores: Array | None = None  # how much each input's width costs the bound, per kWh
 
 
 @dataclass
@@ -229,6 +237,13 @@ class BranchAndBound:
         few = len(unstable) <= (MAX_UNITS_ON_SMALL_BOX if small else MAX_UNITS_FOR_UNIT_BRANCHING)
         if not node.fixed and not few:
             i = int(np.argmax(width))
+            if node.input_scores is not None:
+                # among the inputs at least half as wide as the widest (so that the box keeps
+                # shrinking in every input), the one whose width costs the bound most
+                weighted = node.input_scores * (node.hi - node.lo)
+                eligible = width >= SPLIT_WIDTH_SHARE * width[i]
+                if float(np.max(weighted[eligible])) > 0.0:
+                    i = int(np.argmax(np.where(eligible, weighted, -1.0)))
             middle = 0.5 * (node.lo[i] + node.hi[i])
             for a, b in ((node.lo[i], middle), (middle, node.hi[i])):
                 lo, hi = node.lo.copy(), node.hi.copy()
@@ -333,6 +348,10 @@ class BranchAndBound:
         if result is not None:
             node.plan = relaxation.inputs(result.x).copy()
             scores = relaxation.branching_scores(result)
+            # a unit's score spread over the inputs by its pre-activation's slope in each: the
+            # input whose width moves the costly units most is the one a box split should halve
+            slopes = relaxation.pre[relaxation.relaxed][:, 1 : 1 + self.problem.n_steps]
+            node.input_scores = (scores + 1e-12) @ slopes
         # a narrowed box may have made some of the relaxation's units stable
         still = (node.pre_lo[relaxation.relaxed] < 0) & (node.pre_hi[relaxation.relaxed] > 0)
         if not still.any():
