@@ -25,10 +25,15 @@ whose term alone lifts the bound to the incumbent's cost are cut off exactly
 quadratically in every input, so a small gap confines each input to a narrow interval, and a
 narrow box leaves few units unstable.
 
-Branching: while many units are unstable on a box the box is halved along its widest input
-(relative to the input range), which makes most units stable; once few are left, the unit whose
+Branching: while many units are unstable on a box the box is halved, which makes most units
+stable, along the input whose width costs the bound most: each unstable unit's hull-gap score
+(below) spread over the inputs by its pre-activation's slope in each, times the input's width
+(among the inputs at least half as wide as the widest; the widest where the node has no
+relaxation). Once few units are left, the unit whose
 hull gap costs the bound most is fixed to either side, which makes the relaxation exact once no
-unstable unit is left (a leaf is one QP on one linear piece of the rollout).
+unstable unit is left (a leaf is one QP on one linear piece of the rollout). A child with a
+fixed sign first shrinks its box to what the sign allows (``_sign_box``). Any split is valid;
+these choices only decide how soon the bounds meet the incumbent.
 """
 
 from __future__ import annotations
@@ -77,7 +82,7 @@ MAX_WIDTH_FOR_UNIT_BRANCHING = 0.25
 #: Probing: slices per input and rounds per box (more were measured not to pay).
 PROBE_SLICES = 8
 PROBE_ROUNDS = 2
-DEMOTE_AFTER = 3
+DEMOTE_AFTER = 10
 #: A node's box is narrowed by its dual bound (``_narrow``) when that removes more than NARROW_MIN
 #: of its width in some input, and solved again on the narrowed box at most NARROW_ROUNDS times
 #: (0: its children start from the narrowed box; measured fastest).
@@ -87,6 +92,10 @@ NARROW_MIN = 0.05
 DESCENT_EVERY = 25
 #: Largest violation of a QP's constraints at which its point counts as feasible.
 FEASIBILITY_TOL = 1e-9
+#: Slices per input of the box tightening implied by fixed signs (``_sign_box``; 0: off).
+SIGN_BOX_SLICES = 8
+#: A box is halved along one of the inputs at least this share of its widest input's width.
+SPLIT_WIDTH_SHARE = 0.5
 
 
 def gap_tolerance(cost: float) -> float:
@@ -104,6 +113,7 @@ class _Node:
     bound: float
     branch_unit: int = -1
     plan: Array | None = None  # the plan of the node's relaxation
+    input_scores: Array | None = None  # how much each input's width costs the bound, per kWh
 
 
 @dataclass
@@ -227,6 +237,13 @@ class BranchAndBound:
         few = len(unstable) <= (MAX_UNITS_ON_SMALL_BOX if small else MAX_UNITS_FOR_UNIT_BRANCHING)
         if not node.fixed and not few:
             i = int(np.argmax(width))
+            if node.input_scores is not None:
+                # among the inputs at least half as wide as the widest (so that the box keeps
+                # shrinking in every input), the one whose width costs the bound most
+                weighted = node.input_scores * (node.hi - node.lo)
+                eligible = width >= SPLIT_WIDTH_SHARE * width[i]
+                if float(np.max(weighted[eligible])) > 0.0:
+                    i = int(np.argmax(np.where(eligible, weighted, -1.0)))
             middle = 0.5 * (node.lo[i] + node.hi[i])
             for a, b in ((node.lo[i], middle), (middle, node.hi[i])):
                 lo, hi = node.lo.copy(), node.hi.copy()
@@ -237,7 +254,62 @@ class BranchAndBound:
             fixed = dict(node.fixed)
             fixed[node.branch_unit] = sign
             child = _Node(node.lo, node.hi, node.pre_lo, node.pre_hi, fixed, node.bound)
+            if SIGN_BOX_SLICES and not self._sign_box(child):
+                self.result.probed_away += 1
+                continue
             self._solve(child)
+
+    def _sign_box(self, node: _Node) -> bool:
+        """Shrink the node's box to what its fixed signs allow; False if nothing is left.
+
+        Every pre-activation is non-decreasing in every input. On the node's region a unit fixed
+        inactive has ``a_j(u) <= 0``, and ``a_j(u) >= a_j(lo with u_i = u_i)``: so u_i is below
+        the first slice point t at which ``a_j(lo with u_i = t) > 0``. A unit fixed active has
+        ``a_j(u) >= 0`` and ``a_j(u) <= a_j(hi with u_i = u_i)``: so u_i is above the last slice
+        point at which ``a_j(hi with u_i = t) < 0``. The box keeps every point of the region; its
+        corners are rolled out again, which makes more units stable.
+        """
+        units = np.array(list(node.fixed), dtype=np.int64)
+        signs = np.array(list(node.fixed.values()))
+        down, up = units[signs < 0], units[signs > 0]
+        lo, hi = node.lo, node.hi
+        n = self.problem.n_steps
+        k = SIGN_BOX_SLICES
+        t = lo[:, None] + (hi - lo)[:, None] * np.linspace(0.0, 1.0, k + 1)[None, :]  # (S, k+1)
+        low_pts = np.repeat(lo[None, None, :], n * (k + 1), axis=0).reshape(n, k + 1, n)
+        high_pts = np.repeat(hi[None, None, :], n * (k + 1), axis=0).reshape(n, k + 1, n)
+        for i in range(n):
+            low_pts[i, :, i] = t[i]
+            high_pts[i, :, i] = t[i]
+        points = np.concatenate([low_pts.reshape(-1, n), high_pts.reshape(-1, n)])
+        temperature, pre = self.graph.forward(points)
+        self.incumbent.offer_batch(points, temperature)
+        pre_low = pre[: n * (k + 1)].reshape(n, k + 1, -1)
+        pre_high = pre[n * (k + 1) :].reshape(n, k + 1, -1)
+        new_lo, new_hi = lo.copy(), hi.copy()
+        for i in range(n):
+            if down.size:
+                # monotone in t: True up to some slice, False after
+                over = np.flatnonzero(np.any(pre_low[i][:, down] > 0.0, axis=1))
+                if over.size:
+                    if over[0] == 0:
+                        return False
+                    new_hi[i] = t[i, over[0]]
+            if up.size:
+                under = np.flatnonzero(np.any(pre_high[i][:, up] < 0.0, axis=1))
+                if under.size:
+                    if under[-1] == k:
+                        return False
+                    new_lo[i] = t[i, under[-1]]
+        if np.any(new_lo > new_hi):
+            return False  # the two kinds of signs exclude each other
+        if np.array_equal(new_lo, lo) and np.array_equal(new_hi, hi):
+            return True
+        corners = np.vstack([new_lo, new_hi])
+        temperature, pre = self.graph.forward(corners)
+        self.incumbent.offer_batch(corners, temperature)
+        node.lo, node.hi, node.pre_lo, node.pre_hi = new_lo, new_hi, pre[0], pre[1]
+        return True
 
     def _box_node(self, lo: Array, hi: Array, parent_bound: float, root: bool = False) -> None:
         # Not at the root: there the incumbent is only no heat or full heat, probing rarely
@@ -276,6 +348,10 @@ class BranchAndBound:
         if result is not None:
             node.plan = relaxation.inputs(result.x).copy()
             scores = relaxation.branching_scores(result)
+            # a unit's score spread over the inputs by its pre-activation's slope in each: the
+            # input whose width moves the costly units most is the one a box split should halve
+            slopes = relaxation.pre[relaxation.relaxed][:, 1 : 1 + self.problem.n_steps]
+            node.input_scores = (scores + 1e-12) @ slopes
         # a narrowed box may have made some of the relaxation's units stable
         still = (node.pre_lo[relaxation.relaxed] < 0) & (node.pre_hi[relaxation.relaxed] > 0)
         if not still.any():
@@ -335,7 +411,10 @@ class BranchAndBound:
             if bound > best_bound or best is None:
                 best_bound, best = max(bound, best_bound), result
             objective = exact_qp.objective(result.x)
-            certified = objective - bound <= QP_GAP_REL * abs(objective) + QP_GAP_ABS
+            # a negative gap means the point is outside the QP's feasible set (its objective
+            # bounds nothing), not that the bound is tight: the next backend is tried
+            tolerance = QP_GAP_REL * abs(objective) + QP_GAP_ABS
+            certified = -tolerance <= objective - bound <= tolerance
             # A feasible point below the incumbent shows that even the exact bound of this node
             # could not discard it: the node is branched on, a refined bound would be wasted.
             feasible = max(residuals(primal_qp, result.x)) <= FEASIBILITY_TOL
