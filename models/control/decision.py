@@ -128,6 +128,9 @@ class DecisionSettings:
 
     comfort: ComfortBand = field(default_factory=ComfortBand)
     mpc: MPCSettings = field(default_factory=MPCSettings)
+    #: the MPC plans this far inside ``comfort`` on the side its supply mode pushes against, K
+    #: (:meth:`ComfortBand.tightened`); 0: the band itself, the paper's problem
+    planning_margin_k: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -202,7 +205,8 @@ def decide(
     mpc_settings = _with_mode(settings.mpc, "cooling" if snapshot.supply_mode == "cooling"
                               else "heating")
     try:
-        problem = MPCProblem.build(horizon, window, settings.comfort, mpc_settings)
+        band = settings.comfort.tightened(settings.planning_margin_k, mpc_settings.mode)
+        problem = MPCProblem.build(horizon, window, band, mpc_settings)
     except ValueError as exc:
         return _thermostat(snapshot, thermostat, f"problem: {exc}")
     solution = solve_function(problem, model.solver)
