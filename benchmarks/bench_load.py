@@ -177,13 +177,17 @@ def run(rooms: int, speed: float, sim_days: float, models: list[Path], broker: M
     instants = sorted({d.time_s for ds in decisions.values() for d in ds})
     expected = math.floor(end_s / PERIOD_S) - math.floor(begin_s / PERIOD_S)
     per_period, latencies, fallbacks = [], [], 0
+    fallback_reasons: dict[str, int] = {}
     for t0 in instants[2:]:  # the first two: sensors still arriving
         lags = []
         for name in names:
             mine = [d for d in decisions[name] if d.time_s == t0]
             if mine and (name, mine[0].seq) in arrival:
                 lags.append(arrival[(name, mine[0].seq)] - clock.wall_s_for(t0))
-                fallbacks += mine[0].mode != "mpc"
+                if mine[0].mode != "mpc":
+                    fallbacks += 1
+                    reason = mine[0].reason.split(":")[0]
+                    fallback_reasons[reason] = fallback_reasons.get(reason, 0) + 1
         if len(lags) == rooms:
             per_period.append(max(lags))
             latencies += lags
@@ -194,6 +198,7 @@ def run(rooms: int, speed: float, sim_days: float, models: list[Path], broker: M
         "periods_expected": expected, "periods_served": len(instants),
         "periods_measured": len(per_period),
         "fallback_share": fallbacks / max(1, len(latencies)),
+        "fallback_reasons": fallback_reasons,
         "messages_sent": source.sent,
         "all_rooms_cycle_s": _stats(per_period),
         "site_cycle_in_process_mean_s": sums["icnn_mpc_site_cycle_seconds_sum"]
