@@ -117,8 +117,7 @@ class RoomSettings(_Section):
     slack_weight: float = Field(100.0, gt=0)
     slack_linear_weight: float = Field(1000.0, ge=0)
     enforce_lower_bound: bool = True
-    #: the MPC plans against the comfort band narrowed by this margin on the side its supply
-    #: mode pushes against (upper in cooling, lower in heating), K (0: the
+    #: the MPC plans against the comfort band narrowed by this margin on both sides, K (0: the
     #: band itself, as in the paper); comfort is still judged, shown and kept by the thermostat
     #: against the band itself. 0.2 K covers the temperature's ripple within a 20-minute pulse
     #: and the model's error (docs/backtest-and-experiment.md has the measured trade-off)

@@ -156,8 +156,9 @@ class RoomController:
             slack_linear_weight=settings.slack_linear_weight, max_heat_kwh=settings.max_heat_kwh,
             enforce_lower_bound=settings.enforce_lower_bound,
             time_limit_s=settings.solve_time_limit_s)
-        self.decision_settings = DecisionSettings(band, mpc_settings,
-                                                  settings.planning_margin_k)
+        #: the MPC plans against the band narrowed by the planning margin
+        self.decision_settings = DecisionSettings(band.tightened(settings.planning_margin_k),
+                                                  mpc_settings)
         self.inputs = RoomInputs({n: settings.max_age_of(n) for n in SENSOR_NAMES},
                                  settings.forecast_max_age_s, future_tolerance_s=60.0 + speed)
         self.thermostat = Thermostat(band, open_margin_k=settings.thermostat.open_margin_k,

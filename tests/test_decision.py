@@ -21,7 +21,6 @@ from models.control.decision import (
 )
 from models.control.mpc import MPCProblem, MPCSettings, MPCSolution, SolveStatus, no_plan
 from models.control.solvers import solve
-from models.errors import ConfigError
 from models.icnn.features import BaseGrid
 from models.icnn.rollout import Horizon, RolloutWindow
 from models.room.thermostat import Thermostat
@@ -138,7 +137,7 @@ def test_a_planning_margin_heats_where_the_band_alone_needs_none(hz: Horizon) ->
     band = ComfortBand(lower_c=lower, upper_day_c=upper, upper_night_c=upper)
     plans = {}
     for margin_k in (0.0, 0.1):
-        settings = DecisionSettings(band, SETTINGS.mpc, planning_margin_k=margin_k)
+        settings = DecisionSettings(band.tightened(margin_k), SETTINGS.mpc)
         decision = decide(_snapshot(history, forecast, supply_mode="heating"), RoomModel(hz),
                           settings, Thermostat(band))
         assert decision.mode == "mpc" and decision.plan is not None
@@ -240,16 +239,3 @@ def test_a_decision_never_carries_a_duty_outside_0_1() -> None:
     for duty in (math.nan, math.inf, -0.1, 1.1):
         with pytest.raises(ValueError, match="duty"):
             Decision("mpc", duty, "x")
-
-
-def test_the_margin_moves_the_bound_the_supply_pushes_against() -> None:
-    band = ComfortBand(lower_c=21.0, upper_day_c=25.0, upper_night_c=23.0)
-    cooling, heating, both = (band.tightened(0.2, "cooling"), band.tightened(0.2, "heating"),
-                              band.tightened(0.2))
-    assert (cooling.lower_c, cooling.upper_day_c, cooling.upper_night_c) == pytest.approx(
-        (21.0, 24.8, 22.8))
-    assert (heating.lower_c, heating.upper_day_c, heating.upper_night_c) == pytest.approx(
-        (21.2, 25.0, 23.0))
-    assert (both.lower_c, both.upper_day_c) == pytest.approx((21.2, 24.8))
-    with pytest.raises(ConfigError):
-        band.tightened(-0.1)

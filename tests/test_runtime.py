@@ -165,6 +165,8 @@ def test_the_mpc_plans_inside_the_margin_and_the_band_itself_is_shown(tmp_path: 
     runtime = _create(settings)
     room = runtime.rooms["r"]
     assert room.band.lower_c == 22.0 and room.band.upper_day_c == 25.0
-    assert room.decision_settings.comfort == room.band == room.thermostat.band
-    assert room.decision_settings.planning_margin_k == 0.3
+    planned = room.decision_settings.comfort
+    assert (planned.lower_c, planned.upper_day_c, planned.upper_night_c) == pytest.approx(
+        (22.3, 24.7, 22.7))
+    assert room.thermostat.band == room.band
     runtime.store.close()

@@ -10,7 +10,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 from datetime import UTC, datetime
-from typing import Literal
 from zoneinfo import ZoneInfo
 
 import numpy as np
@@ -80,22 +79,14 @@ class ComfortBand:
         hours: NDArray[np.float64] = (np.mod(local_s, 86400.0) / 3600.0).reshape(t.shape)
         return hours
 
-    def tightened(self, margin_k: float,
-                  mode: Literal["cooling", "heating"] | None = None) -> ComfortBand:
-        """The band narrowed by ``margin_k`` (K, >= 0): what a controller plans against to keep a
-        margin for model error and the ripple within a pulse.
-
-        In ``mode`` "cooling" only the upper bounds move down (cooling pushes against nothing
-        else: the room leaves the band upwards when the panels cannot keep up), in "heating"
-        only the lower bound moves up; with no mode both sides move.
-        """
+    def tightened(self, margin_k: float) -> ComfortBand:
+        """The band narrowed by ``margin_k`` (K, >= 0) on both sides: what a controller plans
+        against to keep a margin for model error and the ripple within a period."""
         if not (math.isfinite(margin_k) and margin_k >= 0.0):
             raise ConfigError(f"comfort band: margin must be >= 0 K, got {margin_k!r}")
-        lower = 0.0 if mode == "cooling" else margin_k
-        upper = 0.0 if mode == "heating" else margin_k
-        return replace(self, lower_c=self.lower_c + lower,
-                       upper_day_c=self.upper_day_c - upper,
-                       upper_night_c=self.upper_night_c - upper)
+        return replace(self, lower_c=self.lower_c + margin_k,
+                       upper_day_c=self.upper_day_c - margin_k,
+                       upper_night_c=self.upper_night_c - margin_k)
 
     def bounds(self, time_s: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(lower_c, upper_c) at UTC epoch seconds ``time_s``; both arrays of its shape."""

@@ -128,9 +128,6 @@ class DecisionSettings:
 
     comfort: ComfortBand = field(default_factory=ComfortBand)
     mpc: MPCSettings = field(default_factory=MPCSettings)
-    #: the MPC plans this far inside ``comfort`` on the side its supply mode pushes against, K
-    #: (:meth:`ComfortBand.tightened`); 0: the band itself, the paper's problem
-    planning_margin_k: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -205,8 +202,7 @@ def decide(
     mpc_settings = _with_mode(settings.mpc, "cooling" if snapshot.supply_mode == "cooling"
                               else "heating")
     try:
-        band = settings.comfort.tightened(settings.planning_margin_k, mpc_settings.mode)
-        problem = MPCProblem.build(horizon, window, band, mpc_settings)
+        problem = MPCProblem.build(horizon, window, settings.comfort, mpc_settings)
     except ValueError as exc:
         return _thermostat(snapshot, thermostat, f"problem: {exc}")
     solution = solve_function(problem, model.solver)

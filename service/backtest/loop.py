@@ -345,8 +345,7 @@ class _OracleController:
         self.step_periods = step_periods
         # the MPC's problem: the same planning margin inside the band (comfort is judged on the
         # band itself, for both)
-        self.band = room.comfort_band(spec.timezone)
-        self.planning_margin_k = room.planning_margin_k
+        self.band = room.comfort_band(spec.timezone).tightened(room.planning_margin_k)
         self.settings = MPCSettings(
             input_weight=room.input_weight, slack_weight=room.slack_weight,
             slack_linear_weight=room.slack_linear_weight, max_heat_kwh=room.max_heat_kwh,
@@ -364,8 +363,7 @@ class _OracleController:
         minutes = sum(self.step_periods) * BASE_PERIOD_S // STEP_S
         exogenous = Exogenous.from_functions(self.spec.params, t0_s, minutes, self._sample,
                                              self.events.solar_gain_factor)
-        band = self.band.tightened(self.planning_margin_k, mode)
-        problem = OracleProblem.build(self.spec.params, room.state, mode, band,
+        problem = OracleProblem.build(self.spec.params, room.state, mode, self.band,
                                       self.settings, exogenous, self.step_periods)
         solution = solve_oracle(problem, self.settings.time_limit_s)
         solve_ms = 1000.0 * (time.perf_counter() - started)
