@@ -24,6 +24,7 @@ from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, Settings
 
 from models.control.comfort import DEFAULT_PLANNING_MARGIN_K, ComfortBand
 from models.control.horizon import parse_steps
+from models.control.mpc import MPCSettings
 from models.control.solvers import DEFAULT_SOLVER, SOLVERS
 from models.errors import ConfigError
 from models.room.valve import DEFAULT_PWM_PERIOD_S
@@ -156,6 +157,18 @@ class RoomSettings(_Section):
 
     def comfort_band(self, timezone: str) -> ComfortBand:
         return ComfortBand(**self.comfort.model_dump(), timezone=timezone)
+
+    def mpc_settings(self) -> MPCSettings:
+        """The MPC's weights and limits of this room (the supply mode is set per cycle)."""
+        return MPCSettings(
+            input_weight=self.input_weight, slack_weight=self.slack_weight,
+            slack_linear_weight=self.slack_linear_weight, max_heat_kwh=self.max_heat_kwh,
+            enforce_lower_bound=self.enforce_lower_bound, time_limit_s=self.solve_time_limit_s)
+
+    def planning_band(self, timezone: str) -> ComfortBand:
+        """The band the MPC (and the backtest's oracle) plans against: the comfort band
+        narrowed by ``planning_margin_k``."""
+        return self.comfort_band(timezone).tightened(self.planning_margin_k)
 
 
 class Settings(BaseSettings):

@@ -56,7 +56,6 @@ from models.control.decision import (
     SupplyState,
     decide,
 )
-from models.control.mpc import MPCSettings
 from models.room.changeover import Changeover
 from models.room.thermostat import Thermostat
 from models.signals import SENSOR_NAMES
@@ -151,14 +150,9 @@ class RoomController:
         band = settings.comfort_band(timezone)
         #: the room's comfort band (what the dashboard shows and the thermostat keeps)
         self.band = band
-        mpc_settings = MPCSettings(
-            input_weight=settings.input_weight, slack_weight=settings.slack_weight,
-            slack_linear_weight=settings.slack_linear_weight, max_heat_kwh=settings.max_heat_kwh,
-            enforce_lower_bound=settings.enforce_lower_bound,
-            time_limit_s=settings.solve_time_limit_s)
         #: the MPC plans against the band narrowed by the planning margin
-        self.decision_settings = DecisionSettings(band.tightened(settings.planning_margin_k),
-                                                  mpc_settings)
+        self.decision_settings = DecisionSettings(settings.planning_band(timezone),
+                                                  settings.mpc_settings())
         self.inputs = RoomInputs({n: settings.max_age_of(n) for n in SENSOR_NAMES},
                                  settings.forecast_max_age_s, future_tolerance_s=60.0 + speed)
         self.thermostat = Thermostat(band, open_margin_k=settings.thermostat.open_margin_k,

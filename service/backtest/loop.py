@@ -44,7 +44,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.control.decision import Decision, RoomModel
-from models.control.mpc import MPCSettings
 from models.control.oracle import PAPER_STEP_PERIODS, Exogenous, OracleProblem, solve_oracle
 from models.errors import ConfigError
 from models.room.disturbances import DisturbanceProcess, Disturbances, SensorFaults
@@ -345,11 +344,8 @@ class _OracleController:
         self.step_periods = step_periods
         # the MPC's problem: the same planning margin inside the band (comfort is judged on the
         # band itself, for both)
-        self.band = room.comfort_band(spec.timezone).tightened(room.planning_margin_k)
-        self.settings = MPCSettings(
-            input_weight=room.input_weight, slack_weight=room.slack_weight,
-            slack_linear_weight=room.slack_linear_weight, max_heat_kwh=room.max_heat_kwh,
-            enforce_lower_bound=room.enforce_lower_bound, time_limit_s=room.solve_time_limit_s)
+        self.band = room.planning_band(spec.timezone)
+        self.settings = room.mpc_settings()
         self.topics = room.topics(spec.site)
         self._seq = 0
 
