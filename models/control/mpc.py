@@ -88,6 +88,29 @@ class MPCSettings:
         return 0.0, self.max_heat_kwh
 
 
+def minimal_slack_k(temperature_c: Array, lower_c: Array, upper_c: Array,
+                    enforce_lower_bound: bool) -> Array:
+    """Smallest eps_k >= 0 that makes ``temperature_c`` feasible for the band, K.
+
+    temperature_c, lower_c, upper_c : shape (S,), C, at the end of every step
+    """
+    upper = np.maximum(temperature_c - upper_c, 0.0)
+    if not enforce_lower_bound:
+        return upper
+    return np.maximum(upper, np.maximum(lower_c - temperature_c, 0.0))
+
+
+def plan_cost(settings: MPCSettings, step_periods: Array | NDArray[np.int64], u_kwh: Array,
+              slack_k: Array) -> float:
+    """The MPC's objective sum_k p_k (R u_k^2 + lambda eps_k^2 + mu eps_k), where p_k is the
+    number of base periods of step k; u_kwh (kWh per base period) and slack_k (K) shape (S,)."""
+    u = np.asarray(u_kwh, dtype=np.float64)
+    eps = np.asarray(slack_k, dtype=np.float64)
+    st = settings
+    stage = st.input_weight * u**2 + st.slack_weight * eps**2 + st.slack_linear_weight * eps
+    return float(np.sum(step_periods * stage))
+
+
 @dataclass(frozen=True)
 class MPCProblem:
     """One instance of paper eq. 8: horizon, state and forecast, comfort band, weights.
@@ -196,18 +219,12 @@ class MPCProblem:
 
     def minimal_slack(self, temperature_c: Array) -> Array:
         """Smallest eps_k >= 0 that makes ``temperature_c`` (S,) feasible, K."""
-        upper = np.maximum(temperature_c - self.upper_c, 0.0)
-        if not self.settings.enforce_lower_bound:
-            return upper
-        return np.maximum(upper, np.maximum(self.lower_c - temperature_c, 0.0))
+        return minimal_slack_k(temperature_c, self.lower_c, self.upper_c,
+                               self.settings.enforce_lower_bound)
 
     def cost(self, u_kwh: Array, slack_k: Array) -> float:
-        """The objective sum_k p_k (R u_k^2 + lambda eps_k^2 + mu eps_k)."""
-        u = np.asarray(u_kwh, dtype=np.float64)
-        eps = np.asarray(slack_k, dtype=np.float64)
-        st = self.settings
-        stage = st.input_weight * u**2 + st.slack_weight * eps**2 + st.slack_linear_weight * eps
-        return float(np.sum(self.step_periods * stage))
+        """The objective sum_k p_k (R u_k^2 + lambda eps_k^2 + mu eps_k) (:func:`plan_cost`)."""
+        return plan_cost(self.settings, self.step_periods, u_kwh, slack_k)
 
     def evaluate(self, u_kwh: Array) -> tuple[Array, Array, float]:
         """(true temperatures, minimal slack, cost) of an input sequence: how plans are judged."""

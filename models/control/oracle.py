@@ -54,7 +54,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from models.control.comfort import ComfortBand
-from models.control.mpc import Mode, MPCSettings, SolveStatus
+from models.control.mpc import Mode, MPCSettings, SolveStatus, minimal_slack_k, plan_cost
 from models.room.plant import STEP_S, Room, RoomParameters, RoomState
 from models.timebase import BASE_PERIOD_S
 
@@ -320,18 +320,12 @@ class OracleProblem:
     # -- the MPC's cost on this model --------------------------------------------------------
     def minimal_slack(self, temperature_c: Array) -> Array:
         """Smallest eps_k >= 0 that makes ``temperature_c`` (S,) feasible, K."""
-        upper = np.maximum(temperature_c - self.upper_c, 0.0)
-        if not self.settings.enforce_lower_bound:
-            return upper
-        return np.maximum(upper, np.maximum(self.lower_c - temperature_c, 0.0))
+        return minimal_slack_k(temperature_c, self.lower_c, self.upper_c,
+                               self.settings.enforce_lower_bound)
 
     def cost(self, u_kwh: Array, slack_k: Array) -> float:
-        """sum_k p_k (R u_k^2 + lambda eps_k^2 + mu eps_k), as :meth:`MPCProblem.cost`."""
-        st = self.settings
-        u = np.asarray(u_kwh, dtype=np.float64)
-        eps = np.asarray(slack_k, dtype=np.float64)
-        stage = st.input_weight * u**2 + st.slack_weight * eps**2 + st.slack_linear_weight * eps
-        return float(np.sum(self.step_periods * stage))
+        """The MPC's objective (:func:`models.control.mpc.plan_cost`)."""
+        return plan_cost(self.settings, self.step_periods, u_kwh, slack_k)
 
     def evaluate(self, u_kwh: Array) -> tuple[Array, Array, float]:
         """(true temperatures, minimal slack, cost) of an input sequence."""
