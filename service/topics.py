@@ -380,6 +380,30 @@ def parse_valve_command(payload: bytes | bytearray | str) -> ValveCommandPayload
     return _validate(ValveCommandPayload, "valve/command", _load("valve/command", payload))
 
 
+#: what a gateway does with a well-formed valve command (:func:`judge_valve_command`)
+CommandVerdict = Literal["accepted", "expired", "future", "stale"]
+
+
+def judge_valve_command(command: ValveCommandPayload, now_s: float,
+                        held: tuple[float, int] | None, expiry_s: float | None,
+                        future_tolerance_s: float) -> tuple[CommandVerdict, float, float]:
+    """The contract's rule for a valve command arriving at ``now_s`` (UTC s, the gateway's
+    clock): expired if its validity (``valid_until``, cut to ``now_s + expiry_s`` when the
+    broker forwarded an MQTT expiry, in seconds of the gateway's clock) is over; refused if its
+    ``ts`` is more than ``future_tolerance_s`` ahead; stale unless (ts, seq) is newer than the
+    ``held`` command's; else accepted. Returns (verdict, ts_s, valid_until_s)."""
+    ts_s, valid_until_s = ts_seconds(command.ts), ts_seconds(command.valid_until)
+    if expiry_s is not None:
+        valid_until_s = min(valid_until_s, now_s + float(expiry_s))
+    if valid_until_s <= now_s:
+        return "expired", ts_s, valid_until_s
+    if ts_s > now_s + future_tolerance_s:
+        return "future", ts_s, valid_until_s
+    if held is not None and (ts_s, command.seq) <= held:
+        return "stale", ts_s, valid_until_s
+    return "accepted", ts_s, valid_until_s
+
+
 def parse_controller_status(payload: bytes | bytearray | str) -> ControllerStatusPayload:
     raw = payload.decode("utf-8", "replace") if isinstance(payload, bytes | bytearray) else payload
     if raw.strip() == STATUS_OFFLINE_PAYLOAD.decode():

@@ -11,9 +11,13 @@ import pytest
 from service.topics import (
     PAYLOAD_REASONS,
     PayloadError,
+    ValveCommandPayload,
+    judge_valve_command,
     parse_forecast,
     parse_sensor,
     parse_supply_mode,
+    parse_valve_command,
+    valve_command_payload,
 )
 
 T0 = 1_782_907_200.0  # 2026-07-01T12:00:00Z
@@ -72,3 +76,24 @@ def test_other_parsers_and_an_unknown_sensor() -> None:
                         ({"ts": None}, "wrong_type")]:
         assert reason(lambda c=change: parse_forecast(json.dumps({**good, **c}))) == why, change
     assert all(r == r.lower() and " " not in r for r in PAYLOAD_REASONS)
+
+
+def test_the_command_rule_of_the_contract() -> None:
+    """One rule for the simulated room and the backtest's gateway: expiry (cut by the broker's
+    MQTT expiry), a ts too far ahead, and (ts, seq) that is not newer than the held command."""
+    def command(seq: int, ts_s: float, valid_for_s: float = 2400.0) -> ValveCommandPayload:
+        return parse_valve_command(valve_command_payload(0.5, 1200, "mpc", seq, int(ts_s),
+                                                         int(ts_s + valid_for_s)))
+
+    now = T0 + 60
+    assert judge_valve_command(command(5, T0), now, None, None, 300.0) == (
+        "accepted", T0, T0 + 2400)
+    assert judge_valve_command(command(5, T0), now, None, 1200.0, 300.0)[2] == now + 1200
+    assert judge_valve_command(command(5, T0), now, None, 0.0, 300.0)[0] == "expired"
+    assert judge_valve_command(command(5, T0, 60.0), now, None, None, 300.0)[0] == "expired"
+    assert judge_valve_command(command(5, now + 301), now, None, None, 300.0)[0] == "future"
+    assert judge_valve_command(command(5, now + 299), now, None, None, 300.0)[0] == "accepted"
+    assert judge_valve_command(command(5, T0), now, (T0, 5), None, 300.0)[0] == "stale"
+    assert judge_valve_command(command(4, T0), now, (T0, 5), None, 300.0)[0] == "stale"
+    assert judge_valve_command(command(6, T0), now, (T0, 5), None, 300.0)[0] == "accepted"
+    assert judge_valve_command(command(1, T0 + 1), now, (T0, 5), None, 300.0)[0] == "accepted"

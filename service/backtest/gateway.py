@@ -23,7 +23,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from models.room.valve import ValveCommand
-from service.topics import PayloadError, Topics, parse_valve_command, ts_seconds
+from service.topics import PayloadError, Topics, judge_valve_command, parse_valve_command
 
 #: how far ahead of the gateway's clock a command's ``ts`` may be (as sim-room at speed 1), s
 FUTURE_TOLERANCE_S = 301.0
@@ -68,13 +68,14 @@ class MemoryGateway:
         except PayloadError:
             self.counters.rejected += 1
             return True
-        ts_s = ts_seconds(command.ts)
-        valid_until_s = min(ts_seconds(command.valid_until), now + float(expiry_s))
-        if valid_until_s <= now:
+        held = None if self.held is None else (self.held.ts_s, self.held.seq)
+        verdict, ts_s, valid_until_s = judge_valve_command(command, now, held, expiry_s,
+                                                           FUTURE_TOLERANCE_S)
+        if verdict == "expired":
             self.counters.expired += 1
-        elif ts_s > now + FUTURE_TOLERANCE_S:
+        elif verdict == "future":
             self.counters.rejected += 1
-        elif self.held is not None and (ts_s, command.seq) <= (self.held.ts_s, self.held.seq):
+        elif verdict == "stale":
             self.counters.stale += 1
         else:
             valve = ValveCommand(float(command.duty), command.period_s, valid_until_s)

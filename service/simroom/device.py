@@ -61,10 +61,10 @@ from service.topics import (
     PayloadError,
     Topics,
     forecast_payload,
+    judge_valve_command,
     parse_valve_command,
     sensor_payload,
     supply_mode_payload,
-    ts_seconds,
 )
 
 log = logging.getLogger(__name__)
@@ -293,24 +293,27 @@ class SimRoomDevice:
             with self._lock:
                 self._counters.commands_rejected += 1
             return
-        ts_s, valid_until_s = ts_seconds(payload.ts), ts_seconds(payload.valid_until)
         expiry = getattr(message.properties, "MessageExpiryInterval", None)
-        if expiry is not None:  # remaining wall-clock seconds, as the broker forwards it
-            valid_until_s = min(valid_until_s, now + float(expiry) * self.clock.speed)
+        # the broker forwards the remaining wall-clock seconds: simulated ones at our speed
+        expiry_s = None if expiry is None else float(expiry) * self.clock.speed
         tolerance_s = 300.0 + self.clock.speed
         with self._lock:
-            if valid_until_s <= now:
+            held = self._held
+            verdict, ts_s, valid_until_s = judge_valve_command(
+                payload, now, None if held is None else (held.ts_s, held.seq), expiry_s,
+                tolerance_s)
+            if verdict == "expired":
                 log.warning("ignored valve command seq %d: expired at %s", payload.seq,
                             payload.valid_until)
                 self._counters.commands_expired += 1
                 return
-            if ts_s > now + tolerance_s:
+            if verdict == "future":
                 log.warning("rejected valve command seq %d: ts %s is in the future", payload.seq,
                             payload.ts)
                 self._counters.commands_rejected += 1
                 return
-            held = self._held
-            if held is not None and (ts_s, payload.seq) <= (held.ts_s, held.seq):
+            if verdict == "stale":
+                assert held is not None
                 log.warning("ignored valve command seq %d of %s: not newer than the one held "
                             "(seq %d)", payload.seq, payload.ts, held.seq)
                 self._counters.commands_stale += 1
