@@ -26,7 +26,12 @@ Safety rules:
   closes the valve.
 
 Sequence numbers come from the store in blocks (:meth:`service.store.Store.reserve_seq`), so they
-increase across restarts.
+increase across restarts. While the store refuses writes a controller counts on past its block
+uncommitted; the retained valve command on the broker then carries the last number used, and a
+restarted controller continues above it (:meth:`RoomController.observe_command_seq`), so even two
+restarts in a row with a full disk never repeat a ``seq``. (A command published in the moment
+between connecting and receiving the retained one may still be refused by the device as not
+newer; the next one is accepted.)
 """
 
 from __future__ import annotations
@@ -172,6 +177,8 @@ class RoomController:
         self.store_error: str | None = None
         self._seq_next = 0
         self._seq_end = 0
+        #: set once a valve command of this room was seen on the broker (see Runtime.start)
+        self.command_seen = threading.Event()
         self._abandoned: list[Future[tuple[Decision, Thermostat]]] = []
         self._last_fresh_room_s = -math.inf
 
@@ -383,10 +390,23 @@ class RoomController:
                 self.override = None
 
     # -- output --------------------------------------------------------------------------------
+    def observe_command_seq(self, seq: int) -> None:
+        """A valve command of this room seen on the broker (the retained one after a restart,
+        or our own echo): numbering goes on above it."""
+        with self._lock:
+            self.command_seen.set()
+            if seq < self._seq_next:
+                return
+            log.info("room %s: the broker holds command seq %d; numbering goes on from %d",
+                     self.name, seq, seq + 1)
+            self._seq_next = seq + 1
+            self._seq_end = max(self._seq_end, self._seq_next)
+
     def _next_seq(self) -> int:
         if self._seq_next >= self._seq_end:
             try:
-                self._seq_next, self._seq_end = self.store.reserve_seq(self.name)
+                self._seq_next, self._seq_end = self.store.reserve_seq(
+                    self.name, at_least=self._seq_next)
             except StoreError as exc:  # keep counting; a restart may then repeat a few
                 self._store_failed("reserve_seq", exc)
                 self._seq_end = self._seq_next + 1

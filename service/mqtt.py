@@ -1,7 +1,9 @@
 """The controller's MQTT connection (paho-mqtt 2.x, callback API 2, MQTT 5).
 
 One client for the process: it subscribes to every room's sensors, supply mode and forecast,
-hands each message to a callback (the service checks and counts it), and publishes valve
+and to the room's own valve command (the retained one tells a restarted controller the last
+``seq`` the device may have seen), hands each message to a callback (the service checks and
+counts it), and publishes valve
 commands (QoS 1, retained, message expiry of two periods) and statuses (retained). Its last will
 is the site's availability topic (see :mod:`service.topics`). It reconnects with exponential
 backoff by itself and resubscribes on every connection; QoS 1 commands published while the
@@ -131,7 +133,8 @@ class MqttLink:
             return
         subscriptions = []
         for topics in self._rooms:
-            subscriptions += [(topics.sensor_wildcard, 1), (topics.forecast_weather, 1)]
+            subscriptions += [(topics.sensor_wildcard, 1), (topics.forecast_weather, 1),
+                              (topics.valve_command, 1)]
         if subscriptions:
             client.subscribe(subscriptions)
         client.publish(self.availability_topic, ONLINE, qos=STATUS_QOS, retain=True)

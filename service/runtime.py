@@ -24,13 +24,24 @@ from service.metrics import Metrics
 from service.mqtt import MqttLink
 from service.scheduler import ControlScheduler
 from service.store import Store, StoreError
-from service.topics import PayloadError, parse_forecast, parse_sensor, parse_supply_mode
+from service.topics import (
+    VALVE_COMMAND_SUFFIX,
+    PayloadError,
+    parse_forecast,
+    parse_sensor,
+    parse_supply_mode,
+    parse_valve_command,
+)
 
 log = logging.getLogger(__name__)
 
 SECONDS_PER_DAY = 86400
 #: larger MQTT payloads are refused unread (a forecast of 10,000 steps is about 0.6 MB)
 MAX_PAYLOAD_BYTES = 1_000_000
+
+
+#: Wall seconds ``start`` waits for the rooms' retained valve commands after connecting.
+RETAINED_COMMAND_GRACE_S = 1.0
 
 
 def load_room_model(room: RoomSettings) -> RoomModel | None:
@@ -137,9 +148,22 @@ class Runtime:
             room.restore(now)
         if self.link is not None:
             self.link.start()
+            self._await_retained_commands(RETAINED_COMMAND_GRACE_S)
         if self.scheduler is not None:
             self.scheduler.start()
         log.info("controller running: %d rooms, %s", len(self.rooms), self.clock.describe())
+
+    def _await_retained_commands(self, grace_s: float) -> None:
+        """Wait (at most ``grace_s``) for the broker's retained command of every room before the
+        first command goes out: its seq is where numbering goes on (``observe_command_seq``). A
+        room that has none (a new site) costs the grace once; a broker that is away costs the
+        grace, and its retained commands floor the numbering when they arrive."""
+        deadline = time.monotonic() + grace_s
+        if self.link is None or not self.link.wait_connected(grace_s):
+            return
+        for room in self.rooms.values():
+            if not room.command_seen.wait(max(deadline - time.monotonic(), 0.0)):
+                break
 
     def stop(self) -> None:
         if self.scheduler is not None:
@@ -201,6 +225,9 @@ class Runtime:
         :mod:`service.inputs`). Rejections are logged at most a few times a minute per reason.
         """
         now = self.clock.now_s()
+        if topic.endswith(VALVE_COMMAND_SUFFIX):
+            self._on_command(topic[: -len(VALVE_COMMAND_SUFFIX)], payload)
+            return
         if "/sensor/" in topic:
             base, name = topic.rsplit("/sensor/", 1)
             kind = "supply_mode" if name == "supply_mode" else "sensor"
@@ -234,6 +261,19 @@ class Runtime:
             self._reject(kind, why, f"{topic}: rejected ({why})")
         else:
             self.metrics.accepted.labels(kind).inc()
+
+    def _on_command(self, base: str, payload: bytes) -> None:
+        """A valve command of one of our rooms: its seq floors the room's numbering. Not an
+        input: nothing else of it is used, and an unreadable one is only logged."""
+        room = self._by_base.get(base)
+        if room is None or len(payload) > MAX_PAYLOAD_BYTES:
+            return
+        try:
+            command = parse_valve_command(payload)
+        except PayloadError as exc:
+            self._rejections.warning("valve command", f"ignored a valve command: {exc}")
+            return
+        room.observe_command_seq(command.seq)
 
     def _reject(self, kind: str, reason: str, message: str) -> None:
         self.metrics.rejected.labels(kind, reason).inc()

@@ -284,12 +284,14 @@ class Store:
         return _decision(rows[0])
 
     # -- sequence numbers ------------------------------------------------------------------
-    def reserve_seq(self, room: str, block: int = SEQ_BLOCK) -> tuple[int, int]:
-        """A block [first, end) of sequence numbers no earlier or later call hands out."""
+    def reserve_seq(self, room: str, block: int = SEQ_BLOCK, at_least: int = 0) -> tuple[int, int]:
+        """A block [first, end) of sequence numbers no earlier or later call hands out, starting
+        at ``at_least`` or later (numbers the controller knows were used elsewhere, e.g. the
+        device's retained command)."""
         with self._transaction() as db:
             row = db.execute("SELECT value FROM state WHERE room = ? AND key = 'seq_end'",
                              (room,)).fetchone()
-            first = int(row[0]) if row else 0
+            first = max(int(row[0]) if row else 0, at_least)
             db.execute("INSERT OR REPLACE INTO state VALUES (?, 'seq_end', ?)",
                        (room, str(first + block)))
         return first, first + block

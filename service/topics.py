@@ -246,6 +246,10 @@ class ControllerStatusPayload(BaseModel):
     last_cycle: dict[str, Any] | None = None
 
 
+#: The last levels of a room's valve command topic, after its base.
+VALVE_COMMAND_SUFFIX = "/valve/command"
+
+
 @dataclass(frozen=True)
 class Topics:
     """Topic names below one base, e.g. ``Topics.for_room("nest", "umar-bedroom-1")``."""
@@ -284,7 +288,7 @@ class Topics:
 
     @property
     def valve_command(self) -> str:
-        return f"{self.base}/valve/command"
+        return self.base + VALVE_COMMAND_SUFFIX
 
     @property
     def controller_status(self) -> str:

@@ -10,12 +10,15 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import paho.mqtt.client as mqtt
+import paho.mqtt.publish as publish
 import pytest
 
 from conftest import Broker
 from contract_gateway import ContractGateway
 from models.timebase import parse_utc
 from service.store import Store
+from service.topics import valve_command_payload
 from service_harness import (
     Recorder,
     Serve,
@@ -122,6 +125,15 @@ def test_a_locked_then_full_store_never_stops_a_command(site: Site) -> None:
     db = sqlite3.connect(site.store)
     pages = int(db.execute("PRAGMA page_count").fetchone()[0])
     db.close()
+    # the device last accepted a seq far beyond the store's blocks (as from a controller that
+    # counted on uncommitted while its store refused writes): the retained command on the
+    # broker tells the next controller to go on above it
+    floor = max(int(c["seq"]) for c in site.recorder.commands()) + 5000  # type: ignore[call-overload]
+    now = site.clock.now_s()
+    publish.single(f"{BASE}/valve/command", valve_command_payload(0.0, 60, "thermostat", floor,
+                   now, now + 120), qos=1, retain=True, hostname=site.broker.host,
+                   port=site.broker.port, protocol=mqtt.MQTTv5)  # fmt: skip
+    restarted_at = site.clock.now_s()
     serve = site.serve("serve-2", max_page_count=pages)
     try:
         wait_for(lambda: "database or disk is full" in str(serve.status("r")["store_error"]),
@@ -140,4 +152,7 @@ def test_a_locked_then_full_store_never_stops_a_command(site: Site) -> None:
     assert final[: len(after_lock)] == after_lock  # nothing committed before is lost
     seqs = [int(c["seq"]) for c in site.recorder.commands()]  # type: ignore[call-overload]
     assert len(set(seqs)) == len(seqs)  # not even across the restart with a full disk
+    after = [int(c["seq"]) for c in site.recorder.commands()  # type: ignore[call-overload]
+             if parse_utc(str(c["ts"])) >= restarted_at and int(c["seq"]) != floor]
+    assert after and min(after) > floor, (floor, after[:5])
     assert "Traceback" not in serve.output()

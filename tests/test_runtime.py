@@ -170,3 +170,69 @@ def test_the_mpc_plans_inside_the_margin_and_the_band_itself_is_shown(tmp_path: 
         (22.3, 24.7, 22.7))
     assert room.thermostat.band == room.band
     runtime.store.close()
+
+
+def test_two_restarts_while_the_store_refuses_writes_never_repeat_a_seq(tmp_path: Path) -> None:
+    """A controller whose store refuses writes counts on past its block uncommitted; the next
+    one reads the old block's end from the store, below the numbers already used. The retained
+    command on the broker (delivered through ``on_message`` like any message) carries the last
+    seq, and numbering goes on above it: across two such restarts no seq repeats."""
+    import json
+    import sqlite3
+
+    from service.store import SEQ_BLOCK
+    from service.topics import valve_command_payload
+
+    class Broker:
+        """The retained valve command: what the broker hands a subscriber on connection."""
+
+        def __init__(self) -> None:
+            self.retained: bytes | None = None
+            self.seqs: list[int] = []
+
+        def publish_command(self, topics: object, payload: bytes, expiry_s: int) -> bool:
+            self.retained = payload
+            self.seqs.append(int(json.loads(payload)["seq"]))
+            return True
+
+        def publish_status(self, topics: object, payload: bytes) -> None:
+            pass
+
+    path = tmp_path / "s.sqlite"
+    settings = Settings(site="t", store=StoreSettings(path=path, busy_timeout_s=0.05),
+                        rooms=[RoomSettings(name="r")])
+    broker = Broker()
+    first = _create(settings)
+    first.rooms["r"].publisher = broker
+    first.start()
+    first.rooms["r"]._publish(0.5, "mpc", 1200, T0)
+    first.stop()
+    # another process holds the write lock from now on: reads work, writes fail
+    locker = sqlite3.connect(path, isolation_level=None)
+    locker.execute("BEGIN EXCLUSIVE")
+    try:
+        for restart in range(2):
+            runtime = _create(settings)
+            room = runtime.rooms["r"]
+            room.publisher = broker
+            runtime.start()
+            assert broker.retained is not None
+            runtime.on_message("icnn-mpc/t/r/valve/command", broker.retained)
+            # more commands than a block: past the block's end, nothing committed
+            for k in range(SEQ_BLOCK + 10):
+                room._publish(0.5, "thermostat", 60, T0 + 60 * (k + 1 + restart * 1000))
+            assert room.store_error is not None and "locked" in room.store_error
+            runtime.stop()
+    finally:
+        locker.execute("ROLLBACK")
+        locker.close()
+    assert len(broker.seqs) == 1 + 2 * (SEQ_BLOCK + 10)
+    assert len(set(broker.seqs)) == len(broker.seqs), "a seq was used twice"
+    assert broker.seqs == sorted(broker.seqs)
+    # an unreadable command on the topic is ignored, not a crash
+    runtime = _create(settings)
+    runtime.on_message("icnn-mpc/t/r/valve/command", b"\xff not json")
+    runtime.on_message("icnn-mpc/t/r/valve/command", valve_command_payload(
+        0.1, 1200, "mpc", 3, T0, T0 + 2400))
+    assert runtime.rooms["r"]._seq_next > 3
+    runtime.store.close()

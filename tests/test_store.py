@@ -62,6 +62,9 @@ def test_sequence_numbers_never_repeat_across_reopen(tmp_path: Path) -> None:
     second = Store(path).reserve_seq("a", block=10)
     other = Store(path).reserve_seq("b", block=10)
     assert first == (0, 10) and second == (10, 20) and other == (0, 10)
+    # numbers known to be used elsewhere (the broker's retained command) raise the next block
+    assert Store(path).reserve_seq("a", block=10, at_least=500) == (500, 510)
+    assert Store(path).reserve_seq("a", block=10, at_least=3) == (510, 520)
 
 
 def test_overrides_and_their_audit_survive(tmp_path: Path) -> None:
