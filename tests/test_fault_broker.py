@@ -90,7 +90,7 @@ def test_a_broker_outage_loses_and_doubles_nothing(model_pair: list[Path], tmp_p
           f"cycle at {t_outage:.0f}; reconnects {metrics['icnn_mpc_broker_reconnects_total']:.0f}"
           f"; {published:.0f} commands published")
     assert metrics["icnn_mpc_broker_reconnects_total"] >= 1
-    assert "(connection 2), 2 subscriptions" in log  # resubscribed
+    assert "(connection 2), 3 subscriptions" in log  # resubscribed
 
     # nothing twice: one payload per sequence number
     payloads: dict[int, set[str]] = defaultdict(set)
