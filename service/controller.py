@@ -177,6 +177,7 @@ class RoomController:
         self.store_error: str | None = None
         self._seq_next = 0
         self._seq_end = 0
+        self._seq_floor = 0  # above every seq seen on the broker (observe_command_seq)
         #: set once a valve command of this room was seen on the broker (see Runtime.start)
         self.command_seen = threading.Event()
         self._abandoned: list[Future[tuple[Decision, Thermostat]]] = []
@@ -392,22 +393,26 @@ class RoomController:
     # -- output --------------------------------------------------------------------------------
     def observe_command_seq(self, seq: int) -> None:
         """A valve command of this room seen on the broker (the retained one after a restart,
-        or our own echo): numbering goes on above it."""
-        with self._lock:
-            self.command_seen.set()
-            if seq < self._seq_next:
-                return
+        or our own echo): numbering goes on above it. Called on the MQTT network thread, so it
+        takes no lock (a cycle may hold the room's for seconds): it only raises a floor that
+        the next command reads; the network thread is its only writer."""
+        self.command_seen.set()
+        if seq + 1 <= self._seq_floor:
+            return
+        self._seq_floor = seq + 1
+        if seq >= self._seq_next:
             log.info("room %s: the broker holds command seq %d; numbering goes on from %d",
                      self.name, seq, seq + 1)
-            self._seq_next = seq + 1
-            self._seq_end = max(self._seq_end, self._seq_next)
 
     def _next_seq(self) -> int:
+        floor = self._seq_floor
+        if floor > self._seq_next:
+            self._seq_next = floor
         if self._seq_next >= self._seq_end:
             try:
                 self._seq_next, self._seq_end = self.store.reserve_seq(
                     self.name, at_least=self._seq_next)
-            except StoreError as exc:  # keep counting; a restart may then repeat a few
+            except StoreError as exc:  # keep counting; the broker's retained command floors it
                 self._store_failed("reserve_seq", exc)
                 self._seq_end = self._seq_next + 1
         seq = self._seq_next

@@ -179,6 +179,8 @@ def test_two_restarts_while_the_store_refuses_writes_never_repeat_a_seq(tmp_path
     seq, and numbering goes on above it: across two such restarts no seq repeats."""
     import json
     import sqlite3
+    import threading
+    import time
 
     from service.store import SEQ_BLOCK
     from service.topics import valve_command_payload
@@ -229,10 +231,31 @@ def test_two_restarts_while_the_store_refuses_writes_never_repeat_a_seq(tmp_path
     assert len(broker.seqs) == 1 + 2 * (SEQ_BLOCK + 10)
     assert len(set(broker.seqs)) == len(broker.seqs), "a seq was used twice"
     assert broker.seqs == sorted(broker.seqs)
-    # an unreadable command on the topic is ignored, not a crash
+    # an unreadable command on the topic is ignored, not a crash; a readable one is taken even
+    # while a cycle holds the room (the network thread must never wait for a solve)
     runtime = _create(settings)
+    room = runtime.rooms["r"]
+    room.publisher = broker
     runtime.on_message("icnn-mpc/t/r/valve/command", b"\xff not json")
+    high = broker.seqs[-1] + 100
+    held = threading.Event()
+    release = threading.Event()
+
+    def cycle() -> None:
+        with room._lock:
+            held.set()
+            release.wait(10)
+
+    worker = threading.Thread(target=cycle)
+    worker.start()
+    held.wait(5)
+    started = time.monotonic()
     runtime.on_message("icnn-mpc/t/r/valve/command", valve_command_payload(
-        0.1, 1200, "mpc", 3, T0, T0 + 2400))
-    assert runtime.rooms["r"]._seq_next > 3
+        0.1, 1200, "mpc", high, T0, T0 + 2400))
+    waited_s = time.monotonic() - started
+    release.set()
+    worker.join()
+    assert waited_s < 1.0, waited_s
+    room._publish(0.5, "mpc", 1200, T0 + 10**6)
+    assert broker.seqs[-1] == high + 1
     runtime.store.close()
