@@ -58,6 +58,8 @@ class MqttLink:
         self._on_message_cb = on_message
         self._on_connection_cb = on_connection
         self._connected = threading.Event()
+        self._subscribed = threading.Event()  # the first connection's SUBACK arrived
+        self._subscribe_mid: int | None = None
         self._stopping = False
         self.connections = 0
         client_id = settings.client_id or f"icnn-mpc-controller-{uuid.uuid4().hex[:8]}"
@@ -81,6 +83,7 @@ class MqttLink:
         client.on_connect = self._on_connect
         client.on_disconnect = self._on_disconnect
         client.on_message = self._on_message
+        client.on_subscribe = self._on_subscribe
         self._client = client
 
     @property
@@ -95,6 +98,11 @@ class MqttLink:
 
     def wait_connected(self, timeout_s: float) -> bool:
         return self._connected.wait(timeout_s)
+
+    def wait_subscribed(self, timeout_s: float) -> bool:
+        """True once the broker acknowledged the subscriptions (its retained messages on them
+        follow the acknowledgement on the same connection)."""
+        return self._subscribed.wait(timeout_s)
 
     def stop(self, room_status_offline: Sequence[Topics] = ()) -> None:
         """Mark every room and the site offline, then disconnect (no last will is sent)."""
@@ -136,7 +144,9 @@ class MqttLink:
             subscriptions += [(topics.sensor_wildcard, 1), (topics.forecast_weather, 1),
                               (topics.valve_command, 1)]
         if subscriptions:
-            client.subscribe(subscriptions)
+            _, self._subscribe_mid = client.subscribe(subscriptions)
+        else:
+            self._subscribed.set()
         client.publish(self.availability_topic, ONLINE, qos=STATUS_QOS, retain=True)
         self.connections += 1
         self._connected.set()
@@ -144,6 +154,11 @@ class MqttLink:
                  self.settings.host, self.settings.port, self.connections, len(subscriptions))
         if self._on_connection_cb is not None:
             self._on_connection_cb(True)
+
+    def _on_subscribe(self, client: mqtt.Client, userdata: Any, mid: int, reasons: Any,
+                      properties: Any) -> None:
+        if mid == self._subscribe_mid:
+            self._subscribed.set()
 
     def _on_disconnect(self, client: mqtt.Client, userdata: Any, flags: Any, reason: Any,
                        properties: Any) -> None:

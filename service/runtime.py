@@ -40,8 +40,10 @@ SECONDS_PER_DAY = 86400
 MAX_PAYLOAD_BYTES = 1_000_000
 
 
-#: Wall seconds ``start`` waits for the rooms' retained valve commands after connecting.
+#: Wall seconds ``start`` waits at most for the rooms' retained valve commands, and at most
+#: after the broker acknowledged the subscriptions (``Runtime._await_retained_commands``).
 RETAINED_COMMAND_GRACE_S = 1.0
+RETAINED_COMMAND_SETTLE_S = 0.1
 
 
 def load_room_model(room: RoomSettings) -> RoomModel | None:
@@ -154,15 +156,21 @@ class Runtime:
         log.info("controller running: %d rooms, %s", len(self.rooms), self.clock.describe())
 
     def _await_retained_commands(self, grace_s: float) -> None:
-        """Wait (at most ``grace_s``) for the broker's retained command of every room before the
-        first command goes out: its seq is where numbering goes on (``observe_command_seq``). A
-        room that has none (a new site) costs the grace once; a broker that is away costs the
-        grace, and its retained commands floor the numbering when they arrive."""
+        """Wait for the broker's retained command of every room before the first command goes
+        out: its seq is where numbering goes on (``observe_command_seq``). The broker sends the
+        retained messages right after acknowledging the subscriptions, so the wait ends
+        RETAINED_COMMAND_SETTLE_S after the acknowledgement, or as soon as every room has seen
+        its command, and never lasts beyond ``grace_s`` (a broker that is away: its retained
+        commands floor the numbering when they arrive)."""
         deadline = time.monotonic() + grace_s
-        if self.link is None or not self.link.wait_connected(grace_s):
+        link = self.link
+        if link is None or not link.wait_connected(grace_s):
             return
+        if not link.wait_subscribed(max(deadline - time.monotonic(), 0.0)):
+            return
+        settle = min(deadline, time.monotonic() + RETAINED_COMMAND_SETTLE_S)
         for room in self.rooms.values():
-            if not room.command_seen.wait(max(deadline - time.monotonic(), 0.0)):
+            if not room.command_seen.wait(max(settle - time.monotonic(), 0.0)):
                 break
 
     def stop(self) -> None:
