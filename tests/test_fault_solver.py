@@ -70,13 +70,24 @@ def test_a_hanging_or_raising_solver_in_serve(mosquitto_broker: Broker, model_pa
             finally:
                 s.close()
 
-        wait_for(lambda: len(decisions()) >= 6, 7 * BASE_PERIOD_S / SPEED + 10, "six cycles")
+        def solved_cycles() -> list[Any]:
+            """The cycles from the first one that reached the solver on: a cycle that runs
+            before the first readings arrive (a slow start close to a grid instant) falls
+            back for its signals and never calls the solver, whose faults go by call."""
+            all_cycles = decisions()
+            lead = 0
+            while lead < len(all_cycles) and all_cycles[lead].reason.startswith("signals:"):
+                lead += 1
+            return all_cycles[lead:]
+
+        wait_for(lambda: len(solved_cycles()) >= 6, 8 * BASE_PERIOD_S / SPEED + 10,
+                 "six cycles")
         metrics = serve.metrics()
     finally:
         assert serve.stop() == 0, serve.output()[-2000:]
         gateway.stop()
         recorder.close()
-    cycles = decisions()[:6]
+    cycles = solved_cycles()[:6]
     reasons = [d.reason for d in cycles]
     limit = LIMIT_S + SOLVE_GRACE_S
     assert [d.mode for d in cycles] == ["mpc", "thermostat", "mpc", "thermostat", "mpc", "mpc"], \
