@@ -230,13 +230,15 @@ class Runtime:
 
         Every message on a room's sensor, supply-mode or forecast topic is counted exactly once:
         accepted, or rejected with a reason (a bounded label, see :data:`PAYLOAD_REASONS` and
-        :mod:`service.inputs`). Rejections are logged at most a few times a minute per reason.
+        :mod:`service.inputs`). A message on a room's own valve command topic (the retained
+        command, and the echo of each one published) is counted only when rejected, under the
+        kind ``valve_command``: only its seq is used (``_on_command``). Rejections are logged at
+        most a few times a minute per reason.
         """
         now = self.clock.now_s()
         if topic.endswith(VALVE_COMMAND_SUFFIX):
-            self._on_command(topic[: -len(VALVE_COMMAND_SUFFIX)], payload)
-            return
-        if "/sensor/" in topic:
+            base, name, kind = topic[: -len(VALVE_COMMAND_SUFFIX)], "", "valve_command"
+        elif "/sensor/" in topic:
             base, name = topic.rsplit("/sensor/", 1)
             kind = "supply_mode" if name == "supply_mode" else "sensor"
         elif topic.endswith("/forecast/weather"):
@@ -250,6 +252,9 @@ class Runtime:
             self._reject(kind, "oversized", f"{topic}: {len(payload)} bytes")
             return
         try:
+            if kind == "valve_command":
+                self._on_command(room, payload)
+                return
             if kind == "sensor":
                 reading = parse_sensor(name, payload, now)
                 why = room.inputs.accept_sensor(name, reading.value, reading.ts.timestamp(), now)
@@ -270,18 +275,11 @@ class Runtime:
         else:
             self.metrics.accepted.labels(kind).inc()
 
-    def _on_command(self, base: str, payload: bytes) -> None:
-        """A valve command of one of our rooms: its seq floors the room's numbering. Not an
-        input: nothing else of it is used, and an unreadable one is only logged."""
-        room = self._by_base.get(base)
-        if room is None or len(payload) > MAX_PAYLOAD_BYTES:
-            return
-        try:
-            command = parse_valve_command(payload)
-        except PayloadError as exc:
-            self._rejections.warning("valve command", f"ignored a valve command: {exc}")
-            return
-        room.observe_command_seq(command.seq)
+    @staticmethod
+    def _on_command(room: RoomController, payload: bytes) -> None:
+        """A valve command of one of our rooms: its seq floors the room's numbering, nothing
+        else of it is used. Raises PayloadError for one that does not follow the contract."""
+        room.observe_command_seq(parse_valve_command(payload).seq)
 
     def _reject(self, kind: str, reason: str, message: str) -> None:
         self.metrics.rejected.labels(kind, reason).inc()

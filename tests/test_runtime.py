@@ -231,12 +231,23 @@ def test_two_restarts_while_the_store_refuses_writes_never_repeat_a_seq(tmp_path
     assert len(broker.seqs) == 1 + 2 * (SEQ_BLOCK + 10)
     assert len(set(broker.seqs)) == len(broker.seqs), "a seq was used twice"
     assert broker.seqs == sorted(broker.seqs)
-    # an unreadable command on the topic is ignored, not a crash; a readable one is taken even
-    # while a cycle holds the room (the network thread must never wait for a solve)
+    # an unreadable command on the topic is counted and ignored, not a crash, and leaves the
+    # numbering alone; a readable one is taken even while a cycle holds the room (the network
+    # thread must never wait for a solve)
+    from service.runtime import MAX_PAYLOAD_BYTES
+
     runtime = _create(settings)
     room = runtime.rooms["r"]
     room.publisher = broker
     runtime.on_message("icnn-mpc/t/r/valve/command", b"\xff not json")
+    runtime.on_message("icnn-mpc/t/r/valve/command", b"{" * (MAX_PAYLOAD_BYTES + 1))
+    runtime.on_message("icnn-mpc/t/r/valve/command", valve_command_payload(
+        0.1, 1200, "mpc", 10**9, T0, T0 + 2400).replace(b'"mpc"', b'"boost"'))
+    rejected = runtime.metrics.rejected
+    assert {reason: rejected.labels("valve_command", reason)._value.get()
+            for reason in ("not_utf8", "oversized", "bad_value")} == \
+        {"not_utf8": 1, "oversized": 1, "bad_value": 1}
+    assert room._seq_floor < 10**9
     high = broker.seqs[-1] + 100
     held = threading.Event()
     release = threading.Event()
