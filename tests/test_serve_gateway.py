@@ -172,13 +172,18 @@ def test_kill_9_goes_offline_expires_and_resumes(site: Site) -> None:
     restarted_at = site.clock.now_s()
     wait_for(lambda: bool(site.commands_after(restarted_at)), 5.0, "a command after restart")
     assert min(int(c["seq"]) for c in site.commands_after(restarted_at)) > last_seq  # type: ignore[call-overload]
+    lifted_at = site.clock.now_s()
     assert site.serve.http.delete("/rooms/bedroom/override",
                                   headers=site.serve.auth()).status_code == 200
-    # the stored history covers the features: the first cycle after the restart is the MPC's
+    # the stored history covers the features: no cycle after the restart warms up, and the
+    # first cycle after the override is lifted is the MPC's (a cycle between the restart and
+    # the lifting, on a restart just before a grid instant, is still the override's)
     wait_for(lambda: any(c["mode"] == "mpc" for c in site.commands_after(restarted_at)),
              PERIOD_WALL_S + 5, "the first cycle")
     history = site.serve.http.get("/history", params={"room": "bedroom"}).json()
     after = [d for d in history["decisions"] if parse_utc(d["ts"]) > restarted_at]
-    assert after and after[0]["mode"] == "mpc", after[:2]
+    assert not [d for d in after if d["reason"].startswith("warming up")], after
+    lifted = [d for d in after if parse_utc(d["ts"]) > lifted_at]
+    assert lifted and lifted[0]["mode"] == "mpc", after[:3]
     assert stored_hours > 0
     assert site.recorder.on("/availability")[-1][0] == b"online"
