@@ -154,6 +154,9 @@ def run(rooms: int, speed: float, sim_days: float, models: list[Path], broker: M
     rss: list[tuple[float, float]] = []
     try:
         serve.wait_healthy(60)
+        # from the clock's start (the seeding included) to a healthy service, wall s: beyond
+        # STARTUP_WALL_S the seeded history ends before the service's present
+        startup_wall_s = time.time() - clock.anchor_wall_s
         source = LoadSource(broker.port, bases, clock).start()
         begin_s = clock.now_s()
         end_s = begin_s + sim_days * 86400
@@ -178,16 +181,21 @@ def run(rooms: int, speed: float, sim_days: float, models: list[Path], broker: M
     expected = math.floor(end_s / PERIOD_S) - math.floor(begin_s / PERIOD_S)
     per_period, latencies, fallbacks = [], [], 0
     fallback_reasons: dict[str, int] = {}
+    fallback_hours: list[float] = []  # when the fallbacks fell, simulated h after the start
+    statuses: dict[str, int] = {}  # the MPC's solve statuses (time_limit: cut by the budget)
     for t0 in instants[2:]:  # the first two: sensors still arriving
         lags = []
         for name in names:
             mine = [d for d in decisions[name] if d.time_s == t0]
             if mine and (name, mine[0].seq) in arrival:
                 lags.append(arrival[(name, mine[0].seq)] - clock.wall_s_for(t0))
+                if mine[0].status is not None:
+                    statuses[mine[0].status] = statuses.get(mine[0].status, 0) + 1
                 if mine[0].mode != "mpc":
                     fallbacks += 1
                     reason = mine[0].reason.split(":")[0]
                     fallback_reasons[reason] = fallback_reasons.get(reason, 0) + 1
+                    fallback_hours.append(round((t0 - begin_s) / 3600, 2))
         if len(lags) == rooms:
             per_period.append(max(lags))
             latencies += lags
@@ -199,6 +207,10 @@ def run(rooms: int, speed: float, sim_days: float, models: list[Path], broker: M
         "periods_measured": len(per_period),
         "fallback_share": fallbacks / max(1, len(latencies)),
         "fallback_reasons": fallback_reasons,
+        "fallback_hours": sorted(set(fallback_hours)),
+        "solve_statuses": statuses,
+        "startup_wall_s": round(startup_wall_s, 2),
+        "startup_margin_wall_s": STARTUP_WALL_S,
         "messages_sent": source.sent,
         "all_rooms_cycle_s": _stats(per_period),
         "site_cycle_in_process_mean_s": sums["icnn_mpc_site_cycle_seconds_sum"]

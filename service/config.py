@@ -182,6 +182,10 @@ class Settings(BaseSettings):
     site: Name = "site"
     timezone: str = "Europe/Zurich"
     period_s: int = Field(BASE_PERIOD_S, ge=BASE_PERIOD_S, le=BASE_PERIOD_S)
+    #: wall seconds in which all rooms of one cycle should have their commands: the rooms
+    #: decide in turn, and each room's solve gets at most its even share of what is left
+    #: (``Runtime.run_cycle``; never less than ``service.runtime.MIN_SOLVE_SHARE_S``)
+    site_cycle_budget_s: float = Field(45.0, gt=0, le=BASE_PERIOD_S)
     mqtt: MqttSettings = MqttSettings()
     api: ApiSettings = ApiSettings()
     store: StoreSettings = StoreSettings()

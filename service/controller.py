@@ -45,7 +45,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from datetime import datetime
 from typing import Any, Literal, Protocol, TypeVar
 from zoneinfo import ZoneInfo
@@ -243,14 +243,23 @@ class RoomController:
                            arrays["ambient_temperature"], arrays["solar_irradiance"])
 
     # -- the cycle -----------------------------------------------------------------------------
-    def run_cycle(self, t0_s: int, now_s: float) -> Decision | None:
-        """The control cycle of grid instant ``t0_s``; None if that instant was already run."""
+    def run_cycle(self, t0_s: int, now_s: float, row: GridRow | None = None,
+                  solve_limit_s: float = math.inf) -> Decision | None:
+        """The control cycle of grid instant ``t0_s``; None if that instant was already run.
+
+        ``row``: the instant's measurement row as the site's wake-up read it (``Runtime``
+        reads every room's row before deciding any: the rooms decide in turn, and the readings a
+        late room's row needs may have left ``inputs`` by its turn); None reads it now.
+        ``solve_limit_s``: the solve's time limit if below the room's ``solve_time_limit_s``
+        (the room's share of the site's cycle budget), wall s.
+        """
         started = self._wall()
         with self._lock:
             if self.last_cycle_s is not None and t0_s <= self.last_cycle_s:
                 return None
             self.last_cycle_s = t0_s
-            row = self.inputs.grid_row(t0_s)
+            if row is None:
+                row = self.inputs.grid_row(t0_s)
             self._history[t0_s] = row
             keep = self.history_periods * BASE_PERIOD_S
             for old in [t for t in self._history if t <= t0_s - keep]:
@@ -265,7 +274,7 @@ class RoomController:
                 signal_problems=problems,
                 override_reason=None if self.override is None else self.override.reason)
             thermostat = copy.copy(self.thermostat)
-        decision, thermostat_after, solve_ms = self._decide(snapshot, thermostat)
+        decision, thermostat_after, solve_ms = self._decide(snapshot, thermostat, solve_limit_s)
         with self._lock:
             if thermostat_after is not None:
                 self.thermostat = thermostat_after
@@ -295,18 +304,23 @@ class RoomController:
             self._publish_status(now_s)
         return decision
 
-    def _decide(self, snapshot: Snapshot,
-                thermostat: Thermostat) -> tuple[Decision, Thermostat | None, float | None]:
-        """The decision step on a thread of its own, with a hard time limit."""
+    def _decide(self, snapshot: Snapshot, thermostat: Thermostat, solve_limit_s: float = math.inf
+                ) -> tuple[Decision, Thermostat | None, float | None]:
+        """The decision step on a thread of its own, with a hard time limit: the solve's own
+        (the room's ``solve_time_limit_s``, or ``solve_limit_s`` if less) plus a grace."""
         self._abandoned = [f for f in self._abandoned if not f.done()]
         if len(self._abandoned) >= MAX_ABANDONED_SOLVES:
             return (Decision("thermostat", 0.0, f"busy: {len(self._abandoned)} earlier solves "
                              "still running"), None, None)
         started = self._wall()
         model = self.model
+        settings = self.decision_settings
+        solve_s = min(self.settings.solve_time_limit_s, solve_limit_s)
+        if solve_s < settings.mpc.time_limit_s:
+            settings = replace(settings, mpc=replace(settings.mpc, time_limit_s=solve_s))
         future = _on_thread(f"decide-{self.name}", lambda: (
-            decide(snapshot, model, self.decision_settings, thermostat), thermostat))
-        limit = self.settings.solve_time_limit_s + SOLVE_GRACE_S
+            decide(snapshot, model, settings, thermostat), thermostat))
+        limit = solve_s + SOLVE_GRACE_S
         try:
             decision, after = future.result(timeout=limit)
         except FutureTimeout:

@@ -23,7 +23,7 @@ from service.controller import RoomController
 from service.metrics import Metrics
 from service.mqtt import MqttLink
 from service.scheduler import ControlScheduler
-from service.store import Store, StoreError
+from service.store import GridRow, Store, StoreError
 from service.topics import (
     VALVE_COMMAND_SUFFIX,
     PayloadError,
@@ -44,6 +44,9 @@ MAX_PAYLOAD_BYTES = 1_000_000
 #: after the broker acknowledged the subscriptions (``Runtime._await_retained_commands``).
 RETAINED_COMMAND_GRACE_S = 1.0
 RETAINED_COMMAND_SETTLE_S = 0.1
+#: the least solve time limit a room's share of the site cycle budget gives, wall s (a search
+#: cut there still returns its best plan and its proven gap, status time_limit)
+MIN_SOLVE_SHARE_S = 0.1
 
 
 def load_room_model(room: RoomSettings) -> RoomModel | None:
@@ -193,10 +196,29 @@ class Runtime:
 
     # -- jobs ---------------------------------------------------------------------------------
     def run_cycle(self, t0_s: int, now_s: float) -> None:
+        """Every room's cycle of grid instant ``t0_s``, in turn.
+
+        The rooms' measurement rows are read first, at the wake-up: a room decided after slow
+        solves of others still gets the readings of its instant (the inputs keep a period of
+        them beyond their maximum age). Each room's solve time limit is its own
+        ``solve_time_limit_s`` or its even share of what is left of ``site_cycle_budget_s``,
+        whichever is less (at least MIN_SOLVE_SHARE_S): rooms of one site often face the same
+        weather at once, and a hundred slow searches in a row must not hold the last room's
+        command for minutes.
+        """
         started = time.perf_counter()
-        for room in list(self.rooms.values()):
+        deadline = started + self.settings.site_cycle_budget_s
+        rooms = list(self.rooms.values())
+        rows: dict[str, GridRow] = {}
+        for room in rooms:
             try:
-                room.run_cycle(t0_s, now_s)
+                rows[room.name] = room.inputs.grid_row(t0_s)
+            except Exception:
+                log.exception("room %s: reading the row of %d failed", room.name, t0_s)
+        for k, room in enumerate(rooms):
+            share_s = max((deadline - time.perf_counter()) / (len(rooms) - k), MIN_SOLVE_SHARE_S)
+            try:
+                room.run_cycle(t0_s, now_s, rows.get(room.name), solve_limit_s=share_s)
             except Exception:
                 log.exception("room %s: cycle %d failed", room.name, t0_s)
         self.metrics.site_cycle_seconds.observe(time.perf_counter() - started)

@@ -109,6 +109,109 @@ def test_many_rooms_share_one_process_and_each_gets_its_command(tmp_path: Path) 
     runtime.store.close()
 
 
+def test_a_room_decided_late_in_the_site_cycle_keeps_the_readings_of_its_instant(
+        tmp_path: Path) -> None:
+    """Rooms decide in turn. While the first room solves, the second keeps receiving readings,
+    and its inputs drop the ones older than what a row can use; at a fast simulated speed a
+    slow solve is most of an hour of readings. The second room's row of the instant is still
+    the readings at the instant: the site reads every row at the wake-up."""
+    from models.control.decision import Decision
+    from service.controller import RoomController
+    from service.inputs import INSTANT_SENSORS, REQUIRED_SENSORS
+
+    runtime = _create(_settings(tmp_path, [], rooms=2))
+    first, second = runtime.rooms["r0"], runtime.rooms["r1"]
+    t0 = int(T0)
+    values = {"room_temperature": 21.0, "neighbor_temperature": 22.0,
+              "ambient_temperature": 15.0, "solar_irradiance": 100.0}
+    for name in REQUIRED_SENSORS:
+        assert second.inputs.accept_sensor(name, values[name], t0 - 30, t0) is None
+    plain = RoomController.run_cycle
+
+    def slow_first(t0_s: int, now_s: float, row: GridRow | None = None,
+                   solve_limit_s: float = float("inf")) -> Decision | None:
+        result = plain(first, t0_s, now_s, row, solve_limit_s)
+        for k in range(1, 50):  # the readings of the next 49 minutes, while "solving"
+            for name in REQUIRED_SENSORS:
+                ts = t0_s + 60 * k
+                assert second.inputs.accept_sensor(name, values[name] + 1.0, ts, ts) is None
+        return result
+
+    first.run_cycle = slow_first  # type: ignore[method-assign]
+    runtime.run_cycle(t0, T0)
+    row = second._history[t0]
+    assert {name: getattr(row, name) for name in INSTANT_SENSORS} == \
+        {name: values[name] for name in INSTANT_SENSORS}
+    assert row.solar_irradiance == 100.0
+    runtime.store.close()
+
+
+def test_each_room_solves_within_its_share_of_the_site_cycle_budget(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Rooms decide in turn; a slow search in one room leaves the others less of the budget,
+    shared evenly, and a fast one leaves them more. The share reaches the solver as its time
+    limit, below the room's own limit only."""
+    import types
+
+    import service.controller as controller_module
+    import service.runtime as runtime_module
+    from models.control.decision import Decision, DecisionSettings
+    from service.runtime import MIN_SOLVE_SHARE_S
+
+    clock = [0.0]
+    monkeypatch.setattr(runtime_module, "time", types.SimpleNamespace(
+        perf_counter=lambda: clock[0], monotonic=lambda: clock[0]))
+    # each room's solve takes this long, wall s: two slow searches, then fast ones
+    takes = {"r0": 3.0, "r1": 0.05, "r2": 20.0, "r3": 0.05, "r4": 0.05}
+    limits: dict[str, float] = {}
+    overruns: set[str] = set()
+
+    def fake_decide(snapshot: object, model: object, settings: DecisionSettings,
+                    thermostat: object, *args: object) -> Decision:
+        return Decision("thermostat", 0.0, f"limit {settings.mpc.time_limit_s}")
+
+    monkeypatch.setattr(controller_module, "decide", fake_decide)
+    settings = _settings(tmp_path, [], rooms=5).model_copy(update={"site_cycle_budget_s": 30.0})
+    runtime = _create(settings)
+    for room in runtime.rooms.values():
+        room.publisher = types.SimpleNamespace(
+            publish_command=lambda *a: True, publish_status=lambda *a: None)
+        plain = room.run_cycle
+
+        def timed(t0_s: int, now_s: float, row: GridRow | None = None,
+                  solve_limit_s: float = float("inf"), name: str = room.name,
+                  plain: object = plain) -> Decision | None:
+            decision = plain(t0_s, now_s, row, solve_limit_s)  # type: ignore[operator]
+            limits[name] = float(decision.reason.split()[-1])
+            # a search stops at its limit; a hung one (overruns) only at the hard one
+            clock[0] += takes[name] if name in overruns else min(takes[name], limits[name])
+            return decision  # type: ignore[no-any-return]
+
+        room.run_cycle = timed  # type: ignore[method-assign]
+    runtime.run_cycle(int(T0), T0)
+    own = settings.rooms[0].solve_time_limit_s  # 10 s
+    assert limits["r0"] == pytest.approx(30.0 / 5)  # 3 s used
+    assert limits["r1"] == pytest.approx(27.0 / 4)  # 0.05 s used
+    assert limits["r2"] == pytest.approx(26.95 / 3)  # cut at its share
+    assert limits["r3"] == pytest.approx((26.95 - 26.95 / 3) / 2)
+    assert limits["r4"] == own  # more left than the room's own limit
+    assert clock[0] <= 30.0  # the site's cycle kept to its budget
+    # a budget spent (a hung solve): every room after it still gets the least share
+    clock[0] = 0.0
+    takes.update(r0=40.0)
+    overruns.add("r0")
+    runtime.run_cycle(int(T0) + 1200, T0 + 1200)
+    assert limits["r0"] == pytest.approx(6.0)
+    assert [limits[f"r{i}"] for i in range(1, 5)] == [MIN_SOLVE_SHARE_S] * 4
+    # one room alone: its own limit
+    single = _create(_settings(tmp_path / "one", [], rooms=1))
+    single.rooms["r0"].publisher = runtime.rooms["r0"].publisher
+    decision = single.rooms["r0"].run_cycle(int(T0), T0, solve_limit_s=60.0)
+    assert decision is not None and decision.reason == f"limit {own}"
+    runtime.store.close()
+    single.store.close()
+
+
 def test_every_fallback_reason_of_the_decision_step_has_its_label() -> None:
     from service.metrics import fallback_kind
 
