@@ -142,9 +142,13 @@ class Source:
                 self._forecast(t - 620)
             t += 60
 
-    def stop(self) -> None:
+    def pause(self) -> None:
+        """No more readings; the client stays connected (what was published still arrives)."""
         self._stop.set()
         self._thread.join(timeout=5)
+
+    def stop(self) -> None:
+        self.pause()
         self.client.disconnect()
         self.client.loop_stop()
 
@@ -433,6 +437,10 @@ def test_ten_thousand_malformed_payloads_change_nothing(
         fuzz_to = clock.now_s()
         # one more cycle after the junk, to see the pace kept
         wait_for(lambda: clock.now_s() > fuzz_to + 1300, 10, "a cycle after the junk")
+        # the counts are compared with what was sent: nothing may be in flight when they are read
+        source.pause()
+        wait_for(lambda: processed() >= source.good_sent + source.junk_sent, 10,
+                 "the service to count the last readings")
         metrics = serve.metrics()
         health = serve.http.get("/health").status_code
     finally:
