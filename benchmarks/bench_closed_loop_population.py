@@ -1,0 +1,204 @@
+"""Benchmark: the closed loop on rooms the controller was not tuned on.
+
+The experiment (``icnn-mpc experiment``) runs the project's room. This runs its recipe on rooms of
+the solver population (``models.room.population``, seed 0) in the Basel climate, so that both of
+the experiment's Basel periods apply: for each room and season its panels serve (cooling; heating
+where the room heats), the experiment's training season is simulated for that room (synthetic
+weather, seed 1), picnn-mpc and picnn-mass 20/180 are trained on it with the defaults of
+``train``, and five days of the Basel typical year (the hottest, the coldest) are backtested with
+perfect forecasts by
+
+- the thermostat, the oracle (the true room and weather, the band itself),
+- PICNN-MPC without and with the default planning margin (``picnn-mpc-m0``, ``picnn-mpc``),
+- the stable mass form with the margin (``picnn-mass``).
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_closed_loop_population.py \\
+        [--rooms room01,room07,room13,room16,room19] [--workers 2] \\
+        [--out out/closed_loop_population.json] [--work out/closed_loop_population]
+
+Writes the figures (JSON: every run's violation, energy, solver fallbacks and solve p95, and the
+comparisons) and a plot beside it; progress goes to stderr. ``--work`` keeps every room's data,
+models and runs, and a second run reuses them. About a minute per room and season on one core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+from models.control.horizon import capacity_from_data
+from models.icnn.dataset import load_base_grid
+from models.room.population import draw_rooms
+from models.timebase import format_utc
+from service.backtest.experiment import BASEL_FILE, ExperimentConfig, find_periods
+
+REPO = Path(__file__).resolve().parents[1]
+WEATHER_DIR = REPO.parent / "shared" / "data" / "weather"
+#: controller -> (networks, planning margin K or None for the default); None networks: no model
+CONTROLLERS: dict[str, tuple[str | None, float | None]] = {
+    "thermostat": (None, None),
+    "oracle": ("mpc", None),  # the networks only set its horizon
+    "picnn-mpc-m0": ("mpc", 0.0),
+    "picnn-mpc": ("mpc", None),
+    "picnn-mass": ("mass", None),
+}
+PERIOD_OF_SEASON = {"cooling": "basel-hot", "heating": "basel-cold"}
+
+
+def say(text: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {text}", file=sys.stderr, flush=True)
+
+
+def cli(args: list[str], log: Path) -> None:
+    """One ``icnn-mpc`` command, its output into ``log``; raises on a non-zero exit."""
+    with log.open("w", encoding="utf-8") as handle:
+        code = subprocess.call([sys.executable, "-m", "service.cli", *args], stdout=handle,
+                               stderr=subprocess.STDOUT, cwd=REPO)
+    if code != 0:
+        raise RuntimeError(f"icnn-mpc {args[0]} failed ({code}); see {log}")
+
+
+def run_season(room: str, params: dict[str, Any], season: str, start_s: int, days: int,
+               work: Path) -> dict[str, Any]:
+    """Data, networks and the five backtests of one room and season (reused when present)."""
+    recipe = ExperimentConfig(out=work).training[season]
+    folder = work / f"{room}-{season}"
+    folder.mkdir(parents=True, exist_ok=True)
+    room_file = folder / "room.json"
+    room_file.write_text(json.dumps(params))
+    data = folder / "data.csv"
+    if not data.is_file():
+        cli(["simulate-data", "--room", str(room_file), "--out", str(data), "--start",
+             recipe.start, "--days", str(recipe.days), "--seed", str(recipe.seed), "--mode",
+             season], folder / "simulate.log")
+    for form in ("mpc", "mass"):
+        for minutes in (20, 180):
+            model = folder / f"{form}{minutes}.json"
+            if not model.is_file():
+                cli(["train", "--data", str(data), "--arch", "picnn", "--variant", form,
+                     "--step-minutes", str(minutes), "--out", str(model)],
+                    folder / f"train-{form}{minutes}.log")
+    capacity = capacity_from_data(load_base_grid(data).grid.heat_energy_kwh, season)
+    runs: dict[str, Any] = {}
+    for name, (variant, margin) in CONTROLLERS.items():
+        out = folder / name
+        if not (out / "kpi.json").is_file():
+            kind = name if name in ("thermostat", "oracle") else "mpc"
+            args = ["backtest", "--controller", kind, "--room", str(room_file), "--weather",
+                    str(WEATHER_DIR / BASEL_FILE), "--start", format_utc(start_s), "--days",
+                    str(days), "--max-heat-kwh", f"{capacity:.6f}", "--out", str(out)]
+            if variant is not None:
+                args += ["--model", str(folder / f"{variant}20.json"),
+                         "--model", str(folder / f"{variant}180.json")]
+            if margin is not None:
+                args += ["--planning-margin", str(margin)]
+            cli(args, folder / f"backtest-{name}.log")
+        kpi = json.loads((out / "kpi.json").read_text())
+        runs[name] = {
+            "violation_kh": kpi["comfort_violation_kh"],
+            "max_violation_k": kpi["max_violation_k"],
+            "energy_kwh": kpi["cooling_energy_kwh"] + kpi["heating_energy_kwh"],
+            "solver_fallbacks": kpi.get("solver_fallbacks"),
+            "solve_p95_ms": (kpi.get("solve_time_ms") or {}).get("p95"),
+        }
+    say(f"{room} {season}: " + ", ".join(
+        f"{n} {r['violation_kh']:.2f} K h / {r['energy_kwh']:.1f} kWh" for n, r in runs.items()))
+    return {"room": room, "season": season, "period": PERIOD_OF_SEASON[season],
+            "start": format_utc(start_s), "days": days, "max_heat_kwh": capacity, "runs": runs}
+
+
+def compare(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """What the runs say: the margin's effect, comfort against the thermostat, energy."""
+    def count(test: Any) -> str:
+        hits = [f"{r['room']}-{r['season']}" for r in results if test(r["runs"])]
+        return f"{len(hits)} of {len(results)}: {', '.join(hits)}"
+
+    tol = 0.05  # K h: what counts as the same comfort
+    return {
+        "margin_improves_comfort": count(
+            lambda r: r["picnn-mpc"]["violation_kh"] < r["picnn-mpc-m0"]["violation_kh"] - tol),
+        "picnn_mpc_comfort_at_or_below_thermostat": count(
+            lambda r: r["picnn-mpc"]["violation_kh"] <= r["thermostat"]["violation_kh"] + tol),
+        "picnn_mass_comfort_at_or_below_thermostat": count(
+            lambda r: r["picnn-mass"]["violation_kh"] <= r["thermostat"]["violation_kh"] + tol),
+        # the experiment's target: energy within 15 % of the oracle's at comparable comfort
+        # (at most 0.5 K h or 25 % more violation than the oracle's)
+        "picnn_mpc_energy_within_15pct_of_oracle_at_comparable_comfort": count(
+            lambda r: r["picnn-mpc"]["energy_kwh"] <= 1.15 * r["oracle"]["energy_kwh"] + 0.1
+            and r["picnn-mpc"]["violation_kh"] <= r["oracle"]["violation_kh"]
+            + max(0.5, 0.25 * r["oracle"]["violation_kh"])),
+        "solver_fallbacks": sum(int(run["solver_fallbacks"] or 0) for r in results
+                                for run in r["runs"].values()),
+    }
+
+
+def plot(results: list[dict[str, Any]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(10, 4.5))
+    names = list(CONTROLLERS)
+    width = 0.8 / len(names)
+    for k, name in enumerate(names):
+        ax.bar([i + k * width for i in range(len(results))],
+               [max(r["runs"][name]["violation_kh"], 1e-3) for r in results], width, label=name)
+    ax.set_xticks([i + 0.4 - width / 2 for i in range(len(results))],
+                  [f"{r['room']}\n{r['season']}" for r in results])
+    ax.set(yscale="log", ylabel="comfort violation, K h (5 days)",
+           title="Closed loop on rooms the controller was not tuned on (Basel, perfect forecast)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rooms", default="room01,room07,room13,room16,room19")
+    parser.add_argument("--days", type=int, default=5)
+    parser.add_argument("--workers", type=int, choices=(1, 2), default=2)
+    parser.add_argument("--out", type=Path, default=REPO / "out" / "closed_loop_population.json")
+    parser.add_argument("--work", type=Path, default=REPO / "out" / "closed_loop_population")
+    args = parser.parse_args()
+    population = {room.name: room for room in draw_rooms(20, seed=0)}
+    wanted = [name.strip() for name in args.rooms.split(",") if name.strip()]
+    unknown = [name for name in wanted if name not in population]
+    if unknown:
+        parser.error(f"unknown rooms {unknown}; the population has room00 to room19")
+    not_basel = [name for name in wanted if population[name].climate != "basel"]
+    if not_basel:
+        parser.error(f"rooms {not_basel} are not in the Basel climate (both periods are Basel's)")
+    config = ExperimentConfig(out=args.work, weather_dir=WEATHER_DIR, days=args.days,
+                              periods=("basel-hot", "basel-cold"))
+    starts = {p.name: int(p.start_s) for p in find_periods(config)}
+    jobs = []
+    for name in wanted:
+        room = population[name]
+        seasons = ["cooling"] + (["heating"] if room.params.mode != "cooling" else [])
+        for season in seasons:
+            jobs.append((name, dataclasses.asdict(room.params), season,
+                         starts[PERIOD_OF_SEASON[season]], args.days, args.work))
+    say(f"{len(jobs)} room-seasons, {args.workers} at a time")
+    with ThreadPoolExecutor(args.workers) as pool:
+        results = list(pool.map(lambda job: run_season(*job), jobs))
+    document = {"rooms": wanted, "days": args.days, "results": results,
+                "comparisons": compare(results)}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(document, indent=1) + "\n")
+    plot(results, args.out.with_suffix(".png"))
+    print(json.dumps(document["comparisons"], indent=1))
+    say(f"wrote {args.out} and {args.out.with_suffix('.png')}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
