@@ -5,6 +5,7 @@ and a ``kill -9`` with restart. The steps share one running site and run in file
 from __future__ import annotations
 
 import itertools
+import math
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -15,6 +16,7 @@ import pytest
 from conftest import Broker
 from contract_gateway import ContractGateway
 from models.timebase import parse_utc
+from service.scheduler import EARLY_FRACTION
 from service_harness import (
     Recorder,
     Serve,
@@ -89,8 +91,14 @@ def test_a_gateway_of_the_contract_alone_gets_mpc_commands(site: Site) -> None:
     mpc = [c for c in site.commands_after(start) if c["mode"] == "mpc"]
     assert all(c["period_s"] == 1200 for c in mpc)
     assert all(0.0 <= float(str(c["duty"])) <= 1.0 for c in mpc)
+    # one command per grid instant, in order: a command is stamped when its cycle woke (at
+    # most EARLY_FRACTION of a period early, later by the scheduler's lateness); at 1200x a
+    # slow search (over a second of wall time) coalesces the next instant into the one after
     stamps = [parse_utc(str(c["ts"])) for c in mpc]
-    assert all(b - a == pytest.approx(1200, abs=61) for a, b in itertools.pairwise(stamps))
+    early_s = EARLY_FRACTION * 1200
+    instants = [math.floor((t + early_s) / 1200) * 1200 for t in stamps]
+    assert all(b > a for a, b in itertools.pairwise(instants)), (stamps, instants)
+    assert all(-early_s <= t - i < 1200 - early_s for t, i in zip(stamps, instants, strict=True))
     log = site.gateway.log
     assert log.minutes_commanded > 0 and site.gateway.log.local_since is None
     seqs = [int(c["seq"]) for c in site.recorder.commands()]  # type: ignore[call-overload]
