@@ -314,13 +314,12 @@ class RoomController:
                              "still running"), None, None)
         started = self._wall()
         model = self.model
-        settings = self.decision_settings
-        solve_s = min(self.settings.solve_time_limit_s, solve_limit_s)
-        if solve_s < settings.mpc.time_limit_s:
-            settings = replace(settings, mpc=replace(settings.mpc, time_limit_s=solve_s))
+        settings = self.decision_settings  # its MPC time limit: the room's solve_time_limit_s
+        if solve_limit_s < settings.mpc.time_limit_s:
+            settings = replace(settings, mpc=replace(settings.mpc, time_limit_s=solve_limit_s))
         future = _on_thread(f"decide-{self.name}", lambda: (
             decide(snapshot, model, settings, thermostat), thermostat))
-        limit = solve_s + SOLVE_GRACE_S
+        limit = settings.mpc.time_limit_s + SOLVE_GRACE_S
         try:
             decision, after = future.result(timeout=limit)
         except FutureTimeout:

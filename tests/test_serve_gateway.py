@@ -92,13 +92,12 @@ def test_a_gateway_of_the_contract_alone_gets_mpc_commands(site: Site) -> None:
     assert all(c["period_s"] == 1200 for c in mpc)
     assert all(0.0 <= float(str(c["duty"])) <= 1.0 for c in mpc)
     # one command per grid instant, in order: a command is stamped when its cycle woke (at
-    # most EARLY_FRACTION of a period early, later by the scheduler's lateness); at 1200x a
-    # slow search (over a second of wall time) coalesces the next instant into the one after
+    # most EARLY_FRACTION of a period early, later by the scheduler's lateness), so the instant
+    # it served is its stamp rounded as the scheduler rounds; at 1200x a slow search (over a
+    # second of wall time) coalesces the next instant into the one after
     stamps = [parse_utc(str(c["ts"])) for c in mpc]
-    early_s = EARLY_FRACTION * 1200
-    instants = [math.floor((t + early_s) / 1200) * 1200 for t in stamps]
+    instants = [math.floor(t / 1200 + EARLY_FRACTION) * 1200 for t in stamps]
     assert all(b > a for a, b in itertools.pairwise(instants)), (stamps, instants)
-    assert all(-early_s <= t - i < 1200 - early_s for t, i in zip(stamps, instants, strict=True))
     log = site.gateway.log
     assert log.minutes_commanded > 0 and site.gateway.log.local_since is None
     seqs = [int(c["seq"]) for c in site.recorder.commands()]  # type: ignore[call-overload]
