@@ -42,8 +42,12 @@ MAX_PAYLOAD_BYTES = 1_000_000
 
 #: Wall seconds ``start`` waits at most for the rooms' retained valve commands, and at most
 #: after the broker acknowledged the subscriptions (``Runtime._await_retained_commands``).
-RETAINED_COMMAND_GRACE_S = 1.0
-RETAINED_COMMAND_SETTLE_S = 0.1
+#: The retained messages follow the acknowledgement at once, but on a busy two-core machine the
+#: client's network thread was seen to deliver them more than 0.1 s later (a command numbered
+#: from the store went out first); a site whose rooms have no retained command yet waits the
+#: settle time once.
+RETAINED_COMMAND_GRACE_S = 2.0
+RETAINED_COMMAND_SETTLE_S = 0.5
 #: the least solve time limit a room's share of the site cycle budget gives, wall s (a search
 #: cut there still returns its best plan and its proven gap, status time_limit)
 MIN_SOLVE_SHARE_S = 0.1
