@@ -10,7 +10,11 @@ perfect forecasts by
 
 - the thermostat, the oracle (the true room and weather, the band itself),
 - PICNN-MPC without and with the default planning margin (``picnn-mpc-m0``, ``picnn-mpc``),
-- the stable mass form with the margin (``picnn-mass``).
+- PICNN-MPC as the service runs it: the margin and the comfort watchdog (``picnn-mpc-wd``),
+- the stable mass form with the margin (``picnn-mass``), and with the watchdog too
+  (``picnn-mass-wd``).
+
+The runs without ``-wd`` have the watchdog turned off, as in the paper.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_closed_loop_population.py \\
         [--rooms room01,room07,room13,room16,room19] [--workers 2] \\
@@ -41,13 +45,16 @@ from service.backtest.experiment import BASEL_FILE, ExperimentConfig, find_perio
 
 REPO = Path(__file__).resolve().parents[1]
 WEATHER_DIR = REPO.parent / "shared" / "data" / "weather"
-#: controller -> (networks, planning margin K or None for the default); None networks: no model
-CONTROLLERS: dict[str, tuple[str | None, float | None]] = {
-    "thermostat": (None, None),
-    "oracle": ("mpc", None),  # the networks only set its horizon
-    "picnn-mpc-m0": ("mpc", 0.0),
-    "picnn-mpc": ("mpc", None),
-    "picnn-mass": ("mass", None),
+#: controller -> (networks, planning margin K or None for the default, comfort watchdog);
+#: None networks: no model
+CONTROLLERS: dict[str, tuple[str | None, float | None, bool]] = {
+    "thermostat": (None, None, False),
+    "oracle": ("mpc", None, False),  # the networks only set its horizon
+    "picnn-mpc-m0": ("mpc", 0.0, False),
+    "picnn-mpc": ("mpc", None, False),
+    "picnn-mpc-wd": ("mpc", None, True),
+    "picnn-mass": ("mass", None, False),
+    "picnn-mass-wd": ("mass", None, True),
 }
 PERIOD_OF_SEASON = {"cooling": "basel-hot", "heating": "basel-cold"}
 
@@ -87,7 +94,7 @@ def run_season(room: str, params: dict[str, Any], season: str, start_s: int, day
                     folder / f"train-{form}{minutes}.log")
     capacity = capacity_from_data(load_base_grid(data).grid.heat_energy_kwh, season)
     runs: dict[str, Any] = {}
-    for name, (variant, margin) in CONTROLLERS.items():
+    for name, (variant, margin, watchdog) in CONTROLLERS.items():
         out = folder / name
         if not (out / "kpi.json").is_file():
             kind = name if name in ("thermostat", "oracle") else "mpc"
@@ -99,6 +106,8 @@ def run_season(room: str, params: dict[str, Any], season: str, start_s: int, day
                          "--model", str(folder / f"{variant}180.json")]
             if margin is not None:
                 args += ["--planning-margin", str(margin)]
+            if kind == "mpc" and not watchdog:
+                args += ["--comfort-watchdog", "0"]
             cli(args, folder / f"backtest-{name}.log")
         kpi = json.loads((out / "kpi.json").read_text())
         runs[name] = {
@@ -107,6 +116,7 @@ def run_season(room: str, params: dict[str, Any], season: str, start_s: int, day
             "energy_kwh": kpi["cooling_energy_kwh"] + kpi["heating_energy_kwh"],
             "solver_fallbacks": kpi.get("solver_fallbacks"),
             "solve_p95_ms": (kpi.get("solve_time_ms") or {}).get("p95"),
+            "watchdog_cycles": (kpi.get("fallbacks") or {}).get("comfort_watchdog", 0),
         }
     say(f"{room} {season}: " + ", ".join(
         f"{n} {r['violation_kh']:.2f} K h / {r['energy_kwh']:.1f} kWh" for n, r in runs.items()))
@@ -134,6 +144,15 @@ def compare(results: list[dict[str, Any]]) -> dict[str, Any]:
             lambda r: r["picnn-mpc"]["energy_kwh"] <= 1.15 * r["oracle"]["energy_kwh"] + 0.1
             and r["picnn-mpc"]["violation_kh"] <= r["oracle"]["violation_kh"]
             + max(0.5, 0.25 * r["oracle"]["violation_kh"])),
+        # the watchdog: comfort at or below the thermostat's, and what it cost in energy
+        "picnn_mpc_wd_comfort_at_or_below_thermostat": count(
+            lambda r: r["picnn-mpc-wd"]["violation_kh"] <= r["thermostat"]["violation_kh"] + tol),
+        "picnn_mass_wd_comfort_at_or_below_thermostat": count(
+            lambda r: r["picnn-mass-wd"]["violation_kh"]
+            <= r["thermostat"]["violation_kh"] + tol),
+        "watchdog_changes_nothing_where_it_never_trips": count(
+            lambda r: r["picnn-mpc-wd"]["watchdog_cycles"] == 0
+            and r["picnn-mpc-wd"]["violation_kh"] == r["picnn-mpc"]["violation_kh"]),
         "solver_fallbacks": sum(int(run["solver_fallbacks"] or 0) for r in results
                                 for run in r["runs"].values()),
     }

@@ -26,6 +26,7 @@ from models.control.comfort import DEFAULT_PLANNING_MARGIN_K, ComfortBand
 from models.control.horizon import parse_steps
 from models.control.mpc import MPCSettings
 from models.control.solvers import DEFAULT_SOLVER, SOLVERS
+from models.control.watchdog import DEFAULT_BUDGET_KH, ComfortWatchdog
 from models.errors import ConfigError
 from models.room.valve import DEFAULT_PWM_PERIOD_S
 from models.signals import SENSOR_NAMES
@@ -123,6 +124,9 @@ class RoomSettings(_Section):
     #: against the band itself. 0.2 K covers the temperature's ripple within a 20-minute pulse
     #: and the model's error (docs/backtest-and-experiment.md has the measured trade-off)
     planning_margin_k: float = Field(DEFAULT_PLANNING_MARGIN_K, ge=0, le=2)
+    #: the comfort watchdog's budget, K h per 24 h: discomfort the MPC may leave with capacity
+    #: unused before the thermostat takes over (models.control.watchdog); 0 turns it off
+    comfort_watchdog_kh: float = Field(DEFAULT_BUDGET_KH, ge=0, le=1000)
     #: usual time between two readings of a sensor; a reading is stale after twice that
     sensor_interval_s: float = Field(60.0, gt=0, le=86400)
     max_age_s: dict[str, float] = Field(default_factory=dict)
@@ -169,6 +173,12 @@ class RoomSettings(_Section):
         """The band the MPC (and the backtest's oracle) plans against: the comfort band
         narrowed by ``planning_margin_k``."""
         return self.comfort_band(timezone).tightened(self.planning_margin_k)
+
+    def comfort_watchdog(self, timezone: str) -> ComfortWatchdog | None:
+        """The comfort watchdog on the room's comfort band, or None where it is turned off."""
+        if self.comfort_watchdog_kh == 0:
+            return None
+        return ComfortWatchdog(self.comfort_band(timezone), self.comfort_watchdog_kh)
 
 
 class Settings(BaseSettings):

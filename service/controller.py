@@ -61,6 +61,7 @@ from models.control.decision import (
     SupplyState,
     decide,
 )
+from models.control.watchdog import WINDOW_S, MpcCycle
 from models.room.changeover import Changeover
 from models.room.thermostat import Thermostat
 from models.signals import SENSOR_NAMES
@@ -157,7 +158,8 @@ class RoomController:
         self.band = band
         #: the MPC plans against the band narrowed by the planning margin
         self.decision_settings = DecisionSettings(settings.planning_band(timezone),
-                                                  settings.mpc_settings())
+                                                  settings.mpc_settings(),
+                                                  settings.comfort_watchdog(timezone))
         self.inputs = RoomInputs({n: settings.max_age_of(n) for n in SENSOR_NAMES},
                                  settings.forecast_max_age_s, future_tolerance_s=60.0 + speed)
         self.thermostat = Thermostat(band, open_margin_k=settings.thermostat.open_margin_k,
@@ -166,6 +168,8 @@ class RoomController:
         self.changeover = Changeover(c.cooling_above_c, c.heating_below_c, c.time_constant_h)
         self._lock = threading.RLock()
         self._history: dict[int, GridRow] = {}
+        #: the MPC's cycles of the last day, by grid instant (what the comfort watchdog judges)
+        self._mpc_cycles: dict[int, MpcCycle] = {}
         self.mode: Literal["mpc", "thermostat"] = "thermostat"
         self.reason = "starting: no cycle yet"
         self.degraded: str | None = None
@@ -199,6 +203,10 @@ class RoomController:
             try:
                 for row in self.store.readings(self.name, since, int(now_s)):
                     self._history[row.time_s] = row
+                for record in self.store.decisions(self.name, int(now_s) - WINDOW_S,
+                                                   int(now_s)):
+                    self._remember_mpc_cycle(record.time_s, record.mode, record.duty,
+                                             record.plan)
                 self.override = self.store.overrides().get(self.name)
                 last = self.store.last_decision(self.name)
                 self._seq_next, self._seq_end = self.store.reserve_seq(self.name)
@@ -264,6 +272,8 @@ class RoomController:
             keep = self.history_periods * BASE_PERIOD_S
             for old in [t for t in self._history if t <= t0_s - keep]:
                 del self._history[old]
+            for old in [t for t in self._mpc_cycles if t < t0_s - WINDOW_S]:
+                del self._mpc_cycles[old]
             self._expire_override(now_s)
             self._feed_changeover(now_s)
             problems = tuple(self.inputs.problems(now_s))
@@ -272,7 +282,8 @@ class RoomController:
                 room_temperature_c=self.inputs.fresh_value("room_temperature", now_s),
                 forecast=self.inputs.forecast(now_s), supply_mode=self.supply_mode(),
                 signal_problems=problems,
-                override_reason=None if self.override is None else self.override.reason)
+                override_reason=None if self.override is None else self.override.reason,
+                mpc_cycles=tuple(self._mpc_cycles.values()))
             thermostat = copy.copy(self.thermostat)
         decision, thermostat_after, solve_ms = self._decide(snapshot, thermostat, solve_limit_s)
         with self._lock:
@@ -284,6 +295,8 @@ class RoomController:
             self.degraded = decision.degraded
             if decision.plan is not None:
                 self.plan = asdict(decision.plan)
+            self._remember_mpc_cycle(t0_s, decision.mode, decision.duty, self.plan
+                                     if decision.plan is not None else None)
             self.last_solve_ms = solve_ms
             period = self.settings.pwm_period_s if decision.mode == "mpc" else THERMOSTAT_PERIOD_S
             command = self._publish(decision.duty, decision.mode, period, now_s)
@@ -336,6 +349,14 @@ class RoomController:
         if decision.plan is not None:
             self.metrics.solve_seconds.observe(elapsed_ms / 1000.0)
         return decision, after, elapsed_ms if decision.plan is not None else None
+
+    def _remember_mpc_cycle(self, time_s: int, mode: str, duty: float,
+                            plan: dict[str, Any] | None) -> None:
+        """Keep a cycle the MPC decided with a plan, in the supply mode its duty acted in (a
+        plan recorded before that mode was recorded is not judged)."""
+        supply = None if plan is None else plan.get("supply_mode")
+        if mode == "mpc" and supply in ("cooling", "heating"):
+            self._mpc_cycles[time_s] = MpcCycle(time_s, duty, supply)
 
     def _thermostat_decision(self, snapshot: Snapshot, reason: str) -> Decision:
         duty = self._thermostat_duty(snapshot.time_s, snapshot.room_temperature_c,

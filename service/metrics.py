@@ -9,8 +9,8 @@ from __future__ import annotations
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
 #: fallback reasons as label values: the first word(s) of a decision's reason
-FALLBACK_KINDS = ("override", "no_model", "signals", "warming_up", "solver", "problem",
-                  "store", "timeout", "busy", "error")
+FALLBACK_KINDS = ("override", "no_model", "signals", "comfort_watchdog", "warming_up", "solver",
+                  "problem", "store", "timeout", "busy", "error")
 
 
 def fallback_kind(reason: str) -> str:

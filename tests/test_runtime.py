@@ -220,6 +220,8 @@ def test_every_fallback_reason_of_the_decision_step_has_its_label() -> None:
     assert fallback_kind("signals: room_temperature missing") == "signals"
     assert fallback_kind("override: cleaning") == "override"
     assert fallback_kind("solver: time_limit, no plan (x)") == "solver"
+    assert fallback_kind("comfort watchdog: the MPC let the room leave the band by 2.1 K h in the "
+                         "last 24 h with capacity unused (budget 2.0 K h)") == "comfort_watchdog"
     assert fallback_kind("something new") == "other"
 
 

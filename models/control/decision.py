@@ -11,12 +11,15 @@ Order of the checks; the first that applies decides:
    controller is in charge and decided so);
 3. no model loaded (a new site): the thermostat;
 4. a required signal missing, stale or out of range (the service lists them): the thermostat;
-5. the history on the 20-minute grid does not cover the features (9 h for the paper's 180-minute
+5. the comfort watchdog (:mod:`models.control.watchdog`): the MPC let the room leave the band with
+   capacity unused for more than its budget over the last 24 hours: the thermostat, reason
+   ``comfort watchdog: ...``;
+6. the history on the 20-minute grid does not cover the features (9 h for the paper's 180-minute
    model): the thermostat, reason ``warming up: 3.2 h of 9.0 h history``;
-6. a forecast that does not cover the horizon: the MPC still runs, on a persistence forecast
+7. a forecast that does not cover the horizon: the MPC still runs, on a persistence forecast
    built from the measured ambient temperature and irradiance (``degraded: persistence
    forecast``);
-7. the solver returns no plan, or an unusable one: the thermostat, reason ``solver: ...``.
+8. the solver returns no plan, or an unusable one: the thermostat, reason ``solver: ...``.
 
 Otherwise the first move of the plan becomes the duty cycle
 (:func:`models.room.valve.duty_from_heat`).
@@ -36,6 +39,7 @@ from numpy.typing import NDArray
 from models.control.comfort import ComfortBand
 from models.control.mpc import MPCProblem, MPCSettings, MPCSolution, SolveStatus
 from models.control.solvers import DEFAULT_SOLVER, solve
+from models.control.watchdog import ComfortWatchdog, MpcCycle
 from models.errors import DataError
 from models.icnn.rollout import Horizon, RolloutWindow
 from models.room.thermostat import Thermostat
@@ -103,6 +107,8 @@ class Snapshot:
     signal_problems : one text per required signal that is missing, stale or out of range,
         e.g. ``"room_temperature 5.0 min old (max 2.0 min)"``; the service measures the ages
     override_reason : the operator's override in force (its reason), or None
+    mpc_cycles : the cycles the MPC decided in the last day (what the comfort watchdog judges,
+        against the room temperatures of ``history``)
     """
 
     time_s: int
@@ -112,6 +118,7 @@ class Snapshot:
     supply_mode: SupplyState
     signal_problems: tuple[str, ...] = ()
     override_reason: str | None = None
+    mpc_cycles: tuple[MpcCycle, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -124,10 +131,15 @@ class RoomModel:
 
 @dataclass(frozen=True)
 class DecisionSettings:
-    """Comfort band and MPC weights and limits of a room (cooling/heating is set per cycle)."""
+    """Comfort band and MPC weights and limits of a room (cooling/heating is set per cycle).
+
+    comfort : the band the MPC plans against
+    watchdog : the comfort watchdog on the occupants' band, or None (off)
+    """
 
     comfort: ComfortBand = field(default_factory=ComfortBand)
     mpc: MPCSettings = field(default_factory=MPCSettings)
+    watchdog: ComfortWatchdog | None = None
 
 
 @dataclass(frozen=True)
@@ -151,6 +163,7 @@ class Plan:
     cost: float
     solve_time_s: float
     message: str = ""
+    supply_mode: str = ""  # "cooling" or "heating": what the duty of u_kwh[0] acts in
 
 
 @dataclass(frozen=True)
@@ -187,6 +200,12 @@ def decide(
         return _thermostat(snapshot, thermostat, "no model loaded")
     if snapshot.signal_problems:
         return _thermostat(snapshot, thermostat, "signals: " + "; ".join(snapshot.signal_problems))
+    if settings.watchdog is not None:
+        history_c = dict(zip(snapshot.history.time_s.tolist(),
+                             snapshot.history.room_temperature_c.tolist(), strict=True))
+        verdict = settings.watchdog.verdict(snapshot.time_s, snapshot.mpc_cycles, history_c)
+        if verdict is not None:
+            return _thermostat(snapshot, thermostat, verdict)
     horizon = model.horizon
     need = horizon.history_periods
     history, covered = _filled_history(snapshot.history, need)
@@ -256,6 +275,7 @@ def _plan(problem: MPCProblem, solution: MPCSolution) -> Plan | None:
         cost=float(solution.cost),
         solve_time_s=float(solution.solve_time_s),
         message=solution.message,
+        supply_mode=problem.settings.mode,
     )
 
 

@@ -75,6 +75,10 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--planning-margin", dest="planning_margin_k", type=float, default=None,
                         metavar="K", help="the MPC plans this far inside the comfort band "
                         "(default: the service's room default, 0.2; 0 for the paper's problem)")
+    parser.add_argument("--comfort-watchdog", dest="comfort_watchdog_kh", type=float,
+                        default=None, metavar="KH", help="the comfort watchdog's budget, K h per "
+                        "24 h (default: the service's room default, 2.0; 0 turns it off, as in "
+                        "the paper)")
     for flag, key, default in (("--input-weight", "R", 1.0), ("--slack-weight", "lambda", 100.0),
                                ("--slack-linear-weight", "mu", 1000.0)):
         parser.add_argument(flag, type=float, default=None,
@@ -98,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
     room_fields: dict[str, Any] = {"name": "room", "models": args.model, "steps": args.steps,
                                    "solver": args.solver}
     for key in ("max_heat_kwh", "input_weight", "slack_weight", "slack_linear_weight",
-                "pwm_period_s", "planning_margin_k"):
+                "pwm_period_s", "planning_margin_k", "comfort_watchdog_kh"):
         if getattr(args, key) is not None:
             room_fields[key] = getattr(args, key)
     try:

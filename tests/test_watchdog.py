@@ -1,0 +1,206 @@
+"""The comfort watchdog: what it charges the MPC with, and a controller that hands a failing MPC
+to the thermostat, keeps it there across a restart, and gives the MPC back once the charged
+cycles leave the window."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from models.control.comfort import ComfortBand
+from models.control.decision import Decision, DecisionSettings, RoomModel, decide
+from models.control.mpc import MPCProblem, MPCSolution, SolveStatus, solution_from_plan
+from models.control.watchdog import ComfortWatchdog, MpcCycle
+from models.icnn.artifact import save
+from models.room.thermostat import Thermostat
+from models.timebase import BASE_PERIOD_S
+from service import controller as controller_module
+from service.clock import SimClock
+from service.config import RoomSettings, Settings, StoreSettings
+from service.inputs import REQUIRED_SENSORS
+from service.runtime import Runtime
+
+from mpc_cases import random_network
+
+#: 2021-01-11 12:00 UTC, 13:00 in Zurich: day band 22..25 C
+NOON_S = 1_610_366_400
+P = BASE_PERIOD_S
+BAND = ComfortBand()
+THIRD_H = P / 3600.0
+
+
+def _charge(supply: str, duty: float, room_c: float, end_s: int = NOON_S,
+            watchdog: ComfortWatchdog | None = None) -> float:
+    w = watchdog or ComfortWatchdog(BAND)
+    cycle = MpcCycle(end_s - P, duty, supply)  # type: ignore[arg-type]
+    return w.charge_kh(end_s, [cycle], {end_s: room_c})
+
+
+def test_discomfort_is_charged_only_where_the_mpc_held_back_capacity() -> None:
+    # heating, 1 K below the band: charged unless the valve was fully open
+    assert _charge("heating", 0.0, 21.0) == pytest.approx(THIRD_H)
+    assert _charge("heating", 0.5, 21.0) == pytest.approx(THIRD_H)
+    assert _charge("heating", 1.0, 21.0) == 0.0
+    # heating a room 0.5 K above the band is charged; a closed valve above the band is not
+    assert _charge("heating", 0.2, 25.5) == pytest.approx(0.5 * THIRD_H)
+    assert _charge("heating", 0.0, 25.5) == 0.0
+    # cooling mirrors it
+    assert _charge("cooling", 0.3, 26.0) == pytest.approx(THIRD_H)
+    assert _charge("cooling", 1.0, 26.0) == 0.0
+    assert _charge("cooling", 0.4, 21.5) == pytest.approx(0.5 * THIRD_H)
+    assert _charge("cooling", 0.0, 21.5) == 0.0
+    # inside the band, or no measurement: nothing
+    assert _charge("heating", 0.0, 23.0) == 0.0
+    assert _charge("heating", 0.0, math.nan) == 0.0
+
+
+def test_the_band_is_the_occupants_at_the_instant_judged() -> None:
+    # 23:00 in Zurich: the night upper bound, 23 C; at noon 24 C is inside the day band
+    night_end = NOON_S + 10 * 3600
+    assert _charge("cooling", 0.0, 24.0, end_s=night_end) == pytest.approx(THIRD_H)
+    assert _charge("cooling", 0.0, 24.0) == 0.0
+
+
+def test_the_window_and_the_budget() -> None:
+    w = ComfortWatchdog(BAND, budget_kh=1.0)
+    now = NOON_S
+    cycles = [MpcCycle(now - k * P, 0.0, "heating") for k in range(1, 80)]
+    cold = {now - k * P: 21.0 for k in range(0, 80)}
+    # 72 cycles end in (now - 24 h, now]: 72 x 1/3 K h
+    assert w.charge_kh(now, cycles, cold) == pytest.approx(24.0)
+    assert w.verdict(now, cycles[:2], cold) is None  # 2/3 K h
+    reason = w.verdict(now, cycles[:3], cold)  # 1.0 K h: the budget reached
+    assert reason is not None and reason.startswith("comfort watchdog:")
+    assert "1.0 K h" in reason and "budget 1.0 K h" in reason
+    # a cycle that ends exactly a window ago is outside it
+    assert w.charge_kh(now, [MpcCycle(now - 24 * 3600 - P, 0.0, "heating")],
+                       {now - 24 * 3600: 21.0}) == 0.0
+    with pytest.raises(ValueError, match="budget"):
+        ComfortWatchdog(BAND, budget_kh=0.0)
+
+
+def _no_heat(problem: MPCProblem, solver: str) -> MPCSolution:
+    """A model that sees no need to heat: the failure the watchdog is for."""
+    return solution_from_plan(problem, solver, SolveStatus.OPTIMAL,
+                              np.zeros(problem.n_steps), 0.001)
+
+
+def _room(tmp_path: Path, budget_kh: float = 2.0) -> Settings:
+    rng = np.random.default_rng(0)
+    models = []
+    for minutes in (20, 180):
+        path = tmp_path / f"m{minutes}.json"
+        save(path, random_network("picnn", "mpc", minutes, rng))
+        models.append(path)
+    room = RoomSettings(name="r", models=models, supply_mode="heating",
+                        comfort_watchdog_kh=budget_kh)
+    return Settings(site="t", store=StoreSettings(path=tmp_path / "s.sqlite"), rooms=[room])
+
+
+def _cycle(runtime: Runtime, t0: int, room_c: float = 21.0) -> Decision:
+    room = runtime.rooms["r"]
+    values = {"room_temperature": room_c, "neighbor_temperature": 22.0,
+              "ambient_temperature": 0.0, "solar_irradiance": 0.0}
+    for name in REQUIRED_SENSORS:
+        assert room.inputs.accept_sensor(name, values[name], t0 - 30, t0) is None
+    decision = room.run_cycle(t0, t0 + 1.0)
+    assert decision is not None
+    return decision
+
+
+def _start(settings: Settings, now_s: int) -> Runtime:
+    runtime = Runtime.create(settings, SimClock(now_s, 1.0, 0.0, wall_time=lambda: 0.0),
+                             connect=False)
+    for room in runtime.rooms.values():
+        room.restore(now_s)
+    return runtime
+
+
+def test_a_failing_mpc_goes_to_the_thermostat_and_back_once_the_window_clears(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    real_decide = decide
+    monkeypatch.setattr(controller_module, "decide", lambda s, m, st, th: real_decide(
+        s, m, st, th, _no_heat))
+    settings = _room(tmp_path)
+    t = NOON_S - 40 * P
+    runtime = _start(settings, t)
+    decisions: list[Decision] = []
+    while not decisions or not decisions[-1].reason.startswith("comfort watchdog"):
+        decisions.append(_cycle(runtime, t))
+        t += P
+        assert len(decisions) < 60, [d.reason for d in decisions]
+    mpc = [d for d in decisions if d.mode == "mpc"]
+    # 1 K below the band with the valve shut: 1/3 K h a cycle, so the 7th cycle after the
+    # first MPC cycle finds 6 of them charged (2.0 K h) and the thermostat opens the valve
+    assert len(mpc) == 6 and all(d.duty == 0.0 for d in mpc)
+    tripped = decisions[-1]
+    assert tripped.mode == "thermostat" and tripped.duty == 1.0
+    assert "2.0 K h" in tripped.reason
+    first_mpc_s = t - 7 * P
+    metrics = runtime.rooms["r"].metrics
+    assert metrics.fallbacks.labels("r", "comfort_watchdog")._value.get() == 1
+    runtime.store.close()
+
+    # a restart keeps the charge: it is summed from the recorded decisions and readings
+    runtime = _start(settings, t)
+    assert _cycle(runtime, t).reason.startswith("comfort watchdog")
+    t += P
+    # the thermostat keeps the room until charged cycles leave the window: the first one
+    # (decided at first_mpc_s, judged at first_mpc_s + P) leaves it 24 h after that instant,
+    # and 5/3 K h are left then
+    released_s = first_mpc_s + P + 24 * 3600
+    while t < released_s:
+        d = _cycle(runtime, t)
+        assert d.mode == "thermostat" and d.reason.startswith("comfort watchdog"), (t, d.reason)
+        t += P
+    back = _cycle(runtime, t)
+    assert t == released_s and back.mode == "mpc", back.reason
+    runtime.store.close()
+
+
+def test_without_the_watchdog_the_same_mpc_keeps_the_room(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    real_decide = decide
+    monkeypatch.setattr(controller_module, "decide", lambda s, m, st, th: real_decide(
+        s, m, st, th, _no_heat))
+    settings = _room(tmp_path, budget_kh=0.0)
+    assert settings.rooms[0].comfort_watchdog(settings.timezone) is None
+    t = NOON_S - 40 * P
+    runtime = _start(settings, t)
+    decisions = [_cycle(runtime, t + k * P) for k in range(60)]
+    assert not any(d.reason.startswith("comfort watchdog") for d in decisions)
+    assert sum(d.mode == "mpc" for d in decisions) > 20
+    runtime.store.close()
+
+
+def test_the_decision_step_checks_the_watchdog_before_it_solves() -> None:
+    """The verdict comes from the snapshot alone; no solve is started for a room over budget."""
+    from test_decision import _grid, _history_and_forecast
+
+    from mpc_cases import horizon
+
+    hz = horizon("picnn", np.random.default_rng(3))
+    history, forecast = _history_and_forecast(_grid(120, np.random.default_rng(1)), 40,
+                                              hz.forecast_periods)
+    cold = ComfortBand(lower_c=float(history.room_temperature_c[-8:].max()) + 1.0,
+                       upper_day_c=40.0, upper_night_c=40.0)
+    t0 = history.end_s
+    cycles = tuple(MpcCycle(t0 - k * P, 0.0, "heating") for k in range(1, 8))
+    settings = DecisionSettings(cold, watchdog=ComfortWatchdog(cold, budget_kh=2.0))
+
+    def must_not_solve(problem: MPCProblem, solver: str) -> MPCSolution:
+        raise AssertionError("solved although the watchdog tripped")
+
+    from models.control.decision import Snapshot
+
+    snap = Snapshot(t0, history, float(history.room_temperature_c[-1]), forecast, "heating",
+                    mpc_cycles=cycles)
+    d = decide(snap, RoomModel(hz), settings, Thermostat(cold), must_not_solve)
+    assert d.mode == "thermostat" and d.reason.startswith("comfort watchdog") and d.duty == 1.0
+    # with fewer charged cycles the MPC decides
+    few = Snapshot(t0, history, float(history.room_temperature_c[-1]), forecast, "heating",
+                   mpc_cycles=cycles[:2])
+    assert decide(few, RoomModel(hz), settings, Thermostat(cold), _no_heat).mode == "mpc"
