@@ -61,7 +61,7 @@ from models.control.decision import (
     SupplyState,
     decide,
 )
-from models.control.watchdog import WINDOW_S, MpcCycle
+from models.control.watchdog import REASON_PREFIX, WINDOW_S, MpcCycle
 from models.room.changeover import Changeover
 from models.room.thermostat import Thermostat
 from models.signals import SENSOR_NAMES
@@ -170,6 +170,8 @@ class RoomController:
         self._history: dict[int, GridRow] = {}
         #: the MPC's cycles of the last day, by grid instant (what the comfort watchdog judges)
         self._mpc_cycles: dict[int, MpcCycle] = {}
+        #: the watchdog decided the latest cycle that either it or the MPC decided
+        self._watchdog_holding = False
         self.mode: Literal["mpc", "thermostat"] = "thermostat"
         self.reason = "starting: no cycle yet"
         self.degraded: str | None = None
@@ -205,8 +207,8 @@ class RoomController:
                     self._history[row.time_s] = row
                 for record in self.store.decisions(self.name, int(now_s) - WINDOW_S,
                                                    int(now_s)):
-                    self._remember_mpc_cycle(record.time_s, record.mode, record.duty,
-                                             record.plan)
+                    self._remember_watchdog(record.time_s, record.mode, record.reason,
+                                            record.duty, record.plan)
                 self.override = self.store.overrides().get(self.name)
                 last = self.store.last_decision(self.name)
                 self._seq_next, self._seq_end = self.store.reserve_seq(self.name)
@@ -283,7 +285,8 @@ class RoomController:
                 forecast=self.inputs.forecast(now_s), supply_mode=self.supply_mode(),
                 signal_problems=problems,
                 override_reason=None if self.override is None else self.override.reason,
-                mpc_cycles=tuple(self._mpc_cycles.values()))
+                mpc_cycles=tuple(self._mpc_cycles.values()),
+                watchdog_holding=self._watchdog_holding)
             thermostat = copy.copy(self.thermostat)
         decision, thermostat_after, solve_ms = self._decide(snapshot, thermostat, solve_limit_s)
         with self._lock:
@@ -295,8 +298,8 @@ class RoomController:
             self.degraded = decision.degraded
             if decision.plan is not None:
                 self.plan = asdict(decision.plan)
-            self._remember_mpc_cycle(t0_s, decision.mode, decision.duty, self.plan
-                                     if decision.plan is not None else None)
+            self._remember_watchdog(t0_s, decision.mode, decision.reason, decision.duty,
+                                    self.plan if decision.plan is not None else None)
             self.last_solve_ms = solve_ms
             period = self.settings.pwm_period_s if decision.mode == "mpc" else THERMOSTAT_PERIOD_S
             command = self._publish(decision.duty, decision.mode, period, now_s)
@@ -350,13 +353,17 @@ class RoomController:
             self.metrics.solve_seconds.observe(elapsed_ms / 1000.0)
         return decision, after, elapsed_ms if decision.plan is not None else None
 
-    def _remember_mpc_cycle(self, time_s: int, mode: str, duty: float,
-                            plan: dict[str, Any] | None) -> None:
-        """Keep a cycle the MPC decided with a plan, in the supply mode its duty acted in (a
-        plan recorded before that mode was recorded is not judged)."""
+    def _remember_watchdog(self, time_s: int, mode: str, reason: str, duty: float,
+                           plan: dict[str, Any] | None) -> None:
+        """What the comfort watchdog needs of a decision: a cycle the MPC decided with a plan,
+        in the supply mode its duty acted in (a plan recorded before that mode was recorded is
+        not judged), and whether the watchdog holds the room."""
         supply = None if plan is None else plan.get("supply_mode")
         if mode == "mpc" and supply in ("cooling", "heating"):
             self._mpc_cycles[time_s] = MpcCycle(time_s, duty, supply)
+            self._watchdog_holding = False
+        elif reason.startswith(REASON_PREFIX):
+            self._watchdog_holding = True
 
     def _thermostat_decision(self, snapshot: Snapshot, reason: str) -> Decision:
         duty = self._thermostat_duty(snapshot.time_s, snapshot.room_temperature_c,

@@ -1,6 +1,6 @@
 """The comfort watchdog: what it charges the MPC with, and a controller that hands a failing MPC
-to the thermostat, keeps it there across a restart, and gives the MPC back once the charged
-cycles leave the window."""
+to the thermostat, keeps it there across a restart, and gives the MPC back once every charged
+cycle has left the window."""
 
 from __future__ import annotations
 
@@ -47,6 +47,7 @@ def test_discomfort_is_charged_only_where_the_mpc_held_back_capacity() -> None:
     # heating a room 0.5 K above the band is charged; a closed valve above the band is not
     assert _charge("heating", 0.2, 25.5) == pytest.approx(0.5 * THIRD_H)
     assert _charge("heating", 0.0, 25.5) == 0.0
+    assert _charge("heating", 1e-7, 25.5) == 0.0  # an interior-point solver's closed valve
     # cooling mirrors it
     assert _charge("cooling", 0.3, 26.0) == pytest.approx(THIRD_H)
     assert _charge("cooling", 1.0, 26.0) == 0.0
@@ -78,6 +79,11 @@ def test_the_window_and_the_budget() -> None:
     # a cycle that ends exactly a window ago is outside it
     assert w.charge_kh(now, [MpcCycle(now - 24 * 3600 - P, 0.0, "heating")],
                        {now - 24 * 3600: 21.0}) == 0.0
+    # holding: the room stays with the thermostat while any charge is left, then is released
+    held = w.verdict(now, cycles[:1], cold, holding=True)
+    assert held is not None and held.startswith("comfort watchdog") and "(0.33 K h left)" in held
+    assert w.verdict(now, cycles[:1], cold, holding=False) is None
+    assert w.verdict(now, [], cold, holding=True) is None
     with pytest.raises(ValueError, match="budget"):
         ComfortWatchdog(BAND, budget_kh=0.0)
 
@@ -119,7 +125,7 @@ def _start(settings: Settings, now_s: int) -> Runtime:
     return runtime
 
 
-def test_a_failing_mpc_goes_to_the_thermostat_and_back_once_the_window_clears(
+def test_a_failing_mpc_goes_to_the_thermostat_until_its_charge_has_left_the_window(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     real_decide = decide
     monkeypatch.setattr(controller_module, "decide", lambda s, m, st, th: real_decide(
@@ -139,7 +145,7 @@ def test_a_failing_mpc_goes_to_the_thermostat_and_back_once_the_window_clears(
     tripped = decisions[-1]
     assert tripped.mode == "thermostat" and tripped.duty == 1.0
     assert "2.0 K h" in tripped.reason
-    first_mpc_s = t - 7 * P
+    tripped_s = t - P
     metrics = runtime.rooms["r"].metrics
     assert metrics.fallbacks.labels("r", "comfort_watchdog")._value.get() == 1
     runtime.store.close()
@@ -148,16 +154,23 @@ def test_a_failing_mpc_goes_to_the_thermostat_and_back_once_the_window_clears(
     runtime = _start(settings, t)
     assert _cycle(runtime, t).reason.startswith("comfort watchdog")
     t += P
-    # the thermostat keeps the room until charged cycles leave the window: the first one
-    # (decided at first_mpc_s, judged at first_mpc_s + P) leaves it 24 h after that instant,
-    # and 5/3 K h are left then
-    released_s = first_mpc_s + P + 24 * 3600
+    # the thermostat keeps the room until no charged cycle is left in the window, also once
+    # the charge is under the budget: the last one (judged at the trip) leaves it 24 h later;
+    # a restart while the charge is under the budget keeps holding (the recorded reasons)
+    released_s = tripped_s + 24 * 3600
+    reasons = []
     while t < released_s:
+        if reasons and reasons[-1].endswith("(1.00 K h left)"):
+            runtime.store.close()
+            runtime = _start(settings, t)
         d = _cycle(runtime, t)
         assert d.mode == "thermostat" and d.reason.startswith("comfort watchdog"), (t, d.reason)
+        reasons.append(d.reason)
         t += P
+    assert sum(r.endswith("(1.00 K h left)") for r in reasons) == 1
+    assert reasons[-1].endswith("(0.33 K h left)")
     back = _cycle(runtime, t)
-    assert t == released_s and back.mode == "mpc", back.reason
+    assert back.mode == "mpc", back.reason
     runtime.store.close()
 
 

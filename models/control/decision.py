@@ -12,8 +12,8 @@ Order of the checks; the first that applies decides:
 3. no model loaded (a new site): the thermostat;
 4. a required signal missing, stale or out of range (the service lists them): the thermostat;
 5. the comfort watchdog (:mod:`models.control.watchdog`): the MPC let the room leave the band with
-   capacity unused for more than its budget over the last 24 hours: the thermostat, reason
-   ``comfort watchdog: ...``;
+   capacity unused for its budget over the last 24 hours, or did and the watchdog holds the room
+   until those cycles have left the window: the thermostat, reason ``comfort watchdog: ...``;
 6. the history on the 20-minute grid does not cover the features (9 h for the paper's 180-minute
    model): the thermostat, reason ``warming up: 3.2 h of 9.0 h history``;
 7. a forecast that does not cover the horizon: the MPC still runs, on a persistence forecast
@@ -109,6 +109,8 @@ class Snapshot:
     override_reason : the operator's override in force (its reason), or None
     mpc_cycles : the cycles the MPC decided in the last day (what the comfort watchdog judges,
         against the room temperatures of ``history``)
+    watchdog_holding : the comfort watchdog decided the latest cycle that either it or the MPC
+        decided
     """
 
     time_s: int
@@ -119,6 +121,7 @@ class Snapshot:
     signal_problems: tuple[str, ...] = ()
     override_reason: str | None = None
     mpc_cycles: tuple[MpcCycle, ...] = ()
+    watchdog_holding: bool = False
 
 
 @dataclass(frozen=True)
@@ -203,7 +206,8 @@ def decide(
     if settings.watchdog is not None:
         history_c = dict(zip(snapshot.history.time_s.tolist(),
                              snapshot.history.room_temperature_c.tolist(), strict=True))
-        verdict = settings.watchdog.verdict(snapshot.time_s, snapshot.mpc_cycles, history_c)
+        verdict = settings.watchdog.verdict(snapshot.time_s, snapshot.mpc_cycles, history_c,
+                                            snapshot.watchdog_holding)
         if verdict is not None:
             return _thermostat(snapshot, thermostat, verdict)
     horizon = model.horizon

@@ -14,15 +14,27 @@ room temperature measured at t + 20 min against the occupants' band there (not t
 the MPC plans against), on the side the supply acts on:
 
 - heating: the room below the band while the duty was under :data:`FULL_DUTY` (heat held back),
-  or above the band while the valve was open at all (heating a warm room); cooling mirrors it;
+  or above the band while the valve was open (a duty over :data:`CLOSED_DUTY`: heating a warm
+  room); cooling mirrors it;
 - times the 20 minutes, in K h.
 
 Discomfort at full capacity is not charged: panels that cannot hold the band fail the thermostat
-alike. Cycles the thermostat decided are not charged either. The watchdog keeps no state of its
-own: the charge is summed each cycle from the recorded decisions and the measured grid, so it
-survives a restart and clears itself as the charged cycles leave the window; the MPC decides
-again once what is left is under the budget. An MPC that keeps failing therefore costs the room at
-most about the budget per 24 hours beyond what the thermostat would have allowed.
+alike. Cycles the thermostat decided are not charged either.
+
+Once the charge reaches the budget the thermostat keeps the room until no charged cycle is left
+in the window, that is until 24 hours after the instant that judged the MPC's last charged cycle
+(released as soon as the
+charge falls under the budget instead, a slowly failing MPC flapped: on the heavy room above it
+decided a few cycles at a time between fallbacks, 8.5 K h in the five days). Then the MPC decides
+again with a clean slate, and an MPC that keeps failing costs the room about the budget per
+retry, one retry a day at most. The watchdog keeps no state of its own: the charge is summed each
+cycle from the recorded decisions and the measured grid, and whether it holds the room from the
+recorded reasons, so both survive a restart.
+
+Limits: the end-of-interval sample stands for the whole interval; a cycle whose interval the
+thermostat took over within (a signal gone stale, an override) is still charged to the MPC; a
+store that cannot be read at start-up starts the watchdog with a clean slate (the status shows
+the store error); and a store retention under about a day forgets charged cycles.
 """
 
 from __future__ import annotations
@@ -39,10 +51,15 @@ from models.timebase import BASE_PERIOD_S
 
 #: A duty at or above this counts as full capacity (PWM rounding of a plan at its bound).
 FULL_DUTY = 0.99
+#: A duty at or below this counts as a closed valve (an interior-point solver's zero is 1e-9).
+CLOSED_DUTY = 0.01
 #: Default budget of discomfort the MPC may cause with capacity unused, K h per window.
 DEFAULT_BUDGET_KH = 2.0
 #: The window the charge is summed over, s.
 WINDOW_S = 24 * 3600
+#: How the watchdog's fallback reasons begin (how a restarted controller knows it holds a room).
+REASON_PREFIX = "comfort watchdog"
+
 PERIOD_H = BASE_PERIOD_S / 3600.0
 
 
@@ -61,19 +78,16 @@ class ComfortWatchdog:
     """The rule of the module docstring for one room.
 
     band : the occupants' comfort band (what the thermostat keeps)
-    budget_kh : discomfort charged to the MPC over ``window_s`` that hands the room to the
+    budget_kh : discomfort charged to the MPC over :data:`WINDOW_S` that hands the room to the
         thermostat, K h (> 0)
     """
 
     band: ComfortBand
     budget_kh: float = DEFAULT_BUDGET_KH
-    window_s: int = WINDOW_S
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.budget_kh) and self.budget_kh > 0):
             raise ValueError(f"comfort watchdog: budget must be > 0 K h, got {self.budget_kh!r}")
-        if self.window_s < BASE_PERIOD_S:
-            raise ValueError(f"comfort watchdog: window must be >= {BASE_PERIOD_S} s")
 
     def charge_kh(self, now_s: int, cycles: Iterable[MpcCycle],
                   room_temperature_c: dict[int, float]) -> float:
@@ -83,28 +97,34 @@ class ComfortWatchdog:
         room_temperature_c : measured room temperature by grid instant, C (NaN or absent:
             the cycle is not judged)
         """
-        total_k = 0.0  # K times periods: one rounding at the end
-        for c in cycles:
-            end = c.time_s + BASE_PERIOD_S
-            if not (now_s - self.window_s < end <= now_s):
-                continue
-            room = room_temperature_c.get(end, math.nan)
-            if not math.isfinite(room):
-                continue
-            lower, upper = (float(b[0]) for b in self.band.bounds(np.array([end])))
-            below, above = max(0.0, lower - room), max(0.0, room - upper)
-            pushes_toward, pushes_away = (below, above) if c.supply_mode == "heating" else (
-                above, below)
-            held_back = c.duty < FULL_DUTY
-            total_k += pushes_toward * held_back + pushes_away * (c.duty > 0.0)
-        return total_k * PERIOD_H
+        judged = [(c, room_temperature_c.get(c.time_s + BASE_PERIOD_S, math.nan))
+                  for c in cycles if now_s - WINDOW_S < c.time_s + BASE_PERIOD_S <= now_s]
+        judged = [(c, room) for c, room in judged if math.isfinite(room)]
+        if not judged:
+            return 0.0
+        room = np.array([r for _, r in judged])
+        lower, upper = self.band.bounds(np.array([c.time_s + BASE_PERIOD_S for c, _ in judged]))
+        below, above = np.maximum(0.0, lower - room), np.maximum(0.0, room - upper)
+        heating = np.array([c.supply_mode == "heating" for c, _ in judged])
+        duty = np.array([c.duty for c, _ in judged])
+        toward, away = np.where(heating, below, above), np.where(heating, above, below)
+        total_k = np.sum(toward * (duty < FULL_DUTY) + away * (duty > CLOSED_DUTY))  # K periods
+        return float(total_k) * PERIOD_H
 
     def verdict(self, now_s: int, cycles: Iterable[MpcCycle],
-                room_temperature_c: dict[int, float]) -> str | None:
-        """None while the charge is under the budget, else the fallback reason."""
+                room_temperature_c: dict[int, float], holding: bool = False) -> str | None:
+        """None if the MPC may decide, else the fallback reason.
+
+        holding : the watchdog decided the room's latest cycle that either it or the MPC decided
+            (it holds the room until no charged cycle is left in the window)
+        """
         charge = self.charge_kh(now_s, cycles, room_temperature_c)
+        hours = f"{WINDOW_S / 3600:.0f} h"
+        if holding and charge > 0.0:
+            return (f"{REASON_PREFIX}: the thermostat keeps the room until the MPC's cycles that "
+                    f"left it outside the band have left the last {hours} ({charge:.2f} K h "
+                    "left)")
         if charge < self.budget_kh - 1e-9:  # six periods 1 K off reach a 2 K h budget
             return None
-        return (f"comfort watchdog: the MPC let the room leave the band by {charge:.1f} K h in "
-                f"the last {self.window_s / 3600:.0f} h with capacity unused (budget "
-                f"{self.budget_kh:.1f} K h)")
+        return (f"{REASON_PREFIX}: the MPC let the room leave the band by {charge:.1f} K h in the "
+                f"last {hours} with capacity unused (budget {self.budget_kh:.1f} K h)")
