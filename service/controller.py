@@ -418,7 +418,7 @@ class RoomController:
             had = self.override is not None
             self.override = None
             if had:
-                self.reason = f"{event}; MPC from the next cycle"
+                self.reason = f"{event}; the next cycle decides"
                 self._publish_status(now_s)
         return ended or had
 

@@ -59,6 +59,7 @@ import numpy as np
 
 from models.control.comfort import DEFAULT_PLANNING_MARGIN_K
 from models.control.solvers import DEFAULT_SOLVER, SOLVERS
+from models.control.watchdog import DEFAULT_BUDGET_KH
 from models.errors import ConfigError
 from models.room.disturbances import DisturbanceProcess, Disturbances
 from models.timebase import format_utc
@@ -357,6 +358,8 @@ class RunTask:
     steps: str | None = None  # the MPC's horizon (RoomSettings.steps); None: the paper's
     solver: str = DEFAULT_SOLVER
     planning_margin_k: float = DEFAULT_PLANNING_MARGIN_K
+    #: the service's comfort watchdog, as deployed (in the key: a changed default runs again)
+    comfort_watchdog_kh: float = DEFAULT_BUDGET_KH
 
     def key(self) -> str:
         digest = hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode())
@@ -386,7 +389,8 @@ def run_task(task: RunTask) -> dict[str, Any]:
     forecast, events = SCENARIOS[task.scenario]
     room = RoomSettings(name="room", models=[Path(p) for p in task.models],
                         max_heat_kwh=task.max_heat_kwh, steps=task.steps, solver=task.solver,
-                        planning_margin_k=task.planning_margin_k)
+                        planning_margin_k=task.planning_margin_k,
+                        comfort_watchdog_kh=task.comfort_watchdog_kh)
     model = load_room_model(room) if task.models else None
     kind = cast(ControllerKind, "mpc" if is_mpc(task.controller) else
                 task.controller.split("-")[0])
