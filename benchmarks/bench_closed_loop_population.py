@@ -144,7 +144,7 @@ def compare(results: list[dict[str, Any]]) -> dict[str, Any]:
             lambda r: r["picnn-mpc"]["energy_kwh"] <= 1.15 * r["oracle"]["energy_kwh"] + 0.1
             and r["picnn-mpc"]["violation_kh"] <= r["oracle"]["violation_kh"]
             + max(0.5, 0.25 * r["oracle"]["violation_kh"])),
-        # the watchdog: comfort at or below the thermostat's, and what it cost in energy
+        # the watchdog: comfort at or below the thermostat's, and no change where it never trips
         "picnn_mpc_wd_comfort_at_or_below_thermostat": count(
             lambda r: r["picnn-mpc-wd"]["violation_kh"] <= r["thermostat"]["violation_kh"] + tol),
         "picnn_mass_wd_comfort_at_or_below_thermostat": count(

@@ -23,9 +23,9 @@ alike. Cycles the thermostat decided are not charged either.
 
 Once the charge reaches the budget the thermostat keeps the room until no charged cycle is left
 in the window, that is until 24 hours after the instant that judged the MPC's last charged cycle
-(released as soon as the
-charge falls under the budget instead, a slowly failing MPC flapped: on the heavy room above it
-decided a few cycles at a time between fallbacks, 8.5 K h in the five days). Then the MPC decides
+(released as soon as the charge falls under the budget instead, a slowly failing MPC flapped: on
+the heavy room above it decided a few cycles at a time between fallbacks, 8.5 K h in the five
+days). Then the MPC decides
 again with a clean slate, and an MPC that keeps failing costs the room about the budget per
 retry, one retry a day at most. The watchdog keeps no state of its own: the charge is summed each
 cycle from the recorded decisions and the measured grid, and whether it holds the room from the
