@@ -1,5 +1,5 @@
 # The commands of the README. Each installs what it needs first (deploy/setup.sh).
-.PHONY: demo quickstart test lint setup
+.PHONY: demo quickstart test check lint setup
 
 setup:
 	deploy/setup.sh
@@ -27,3 +27,13 @@ test:
 	.venv/bin/ruff check .
 	.venv/bin/mypy
 	.venv/bin/python -m pytest -q
+
+# The edit loop, once `make test` (or `deploy/setup.sh --dev`) has installed the tools: ruff,
+# then the fast tier, every test not marked slow (none starts a process or trains a model; see
+# tests/conftest.py), on two workers (pytest-xdist: none shares a port or a file), in under 90 s
+# on two cores. mypy is left out: it checks the whole tree,
+# which from a cold cache (a fresh clone) takes about as long as the fast tests themselves and
+# would break that bound. Run `make lint` before a commit; `make test` and CI run mypy too.
+check:
+	.venv/bin/ruff check .
+	.venv/bin/python -m pytest -q -m "not slow" -n 2

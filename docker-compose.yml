@@ -1,14 +1,27 @@
-# A whole icnn-mpc site: the broker and the controller; with `--profile sim` also the simulated
-# room in place of the building's gateway. Usage, secrets, users: deploy/README.md.
+# A whole icnn-mpc site: the broker and the controller. Usage, secrets, users: deploy/README.md.
 #
-#   deploy/make-secrets.sh                 # once: random secrets in ./secrets/
-#   docker compose --profile sim up        # broker, controller and simulated room
+#   deploy/make-secrets.sh                                            # once: ./secrets/
+#   docker compose up -d                                              # a real site
+#   docker compose -f docker-compose.yml -f deploy/compose.sim.yml up # + the simulated room
 #
-# Variables (in .env or the shell; all listed in .env.example) choose the configuration file,
-# where secrets are read from and on which host addresses the ports are published.
+# The simulated room is in deploy/compose.sim.yml, not here: this file alone gives the broker
+# no password for it, so a simulated room left running from a trial cannot feed a real site
+# (see deploy/README.md, "Going live").
+#
+# Variables (in .env or the shell; listed in .env.example) choose the configuration file,
+# where secrets are read from, on which host addresses the ports are published and the
+# broker's image.
 name: icnn-mpc
 
-# One image for the controller and the simulated room, built from the Dockerfile.
+# Every service's log: Docker's json-file, rotated (at most 5 x 10 MB per container).
+x-logging: &logging
+  driver: json-file
+  options:
+    max-size: "10m"
+    max-file: "5"
+
+# One image for the controller and the simulated room, built from the Dockerfile (the serving
+# variant: no torch).
 x-icnn-mpc-image: &icnn-mpc-image
   build:
     context: .
@@ -17,17 +30,28 @@ x-icnn-mpc-image: &icnn-mpc-image
 
 services:
   mosquitto:
-    image: eclipse-mosquitto:2
-    # the password file from the secrets, then mosquitto (deploy/mosquitto/entrypoint.sh)
-    command: ["sh", "/mosquitto/config/entrypoint.sh"]
+    image: ${MOSQUITTO_IMAGE:-eclipse-mosquitto:2}
+    # the password file from the secrets, then mosquitto (deploy/mosquitto/entrypoint.sh), in
+    # place of the image's entry point (its chown -R fails on the read-only configuration)
+    entrypoint: ["sh", "/mosquitto/config/entrypoint.sh"]
     volumes:
-      - ./deploy/mosquitto:/mosquitto/config:ro
+      - type: bind
+        source: ./deploy/mosquitto
+        target: /mosquitto/config
+        read_only: true
+        bind:
+          create_host_path: false
       - mosquitto-data:/mosquitto/data
+      # the image's other VOLUME (eclipse-mosquitto: /mosquitto/log): the log goes to stderr,
+      # and a mount here keeps Docker from leaving an anonymous volume behind every container
+      - type: tmpfs
+        target: /mosquitto/log
+        tmpfs:
+          size: 1048576
     secrets:
       - mqtt_controller_password
       - mqtt_gateway_password
       - mqtt_weather_password
-      - mqtt_simroom_password
     ports:
       # the building's gateway and weather source connect here; loopback only by default
       - "${MQTT_PUBLISH:-127.0.0.1:1883}:1883"
@@ -38,6 +62,9 @@ services:
       start_period: 10s
       retries: 3
     restart: unless-stopped
+    mem_limit: 128m
+    cpus: 0.5
+    logging: *logging
 
   controller:
     <<: *icnn-mpc-image
@@ -53,8 +80,17 @@ services:
       - mqtt_controller_password
     volumes:
       - icnn-mpc-data:/var/lib/icnn-mpc
-      - ${CONTROLLER_CONFIG:-./deploy/controller.example.toml}:/etc/icnn-mpc/controller.toml:ro
+      # a file that must exist: a wrong CONTROLLER_CONFIG stops `up` with an error instead of
+      # Docker creating an empty root-owned directory of that name; readable by uid 10001
+      - type: bind
+        source: ${CONTROLLER_CONFIG:-./deploy/controller.example.toml}
+        target: /etc/icnn-mpc/controller.toml
+        read_only: true
+        bind:
+          create_host_path: false
     ports:
+      # every API request reaches the controller from this port's bridge address, so the audit
+      # log names that address, not the client's (deploy/README.md)
       - "${API_PUBLISH:-127.0.0.1:8080}:8080"
     depends_on:
       mosquitto:
@@ -66,25 +102,33 @@ services:
       start_period: 60s
       retries: 3
     restart: unless-stopped
+    mem_limit: 1g
+    cpus: 1.5
+    logging: *logging
 
-  # The simulated room, in the place of the gateway and the weather source of a real site, on
-  # the topic base of the example configuration's room. Both run in real time; for a faster
-  # shared simulated clock add deploy/compose.fast.yml (see deploy/README.md).
-  sim-room:
-    profiles: ["sim"]
-    <<: *icnn-mpc-image
-    command: ["sim-room", "--host", "mosquitto", "--port", "1883",
-              "--base", "icnn-mpc/nest/bedroom-1", "--username", "simroom"]
-    environment:
-      ICNN_MPC_MQTT_PASSWORD_FILE: /run/secrets/mqtt_simroom_password
-    secrets:
-      - mqtt_simroom_password
-    depends_on:
-      mosquitto:
-        condition: service_healthy
+  # One-off commands that need torch (train, cv, experiment) on the controller's volume, in the
+  # training variant of the image (icnn-mpc:train, built with PyTorch's CPU index):
+  #   docker compose run --rm trainer train --data /var/lib/icnn-mpc/data.csv ...
+  # Never started by `up`: the profile "train" is enabled only by naming the service.
+  trainer:
+    profiles: ["train"]
+    build:
+      context: .
+      dockerfile: Dockerfile
+      args:
+        VARIANT: train
+      secrets:
+        - pipconf
+    image: icnn-mpc:train
+    command: ["--help"]
+    volumes:
+      - icnn-mpc-data:/var/lib/icnn-mpc
     healthcheck:
-      disable: true  # no API: the image's /health check does not apply
-    restart: unless-stopped
+      disable: true  # a one-off command, no API
+    restart: "no"
+    mem_limit: 4g
+    cpus: 2.0
+    logging: *logging
 
 volumes:
   mosquitto-data:
@@ -92,7 +136,8 @@ volumes:
 
 # Each secret is a file (deploy/make-secrets.sh makes them); a container sees it under
 # /run/secrets/<name>. To take one from an environment variable of the host instead, replace its
-# "file:" line by "environment: VARIABLE".
+# "file:" line by "environment: VARIABLE". pipconf is pip's configuration for building the
+# training image (PyTorch's CPU index), in no image layer.
 secrets:
   api_token:
     file: ${SECRETS_DIR:-./secrets}/api_token
@@ -102,5 +147,5 @@ secrets:
     file: ${SECRETS_DIR:-./secrets}/mqtt_gateway_password
   mqtt_weather_password:
     file: ${SECRETS_DIR:-./secrets}/mqtt_weather_password
-  mqtt_simroom_password:
-    file: ${SECRETS_DIR:-./secrets}/mqtt_simroom_password
+  pipconf:
+    file: ./deploy/pip-torch-cpu.conf

@@ -1,28 +1,21 @@
 """Benchmark: the closed loop on rooms the controller was not tuned on.
 
-The experiment (``icnn-mpc experiment``) runs the project's room. This runs its recipe on rooms of
-the solver population (``models.room.population``, seed 0) in the Basel climate, so that both of
-the experiment's Basel periods apply: for each room and season its panels serve (cooling; heating
-where the room heats), the experiment's training season is simulated for that room (synthetic
-weather, seed 1), picnn-mpc and picnn-mass 20/180 are trained on it with the defaults of
-``train``, and five days of the Basel typical year (the hottest, the coldest) are backtested with
-perfect forecasts by
-
-- the thermostat, the oracle (the true room and weather, the band itself),
-- PICNN-MPC without and with the default planning margin (``picnn-mpc-m0``, ``picnn-mpc``),
-- PICNN-MPC as the service runs it: the margin and the comfort watchdog (``picnn-mpc-wd``),
-- the stable mass form with the margin (``picnn-mass``), and with the watchdog too
-  (``picnn-mass-wd``).
-
-The runs without ``-wd`` have the watchdog turned off, as in the paper.
+The experiment's recipe on rooms of the solver population (``models.room.population``, seed 0) in
+the Basel climate: for each room and season its panels serve, the experiment's training season
+is simulated (synthetic weather, seed 1), picnn-mpc and picnn-mass 20/180 are trained with
+``train``'s defaults, and the hottest and the coldest five days of the Basel typical year are
+backtested with perfect forecasts by the thermostats (``thermostat``, ``thermostat-fixed``), the
+oracle, and the MPCs: ``picnn-mpc-m0`` (no planning margin), ``picnn-mpc``, ``picnn-mass`` (the
+margin), ``-wd`` (and the comfort watchdog) and ``-floor`` (and the safety floor, as the service
+runs). Runs without ``-wd`` or ``-floor`` have that guard off, as in the paper.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_closed_loop_population.py \\
         [--rooms room01,room07,room13,room16,room19] [--workers 2] \\
         [--out out/closed_loop_population.json] [--work out/closed_loop_population]
 
-Writes the figures (JSON: every run's violation, energy, solver fallbacks and solve p95, and the
-comparisons) and a plot beside it; progress goes to stderr. ``--work`` keeps every room's data,
-models and runs, and a second run reuses them. About a minute per room and season on one core.
+Writes every run's violation, energy, solver fallbacks and solve p95, and the comparisons, as
+JSON with a plot beside it; progress goes to stderr. ``--work`` keeps every room's data, models
+and runs for the next run.
 """
 
 from __future__ import annotations
@@ -41,20 +34,24 @@ from models.control.horizon import capacity_from_data
 from models.icnn.dataset import load_base_grid
 from models.room.population import draw_rooms
 from models.timebase import format_utc
-from service.backtest.experiment import BASEL_FILE, ExperimentConfig, find_periods
+from service.backtest.catalogue import BASEL_FILE, ExperimentConfig
+from service.backtest.experiment import find_periods
 
 REPO = Path(__file__).resolve().parents[1]
 WEATHER_DIR = REPO.parent / "shared" / "data" / "weather"
-#: controller -> (networks, planning margin K or None for the default, comfort watchdog);
-#: None networks: no model
-CONTROLLERS: dict[str, tuple[str | None, float | None, bool]] = {
-    "thermostat": (None, None, False),
-    "oracle": ("mpc", None, False),  # the networks only set its horizon
-    "picnn-mpc-m0": ("mpc", 0.0, False),
-    "picnn-mpc": ("mpc", None, False),
-    "picnn-mpc-wd": ("mpc", None, True),
-    "picnn-mass": ("mass", None, False),
-    "picnn-mass-wd": ("mass", None, True),
+#: controller -> (networks, planning margin K or None for the default, comfort watchdog,
+#: safety floor); None networks: no model
+CONTROLLERS: dict[str, tuple[str | None, float | None, bool, bool]] = {
+    "thermostat": (None, None, False, False),
+    "thermostat-fixed": (None, None, False, False),
+    "oracle": ("mpc", None, False, False),  # the networks only set its horizon
+    "picnn-mpc-m0": ("mpc", 0.0, False, False),
+    "picnn-mpc": ("mpc", None, False, False),
+    "picnn-mpc-wd": ("mpc", None, True, False),
+    "picnn-mpc-floor": ("mpc", None, True, True),
+    "picnn-mass": ("mass", None, False, False),
+    "picnn-mass-wd": ("mass", None, True, False),
+    "picnn-mass-floor": ("mass", None, True, True),
 }
 PERIOD_OF_SEASON = {"cooling": "basel-hot", "heating": "basel-cold"}
 
@@ -94,10 +91,10 @@ def run_season(room: str, params: dict[str, Any], season: str, start_s: int, day
                     folder / f"train-{form}{minutes}.log")
     capacity = capacity_from_data(load_base_grid(data).grid.heat_energy_kwh, season)
     runs: dict[str, Any] = {}
-    for name, (variant, margin, watchdog) in CONTROLLERS.items():
+    for name, (variant, margin, watchdog, floor) in CONTROLLERS.items():
         out = folder / name
         if not (out / "kpi.json").is_file():
-            kind = name if name in ("thermostat", "oracle") else "mpc"
+            kind = name if name in ("thermostat", "thermostat-fixed", "oracle") else "mpc"
             args = ["backtest", "--controller", kind, "--room", str(room_file), "--weather",
                     str(WEATHER_DIR / BASEL_FILE), "--start", format_utc(start_s), "--days",
                     str(days), "--max-heat-kwh", f"{capacity:.6f}", "--out", str(out)]
@@ -108,6 +105,8 @@ def run_season(room: str, params: dict[str, Any], season: str, start_s: int, day
                 args += ["--planning-margin", str(margin)]
             if kind == "mpc" and not watchdog:
                 args += ["--comfort-watchdog", "0"]
+            if kind == "mpc":
+                args += ["--safety-floor", "on" if floor else "off"]
             cli(args, folder / f"backtest-{name}.log")
         kpi = json.loads((out / "kpi.json").read_text())
         runs[name] = {
@@ -117,6 +116,8 @@ def run_season(room: str, params: dict[str, Any], season: str, start_s: int, day
             "solver_fallbacks": kpi.get("solver_fallbacks"),
             "solve_p95_ms": (kpi.get("solve_time_ms") or {}).get("p95"),
             "watchdog_cycles": (kpi.get("fallbacks") or {}).get("comfort_watchdog", 0),
+            "floor_cycles": kpi.get("floor_cycles", 0),
+            "cycles": kpi.get("cycles", 0),
         }
     say(f"{room} {season}: " + ", ".join(
         f"{n} {r['violation_kh']:.2f} K h / {r['energy_kwh']:.1f} kWh" for n, r in runs.items()))
@@ -150,6 +151,18 @@ def compare(results: list[dict[str, Any]]) -> dict[str, Any]:
         "picnn_mass_wd_comfort_at_or_below_thermostat": count(
             lambda r: r["picnn-mass-wd"]["violation_kh"]
             <= r["thermostat"]["violation_kh"] + tol),
+        # the safety floor: comfort at or below the thermostat's in every room-season
+        "picnn_mpc_floor_comfort_at_or_below_thermostat": count(
+            lambda r: r["picnn-mpc-floor"]["violation_kh"]
+            <= r["thermostat"]["violation_kh"] + tol),
+        "picnn_mass_floor_comfort_at_or_below_thermostat": count(
+            lambda r: r["picnn-mass-floor"]["violation_kh"]
+            <= r["thermostat"]["violation_kh"] + tol),
+        "picnn_mpc_floor_energy_at_or_below_thermostat": count(
+            lambda r: r["picnn-mpc-floor"]["energy_kwh"] <= r["thermostat"]["energy_kwh"]),
+        "picnn_mpc_floor_energy_15pct_below_fixed_setpoint": count(
+            lambda r: r["picnn-mpc-floor"]["energy_kwh"]
+            <= 0.85 * r["thermostat-fixed"]["energy_kwh"]),
         "watchdog_changes_nothing_where_it_never_trips": count(
             lambda r: r["picnn-mpc-wd"]["watchdog_cycles"] == 0
             and r["picnn-mpc-wd"]["violation_kh"] == r["picnn-mpc"]["violation_kh"]),
@@ -182,14 +195,19 @@ def plot(results: list[dict[str, Any]], path: Path) -> None:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--rooms", default="room01,room07,room13,room16,room19")
+    parser.add_argument("--rooms", default="room01,room07,room13,room16,room19",
+                        help="room names of the population, or 'basel': all its Basel rooms")
+    parser.add_argument("--population-seed", type=int, default=0,
+                        help="the population's seed (0: the rooms the solver work used)")
     parser.add_argument("--days", type=int, default=5)
     parser.add_argument("--workers", type=int, choices=(1, 2), default=2)
     parser.add_argument("--out", type=Path, default=REPO / "out" / "closed_loop_population.json")
     parser.add_argument("--work", type=Path, default=REPO / "out" / "closed_loop_population")
     args = parser.parse_args()
-    population = {room.name: room for room in draw_rooms(20, seed=0)}
+    population = {room.name: room for room in draw_rooms(20, seed=args.population_seed)}
     wanted = [name.strip() for name in args.rooms.split(",") if name.strip()]
+    if wanted == ["basel"]:
+        wanted = [name for name, room in population.items() if room.climate == "basel"]
     unknown = [name for name in wanted if name not in population]
     if unknown:
         parser.error(f"unknown rooms {unknown}; the population has room00 to room19")
@@ -209,7 +227,8 @@ def main() -> int:
     say(f"{len(jobs)} room-seasons, {args.workers} at a time")
     with ThreadPoolExecutor(args.workers) as pool:
         results = list(pool.map(lambda job: run_season(*job), jobs))
-    document = {"rooms": wanted, "days": args.days, "results": results,
+    document = {"rooms": wanted, "population_seed": args.population_seed, "days": args.days,
+                "results": results,
                 "comparisons": compare(results)}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(document, indent=1) + "\n")

@@ -1,11 +1,10 @@
 """Benchmark: the cross-validation study with 10 repeats on a year of data.
 
 Target: under 10 minutes on 2 CPU cores. Prints the figures and writes them as JSON (default
-``out/bench_cv.json``; the study's own cv.json and cv.png go to ``out/bench_cv/``).
+``out/bench_cv.json``; the study's cv.json and cv.png go to ``out/bench_cv/``). Without ``--data``
+a year of synthetic RC-room data is generated (``synthetic.py``).
 
     .venv/bin/python benchmarks/bench_cv.py [--data YEAR.csv] [--repeats 10] [--workers 2]
-
-Without ``--data`` a year of synthetic RC-room data is generated (see ``synthetic.py``).
 """
 
 from __future__ import annotations

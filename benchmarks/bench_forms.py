@@ -1,15 +1,12 @@
 """Benchmark: the model forms on a population of rooms and climates, as ``cv`` scores them.
 
-For every room of ``rooms.population`` a simulated year; for every form cv splits (3 of 12
-months validate, ``--repeats`` splits), the MSE of the room temperature at the end of 1, 6 and
-24 hours (``models.icnn.crossval`` says which model predicts what; 24h is the 20-minute model
-alone, "24h_180" the paper's 180-minute model over 8 steps), and on every trained model the
-stability checks: the linearisation's spectral radius at 100 measured states and the halving
-time of a 5 K perturbation over 72 hours.
-
-Targets (printed per room): the best convex-along-rollouts form at least as good as picnn-amos
-at 6 h and 24 h (amos' better model at 24 h); every stable form's free response decaying.
-Writes JSON (default ``out/bench_forms.json``) and a plot next to it.
+For every room of ``rooms.population`` a simulated year; for every form ``--repeats`` cv splits
+(3 of 12 months validate) scored by the MSE of the room temperature at the end of 1, 6 and 24
+hours (``models.icnn.crossval``; "24h_180" is the paper's 180-minute model over 8 steps), and on
+every trained model the linearisation's spectral radius at 100 measured states and the halving
+time of a 5 K perturbation over 72 hours. Targets, printed per room: the best form convex along
+rollouts at least as good as picnn-amos at 6 h and 24 h; every stable form's free response
+decaying. Writes JSON (default ``out/bench_forms.json``) and a plot beside it.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_forms.py [--rooms 8] [--repeats 2]
 """

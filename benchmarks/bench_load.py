@@ -44,10 +44,10 @@ import paho.mqtt.client as mqtt  # noqa: E402
 from paho.mqtt.enums import CallbackAPIVersion  # noqa: E402
 
 from contract_gateway import ContractGateway  # noqa: E402
+from local_broker import Mosquitto  # noqa: E402
 from service.store import Store  # noqa: E402
 from service.topics import forecast_payload, sensor_payload  # noqa: E402
 from service_harness import (  # noqa: E402
-    Mosquitto,
     Recorder,
     Serve,
     TimeBase,

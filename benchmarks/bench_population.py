@@ -1,22 +1,18 @@
 """Benchmark: the default MPC solver on a population of rooms, against COBYLA and brute force.
 
-20 rooms across the documented parameter ranges and three climates (``models.room.population``),
-picnn-mpc 20/180 trained on each, 50 states per room (cooling and heating, binding and not):
-1,000 problems. Claims checked (``models.control.solver_population``): the default solver is
-never worse than COBYLA or the brute-force check by more than 1e-6 relative + 1e-9 absolute;
-every "optimal" is confirmed by the brute force; the median speed-up over COBYLA is at least 50;
-times by case type (trivial, upper only, lower bound), including building the problem. COBYLA's
-times are cached with its answers; every tenth case times both again back to back
-(``same_run``), for a speed-up measured under one machine load.
+20 rooms over the documented ranges and three climates (``models.room.population``), picnn-mpc
+20/180 trained on each, 50 states per room (cooling and heating, binding and not): 1,000
+problems. Claims checked (``models.control.solver_population``): never worse than COBYLA or the
+brute force by more than 1e-6 relative + 1e-9 absolute; every "optimal" confirmed by the brute
+force; a median speed-up over COBYLA of at least 50; times by case type, problem build included.
+Every tenth case times the solver and COBYLA again back to back (``same_run``).
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_population.py \\
         [--rooms 20] [--states 50] [--out out/bench_population.json] [--work out/population]
 
 Writes the figures (JSON, every case included) and a plot beside it; progress goes to stderr.
-``--work`` keeps each room's data, models and the reference answers (COBYLA, brute force), so a
-second run re-checks a changed solver on the same 1,000 problems in minutes. It takes about an
-hour the first time on two cores (simulation and training about 40 s a room, the brute force
-about two seconds a problem, COBYLA one).
+``--work`` keeps each room's data, models and reference answers (COBYLA, brute force), so a
+second run re-checks a changed solver on the same problems.
 """
 
 from __future__ import annotations

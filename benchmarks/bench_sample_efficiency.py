@@ -1,12 +1,10 @@
 """Benchmark: accuracy against the amount of training data, best convex network vs linear ARX.
 
-A new site has little data. For each room (``rooms.population``: the project's room first) and
-each of ``--repeats`` cv splits (3 of 12 months validate), the models are trained on 1 week (a
-random week of one training month), 1 month (one random training month), 3 months (three) or 9
-months (all training months) and scored on the validation months as ``cv`` scores them (MSE of
-the room temperature at the end of 1, 6 and 24 hours, 20-minute model alone). Reports, per room
-and data size, the median and IQR of each form and which is better by how much. Writes JSON
-(default ``out/bench_sample_efficiency.json``) and a plot next to it.
+For each room (``rooms.population``, the project's room first) and each of ``--repeats`` cv
+splits (3 of 12 months validate), the models are trained on 1 week, 1 month, 3 months or 9 months
+(all training months) and scored as ``cv`` scores them (MSE at the end of 1, 6 and 24 hours,
+20-minute model alone). Reports per room and data size each form's median and IQR and which is
+better by how much; writes JSON (default ``out/bench_sample_efficiency.json``) and a plot.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_sample_efficiency.py [--rooms 4]
 """

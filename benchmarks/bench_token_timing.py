@@ -1,19 +1,12 @@
 """Does a wrong API token cost the same time as the right one?
 ``python benchmarks/bench_token_timing.py [--requests 2000] [--out out/bench/token_timing.json]``
 
-Two measurements, both printed and written as JSON, with a plot beside it:
-
-- the comparison itself (``service.api.security.token_matches``) in this process: the right
-  token, wrong ones that differ at the first or at the last character, and wrong lengths; each
-  timed over rounds of many calls;
-- the round trip of an authenticated request to a running ``serve`` (a DELETE of an override of
-  a room that does not exist: 404 after the token is accepted, 401 when it is refused), the
-  variants interleaved at random on one keep-alive connection.
-
-What matters against a timing attack is that the wrong tokens are indistinguishable from each
-other whatever prefix they share with the right one (``wrong_first`` against ``wrong_last``,
-with a Mann-Whitney test). The right token and a wrong one then take different routes (404 and
-401 responses, the failure counted and rate-limited), which is reported as it is.
+Times ``service.api.security.token_matches`` in this process (the right token, wrong ones that
+differ at the first or the last character, wrong lengths) and the round trip of an
+authenticated request to a running ``serve`` (a DELETE of an override of an unknown room: 404
+once the token is accepted, 401 when refused), the variants interleaved on one keep-alive
+connection. The check: ``wrong_first`` and ``wrong_last`` are indistinguishable (Mann-Whitney).
+Prints and writes JSON, with a plot beside it.
 """
 
 from __future__ import annotations

@@ -3,12 +3,10 @@
     .venv/bin/python benchmarks/replay_watchdog.py out/experiment out/experiment-horizon \\
         [--budget 2.0] [--out out/replay_watchdog.json]
 
-For every backtest folder under the given ones (a ``cycles.csv`` beside a ``minutes.csv``, as
-``icnn-mpc backtest`` writes them), the rule of ``models.control.watchdog`` is applied at every
-cycle to the recorded decisions and room temperatures, against the default comfort band in the
-run's time zone. A run with the watchdog is the same run until its first trip, so a run whose
-largest charge stays under the budget would not change. Prints each run's largest charge and its
-first trip, and writes them as JSON. Seconds for a few dozen runs.
+Every backtest folder under the given ones (``cycles.csv`` beside ``minutes.csv``) is replayed
+through ``models.control.watchdog`` at every cycle, against the default comfort band in the run's
+time zone; a run with the watchdog is the same until its first trip. Prints and writes as JSON
+each run's largest charge and first trip.
 """
 
 from __future__ import annotations

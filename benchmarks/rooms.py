@@ -1,14 +1,11 @@
 """A population of simulated rooms in several climates, for the model benchmarks.
 
-Room 0 is the project's room: the UMAR defaults of ``RoomParameters`` in the default synthetic
-(Dübendorf) weather, as ``make quickstart`` simulates it. The others draw every physical
-parameter log-uniformly within a factor around the UMAR value (``SPREAD``, clipped to the
-documented ranges of ``RoomParameters``), so the population spans light and heavy rooms, weak
-and strong couplings to the outside and to the neighbour, small and large windows and gains;
-every other room has wind-opened blinds (solar gains several times higher for hours: the
-non-linear effect a network might capture and a linear model cannot). Climates cycle through
-the Swiss plateau (synthetic), a southern and an alpine synthetic climate, and Basel's typical
-year (the shared weather file, when present).
+Room 0 is the project's room (the UMAR defaults of ``RoomParameters`` in the default synthetic
+weather, as ``make quickstart`` simulates it). The others draw every physical parameter
+log-uniformly within a factor ``SPREAD`` of the UMAR value (clipped to the ranges
+``RoomParameters`` accepts); every other room has wind-opened blinds. Climates cycle through the
+Swiss plateau (synthetic), a southern and an alpine synthetic climate, and Basel's typical year
+(the shared weather file, when present).
 """
 
 from __future__ import annotations

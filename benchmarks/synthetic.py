@@ -1,10 +1,11 @@
 """A year of synthetic measurement-table data from a two-node RC room (benchmarks only).
 
 Air node (2e5 J/K) and building mass (2.5e6 J/K), coupled to the ambient, a neighbouring room
-and each other with the conductances of the design notes; solar gains through 0.6 m2 of
-aperture, internal gains, ceiling panels of 80 W/K against 18 C (cooling, April to October) or
-40 C water (heating) with a random duty cycle held for 20 to 120 minutes. Stepped at 1 minute
-(exact for the explicit step at these time constants), logged every ``interval_min`` minutes.
+and each other with the conductances of the simulated room (``RoomParameters``); solar gains
+through 0.6 m2 of aperture, internal gains, ceiling panels of 80 W/K against 18 C (cooling,
+April to October) or 40 C water (heating) with a random duty cycle held for 20 to 120 minutes.
+Stepped at 1 minute (exact for the explicit step at these time constants), logged every
+``interval_min`` minutes.
 """
 
 from __future__ import annotations

@@ -20,3 +20,15 @@ class ArtifactError(IcnnMpcError, ValueError):
 
 class ConfigError(IcnnMpcError, ValueError):
     """A parameter file or setting is missing, malformed or out of range."""
+
+
+#: characters of an offending value that a message quotes at the most
+QUOTED_CHARS = 60
+
+
+def quoted(value: str) -> str:
+    """``value`` as a message quotes it: its repr, cut to :data:`QUOTED_CHARS` characters
+    (with ``...`` where cut), so that one bad cell keeps the error to one short line."""
+    if len(value) <= QUOTED_CHARS:
+        return repr(value)
+    return f"{value[:QUOTED_CHARS]!r}... ({len(value)} characters)"

@@ -1,13 +1,9 @@
 """The time conventions every part shares: the 20-minute base period and UTC text.
 
-All times inside icnn-mpc are UTC epoch seconds (``time_s``); text is ISO 8601 with a ``Z``
-(``2026-07-01T12:00:00Z``), whole seconds, rounded down.
-
-Text without a UTC offset (``2026-07-01T12:00:00``, or a bare date) is read as UTC. That is the
-documented assumption for command-line dates and for data files; the readers of data files
-(measurement table, weather CSV) count such timestamps and log a warning naming the file, the
-count and the first line, because a logger writing local time would shift every row by the
-zone's offset (``parse_iso`` tells them which timestamps had none).
+All times are UTC epoch seconds (``time_s``); text is ISO 8601 with a ``Z``
+(``2026-07-01T12:00:00Z``), whole seconds, rounded down. Text without a UTC offset (or a bare
+date) is read as UTC; ``parse_iso`` says which timestamps had none, so that the readers of data
+files can warn (a logger writing local time would shift every row by its zone's offset).
 """
 
 from __future__ import annotations

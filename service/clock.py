@@ -1,19 +1,12 @@
 """The simulated time base shared by every process of a run (controller, room, backtest, demo).
 
-Simulated time is a linear function of wall-clock time:
-
     sim_s = clock_start_s + speed * (wall_s - anchor_wall_s)
 
-- ``--clock-start ISO8601``: the simulated time at the anchor (default: the anchor itself, so that
-  at speed 1 simulated time is wall time).
-- ``--speed N``: simulated seconds per wall-clock second (default 1, real time).
-- ``--clock-anchor ISO8601``: the wall-clock instant (UTC) at which simulated time equals
-  ``clock-start``. Default: the current wall time **rounded down to a whole minute**.
-
-The rule behind the default: two processes started with the same start and speed within the same
-wall-clock minute compute the same anchor and therefore the same time base, to the precision of
-their system clocks. Processes started further apart, or across a minute boundary, must be given
-the same explicit ``--clock-anchor`` (a launcher passes one anchor to all of them).
+``--clock-start`` is the simulated time at the anchor (default: the anchor, so that speed 1 is
+wall time); ``--speed`` the simulated seconds per wall-clock second (default 1);
+``--clock-anchor`` the wall-clock instant (UTC) of ``clock-start``, by default now **rounded down
+to a whole minute**: processes started with the same start and speed within one wall-clock minute
+share a time base, and processes started further apart must be given the same anchor.
 """
 
 from __future__ import annotations
@@ -33,16 +26,9 @@ from models.timebase import format_utc, parse_utc
 class SimClock:
     """A simulated clock: ``now_s()`` in UTC epoch seconds of the simulated time base.
 
-    Parameters
-    ----------
-    start_s : float
-        Simulated time at the anchor, UTC epoch seconds.
-    speed : float
-        Simulated seconds per wall-clock second, > 0.
-    anchor_wall_s : float
-        Wall-clock time (UTC epoch seconds) at which simulated time is ``start_s``.
-    wall_time : callable
-        The wall clock (``time.time``); replaceable in tests.
+    start_s : simulated time at the anchor, UTC epoch seconds; speed : simulated seconds per
+    wall-clock second, > 0; anchor_wall_s : wall-clock time (UTC epoch seconds) at which
+    simulated time is ``start_s``; wall_time : the wall clock (``time.time``; tests replace it).
     """
 
     start_s: float

@@ -9,7 +9,8 @@ Secrets never come from the TOML file and never appear in logs or status: the AP
 secret), the broker password likewise from ``ICNN_MPC_MQTT_PASSWORD`` or
 ``ICNN_MPC_MQTT_PASSWORD_FILE``. A file that names them is refused.
 
-A wrong setting stops start-up with one line that names it (:class:`models.errors.ConfigError`).
+A wrong setting stops start-up with one line that names it (:class:`models.errors.ConfigError`);
+the line never holds a secret (:mod:`service.redact`), whichever setting is wrong.
 """
 
 from __future__ import annotations
@@ -28,21 +29,25 @@ from models.control.mpc import MPCSettings
 from models.control.solvers import DEFAULT_SOLVER, SOLVERS
 from models.control.watchdog import DEFAULT_BUDGET_KH, ComfortWatchdog
 from models.errors import ConfigError
+from models.files import read_bounded
+from models.room.changeover import parse_month_day
 from models.room.valve import DEFAULT_PWM_PERIOD_S
 from models.signals import SENSOR_NAMES
 from models.timebase import BASE_PERIOD_S
+from service.redact import ENV_PREFIX, read_secret_file, redact, secrets_from_environment
 from service.topics import Topics
 
-ENV_PREFIX = "ICNN_MPC_"
 SECRET_KEYS = ("api_token", "mqtt_password", "password", "token")
 #: tokens an example or a tutorial would use; refused so that no site runs with one
 PLACEHOLDER_TOKENS = frozenset({"changeme", "change-me", "secret", "token", "password", "example"})
 MIN_TOKEN_LENGTH = 16
+#: the configuration file is read up to this size (a TOML of 10,000 rooms is about 2 MB)
+MAX_CONFIG_BYTES = 8 * 1024 * 1024
 Name = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")]
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class MqttSettings(_Section):
@@ -63,10 +68,32 @@ class MqttSettings(_Section):
 
 
 class ApiSettings(_Section):
+    """The REST API's address and its guards (docs/api-security.md)."""
+
     host: str = "127.0.0.1"
     port: int = Field(8080, ge=0, le=65535)
-    #: failed token checks per client address and minute before 429
+    #: failed token checks per client address and minute before a wrong token gets 429
     max_auth_failures_per_minute: int = Field(10, ge=1, le=10000)
+    #: reverse proxies whose X-Forwarded-For names the client (IP addresses or networks in CIDR
+    #: notation); from any other peer the header is ignored. None by default: the client is
+    #: the TCP peer
+    trusted_proxies: list[str] = Field(default_factory=list, max_length=64)
+
+    @model_validator(mode="after")
+    def _proxies_are_addresses(self) -> ApiSettings:
+        import ipaddress
+
+        for entry in self.trusted_proxies:
+            try:
+                network = (ipaddress.ip_network(entry, strict=True) if "/" in entry
+                           else ipaddress.ip_address(entry))
+            except ValueError:
+                raise ValueError(f"trusted_proxies: {entry[:64]!r} is not an IP address or a "
+                                 "network in CIDR notation (e.g. 172.18.0.0/16)") from None
+            if isinstance(network, ipaddress.IPv4Network | ipaddress.IPv6Network) \
+                    and network.prefixlen == 0:
+                raise ValueError(f"trusted_proxies: {entry!r} would trust every address")
+        return self
 
 
 class StoreSettings(_Section):
@@ -99,6 +126,25 @@ class ChangeoverSettings(_Section):
     cooling_above_c: float = 15.0
     heating_below_c: float = 12.0
     time_constant_h: float = Field(24.0, gt=0, le=1000)
+    #: the cooling season of the calendar (MM-DD, inclusive, local date): what decides until
+    #: the running mean has run for one time constant, and while it stays between the two
+    #: thresholds
+    cooling_season_start: str = "05-01"
+    cooling_season_end: str = "09-30"
+
+    @model_validator(mode="after")
+    def _dates(self) -> ChangeoverSettings:
+        for key in ("cooling_season_start", "cooling_season_end"):
+            try:
+                parse_month_day(key, getattr(self, key))
+            except ConfigError as exc:
+                raise ValueError(str(exc)) from None
+        return self
+
+    def season(self) -> tuple[tuple[int, int], tuple[int, int]]:
+        """(first, last) (month, day) of the cooling season."""
+        return (parse_month_day("cooling_season_start", self.cooling_season_start),
+                parse_month_day("cooling_season_end", self.cooling_season_end))
 
 
 class RoomSettings(_Section):
@@ -115,15 +161,16 @@ class RoomSettings(_Section):
     supply_mode: Literal["auto", "cooling", "heating"] = "auto"
     solver: str = DEFAULT_SOLVER
     solve_time_limit_s: float = Field(10.0, gt=0, le=600)
-    input_weight: float = Field(1.0, ge=0)
-    slack_weight: float = Field(100.0, gt=0)
-    slack_linear_weight: float = Field(1000.0, ge=0)
+    input_weight: float = Field(1.0, ge=0, le=1e6)
+    slack_weight: float = Field(100.0, gt=0, le=1e9)
+    slack_linear_weight: float = Field(1000.0, ge=0, le=1e9)
     enforce_lower_bound: bool = True
     #: the MPC plans against the comfort band narrowed by this margin on both sides, K (0: the
-    #: band itself, as in the paper); comfort is still judged, shown and kept by the thermostat
-    #: against the band itself. 0.2 K covers the temperature's ripple within a 20-minute pulse
-    #: and the model's error (docs/backtest-and-experiment.md has the measured trade-off)
+    #: band itself, as in the paper); comfort is judged and kept against the band itself
     planning_margin_k: float = Field(DEFAULT_PLANNING_MARGIN_K, ge=0, le=2)
+    #: the safety floor (models.control.decision.safety_floor): outside the band, at least the
+    #: thermostat's duty on the supply's side, the valve closed on the other
+    safety_floor: bool = True
     #: the comfort watchdog's budget, K h per 24 h: discomfort the MPC may leave with capacity
     #: unused before the thermostat takes over (models.control.watchdog); 0 turns it off
     comfort_watchdog_kh: float = Field(DEFAULT_BUDGET_KH, ge=0, le=1000)
@@ -186,15 +233,14 @@ class Settings(BaseSettings):
 
     model_config = SettingsConfigDict(
         env_prefix=ENV_PREFIX, env_nested_delimiter="__", extra="forbid", frozen=True,
-        case_sensitive=False,
+        case_sensitive=False, allow_inf_nan=False,
     )
 
     site: Name = "site"
     timezone: str = "Europe/Zurich"
     period_s: int = Field(BASE_PERIOD_S, ge=BASE_PERIOD_S, le=BASE_PERIOD_S)
-    #: wall seconds in which all rooms of one cycle should have their commands: the rooms
-    #: decide in turn, and each room's solve gets at most its even share of what is left
-    #: (``Runtime.run_cycle``; never less than ``service.runtime.MIN_SOLVE_SHARE_S``)
+    #: wall seconds in which all rooms of one cycle should have their commands; each room's
+    #: solve gets at most its even share of what is left (``Runtime.run_cycle``)
     site_cycle_budget_s: float = Field(45.0, gt=0, le=BASE_PERIOD_S)
     mqtt: MqttSettings = MqttSettings()
     api: ApiSettings = ApiSettings()
@@ -252,8 +298,8 @@ def _secret(value: SecretStr | None, path: Path | None, key: str) -> str | None:
                           "set; give one")
     if path is not None:
         try:
-            text = path.read_text(encoding="utf-8").strip()
-        except (OSError, UnicodeDecodeError) as exc:
+            text = read_secret_file(path)
+        except (OSError, UnicodeDecodeError, ValueError) as exc:
             raise ConfigError(f"{ENV_PREFIX}{key.upper()}_FILE: cannot read {path}: "
                               f"{type(exc).__name__}") from None
         return text or None
@@ -287,19 +333,27 @@ def _find_secrets(data: Any, where: str = "") -> list[str]:
 def load_settings(path: str | Path | None) -> Settings:
     """Settings from the TOML file ``path`` (or none) and the environment.
 
-    Raises :class:`ConfigError` with one line.
+    Raises :class:`ConfigError` with one line, in which every secret of the environment is
+    replaced by ``***``.
     """
+    try:
+        return _load_settings(path)
+    except ConfigError as exc:
+        raise ConfigError(redact(str(exc), secrets_from_environment())) from None
+
+
+def _load_settings(path: str | Path | None) -> Settings:
     data: dict[str, Any] = {}
     if path is not None:
         p = Path(path)
         try:
-            data = tomllib.loads(p.read_text(encoding="utf-8"))
+            data = tomllib.loads(read_bounded(p, MAX_CONFIG_BYTES).decode("utf-8"))
         except FileNotFoundError:
             raise ConfigError(f"config: {p}: no such file") from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ConfigError(f"config: {p}: cannot read: {type(exc).__name__}") from None
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"config: {p}: not valid TOML: {exc}") from None
+        except (OSError, UnicodeDecodeError, ValueError) as exc:
+            raise ConfigError(f"config: {p}: cannot read: {type(exc).__name__}") from None
         secrets = _find_secrets(data)
         if secrets:
             raise ConfigError(f"config: {p}: {', '.join(secrets)}: secrets come from the "
@@ -321,9 +375,12 @@ def load_settings(path: str | Path | None) -> Settings:
 def _first_problem(exc: ValidationError) -> str:
     err = exc.errors()[0]
     where = ".".join(str(p) for p in err["loc"]) or "settings"
-    shown = repr(err.get("input"))
+    value = err.get("input")
+    shown = repr(value)
     shown = shown if len(shown) <= 80 else shown[:77] + "..."  # one short line, even for 1 MB
-    got = "" if err["type"] == "missing" else f" (got {shown})"
+    # only a single value is echoed: a section's or the whole settings' input holds the secrets
+    scalar = value is None or isinstance(value, str | int | float | bool)
+    got = "" if err["type"] == "missing" or not scalar else f" (got {shown})"
     msg = err["msg"].removeprefix("Value error, ")
     more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
     if "token" in where or "password" in where:

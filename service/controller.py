@@ -1,37 +1,19 @@
-"""The shell around the decision step for one room: snapshot, checks, decision, command, record.
+"""One room's controller around the decision step: snapshot, checks, decision, command, record.
 
-Every 20 minutes (:meth:`RoomController.run_cycle`) the room's readings of the interval become a
-grid row, the decision step (:func:`models.control.decision.decide`) decides on the snapshot,
-the command goes out and the cycle is recorded in the store. Once a minute
-(:meth:`RoomController.run_minute`) the controller looks after the fallback: while the thermostat
-is in charge (fallback or override) it steps the thermostat on the latest room temperature and
-publishes its valve state as a duty command with mode ``thermostat`` and a 60 s period; while the
-MPC is in charge it hands over to the thermostat as soon as a required signal goes stale, so the
-fallback takes over within the sensor's maximum age rather than at the next cycle.
+:meth:`RoomController.run_cycle` (every 20 minutes) turns the interval's readings into a grid
+row, decides on the snapshot (:func:`models.control.decision.decide`), publishes the command and
+records the cycle in the store. :meth:`RoomController.run_minute` (every minute) steps the
+thermostat while it is in charge (fallback or override: mode ``thermostat``, 60 s period) and,
+while the MPC is, hands the room to it as soon as a required signal goes stale or the safety
+floor applies between cycles.
 
-Safety rules:
-
-- every published duty is a finite number in [0, 1] (the decision and the payload check it);
-- the decision runs on a thread of its own with a hard time limit (the solver's limit plus a
-  grace); a solve that raises or overruns leaves the thermostat in charge, and the next cycle
-  tries the MPC again on a new thread. A solve that hangs is left behind (Python cannot stop a
-  thread); at most :data:`MAX_ABANDONED_SOLVES` of them per room are left running, after which
-  the thermostat decides ("busy") until one ends. A solver hanging in C code that holds the
-  interpreter lock would stop the whole process: then the last will and the expiry of the
-  retained command hand the room to the gateway's thermostat, and the process supervisor
-  restarts the controller (the ``kill -9`` case);
-- a store failure never stops a command: the cycle publishes first and records after, and the
-  error shows in ``/status`` and ``/metrics``;
-- without a fresh room temperature the thermostat keeps its valve state for one period, then
-  closes the valve.
-
-Sequence numbers come from the store in blocks (:meth:`service.store.Store.reserve_seq`), so they
-increase across restarts. While the store refuses writes a controller counts on past its block
-uncommitted; the retained valve command on the broker then carries the last number used, and a
-restarted controller continues above it (:meth:`RoomController.observe_command_seq`), so even two
-restarts in a row with a full disk never repeat a ``seq``. (A command published in the moment
-between connecting and receiving the retained one may still be refused by the device as not
-newer; the next one is accepted.)
+Guarantees: every published duty is finite and in [0, 1]; the decision runs on a thread of its
+own under a hard time limit, and a solve that raises or overruns leaves the thermostat in charge
+(at most :data:`MAX_ABANDONED_SOLVES` hung solves per room are left running); the command goes
+out before the cycle is recorded, so a store failure never stops it; without a fresh room
+temperature the thermostat keeps its valve state for one period, then closes the valve; ``seq``
+increases across restarts (:meth:`service.store.Store.reserve_seq`,
+:meth:`RoomController.observe_command`). ``docs/decisions.md`` says why.
 """
 
 from __future__ import annotations
@@ -45,32 +27,49 @@ import time
 from collections.abc import Callable
 from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from datetime import datetime
-from typing import Any, Literal, Protocol, TypeVar
+from typing import Literal, Protocol, TypeVar
 from zoneinfo import ZoneInfo
 
 import numpy as np
 
 from models.control.decision import (
     Decision,
+    DecisionKind,
     DecisionSettings,
     GridHistory,
+    Plan,
     RoomModel,
     Snapshot,
     SupplyState,
+    band_excursion,
     decide,
 )
-from models.control.watchdog import REASON_PREFIX, WINDOW_S, MpcCycle
-from models.room.changeover import Changeover
+from models.control.watchdog import WINDOW_S, MpcCycle
+from models.room.changeover import Changeover, calendar_mode
 from models.room.thermostat import Thermostat
+from models.room.valve import duty_from_heat
 from models.signals import SENSOR_NAMES
 from models.timebase import BASE_PERIOD_S, format_utc
 from service.config import RoomSettings
-from service.inputs import RoomInputs
-from service.metrics import Metrics, fallback_kind
+from service.inputs import REQUIRED_SENSORS, RoomInputs
+from service.metrics import Metrics
+from service.status import (
+    CommandPublic,
+    EnergyToday,
+    OverridePublic,
+    RoomStatus,
+    SignalPublic,
+    sim_datetime,
+)
 from service.store import DecisionRecord, GridRow, Override, Store, StoreError
-from service.topics import Topics, command_expiry_s, valve_command_payload
+from service.topics import (
+    Topics,
+    ValveCommandPayload,
+    command_expiry_s,
+    valve_command_payload,
+)
 
 log = logging.getLogger(__name__)
 
@@ -81,6 +80,10 @@ THERMOSTAT_PERIOD_S = 60
 SOLVE_GRACE_S = 2.0
 #: hung decisions of one room left running before the next cycles stop starting new ones
 MAX_ABANDONED_SOLVES = 2
+#: how far above the committed block end a command on the broker may be numbered and still be
+#: taken as this controller's own (one sent while the store refused writes): two years of
+#: commands once a minute
+SEQ_TRUST_WINDOW = 2**20
 
 
 class Publisher(Protocol):
@@ -106,11 +109,7 @@ _T = TypeVar("_T")
 
 
 def _on_thread(name: str, fn: Callable[[], _T]) -> Future[_T]:
-    """Run ``fn`` on a new daemon thread; its result or exception arrives in the future.
-
-    A thread per decision (about 0.1 ms to start) rather than a pool: a hung decision must not
-    hold a worker that the next cycle, or another room, needs.
-    """
+    """Run ``fn`` on a new daemon thread; its result or exception arrives in the future."""
     future: Future[_T] = Future()
 
     def target() -> None:
@@ -123,6 +122,13 @@ def _on_thread(name: str, fn: Callable[[], _T]) -> Future[_T]:
 
     threading.Thread(target=target, name=name, daemon=True).start()
     return future
+
+
+def _acted_in(plan: Plan | None) -> Literal["cooling", "heating"] | None:
+    """The supply mode the duty of the plan's first move acted in; None without a plan, or for
+    one recorded before its mode was."""
+    mode = None if plan is None else plan.supply_mode
+    return "cooling" if mode == "cooling" else "heating" if mode == "heating" else None
 
 
 class RoomController:
@@ -157,25 +163,29 @@ class RoomController:
         #: the room's comfort band (what the dashboard shows and the thermostat keeps)
         self.band = band
         #: the MPC plans against the band narrowed by the planning margin
-        self.decision_settings = DecisionSettings(settings.planning_band(timezone),
-                                                  settings.mpc_settings(),
-                                                  settings.comfort_watchdog(timezone))
+        self.decision_settings = DecisionSettings(
+            settings.planning_band(timezone), settings.mpc_settings(),
+            settings.comfort_watchdog(timezone), band if settings.safety_floor else None)
         self.inputs = RoomInputs({n: settings.max_age_of(n) for n in SENSOR_NAMES},
                                  settings.forecast_max_age_s, future_tolerance_s=60.0 + speed)
         self.thermostat = Thermostat(band, open_margin_k=settings.thermostat.open_margin_k,
                                      hysteresis_k=settings.thermostat.hysteresis_k)
         c = settings.changeover
         self.changeover = Changeover(c.cooling_above_c, c.heating_below_c, c.time_constant_h)
+        #: (first, last) (month, day) of the calendar's cooling season (supply_mode)
+        self._cooling_season = c.season()
         self._lock = threading.RLock()
         self._history: dict[int, GridRow] = {}
         #: the MPC's cycles of the last day, by grid instant (what the comfort watchdog judges)
         self._mpc_cycles: dict[int, MpcCycle] = {}
         #: the watchdog decided the latest cycle that either it or the MPC decided
         self._watchdog_holding = False
+        #: what decided the latest cycle (or handed over since); None before the first
+        self.kind: DecisionKind | None = None
         self.mode: Literal["mpc", "thermostat"] = "thermostat"
         self.reason = "starting: no cycle yet"
         self.degraded: str | None = None
-        self.plan: dict[str, Any] | None = None
+        self.plan: Plan | None = None
         self.override: Override | None = None
         self.last_command: PublishedCommand | None = None
         self.last_cycle_s: int | None = None
@@ -183,11 +193,16 @@ class RoomController:
         self.store_error: str | None = None
         self._seq_next = 0
         self._seq_end = 0
-        self._seq_floor = 0  # above every seq seen on the broker (observe_command_seq)
+        self._seq_floor = 0  # above every seq seen on the broker (observe_command)
+        self._seq_committed_end = 0  # the end of the last block the store committed
         #: set once a valve command of this room was seen on the broker (see Runtime.start)
         self.command_seen = threading.Event()
         self._abandoned: list[Future[tuple[Decision, Thermostat]]] = []
         self._last_fresh_room_s = -math.inf
+        #: after a restart, the MPC command of the process before holds until then (restore)
+        self._restored_until_s = -math.inf
+        #: the latest valve command of this room seen on the broker and taken (observe_command)
+        self._seen_command: ValveCommandPayload | None = None
 
     @property
     def history_periods(self) -> int:
@@ -205,43 +220,72 @@ class RoomController:
             try:
                 for row in self.store.readings(self.name, since, int(now_s)):
                     self._history[row.time_s] = row
+                    # the running mean of the supply's change-over starts from the record
+                    self.changeover.update(row.ambient_temperature, row.time_s)
                 for record in self.store.decisions(self.name, int(now_s) - WINDOW_S,
                                                    int(now_s)):
-                    self._remember_watchdog(record.time_s, record.mode, record.reason,
+                    self._remember_watchdog(record.time_s, DecisionKind(record.kind),
                                             record.duty, record.plan)
                 self.override = self.store.overrides().get(self.name)
                 last = self.store.last_decision(self.name)
                 self._seq_next, self._seq_end = self.store.reserve_seq(self.name)
+                self._seq_committed_end = self._seq_end
             except StoreError as exc:
                 self._store_failed("restore", exc)
                 # reads work while writes fail: go on after the last block handed out, so the
                 # commands of the process before are never numbered again
                 try:
                     self._seq_next = self._seq_end = self.store.seq_end(self.name)
+                    self._seq_committed_end = self._seq_end
                 except StoreError:
                     pass
             if last is not None:
                 self.plan = last.plan
                 self.last_cycle_s = last.time_s
+                self._keep_restored_command(last, now_s)
             if self.override is not None:
+                self.kind = DecisionKind.OVERRIDE
                 self.mode, self.reason = "thermostat", f"override: {self.override.reason}"
             log.info("room %s: %d h of history, override %s, seq from %d", self.name,
                      len(self._history) * BASE_PERIOD_S // 3600,
                      "on" if self.override else "off", self._seq_next)
 
+    def _keep_restored_command(self, last: DecisionRecord, now_s: float) -> None:
+        """The last cycle's MPC command, still valid, stays in force after a restart: no
+        thermostat command replaces it until the next cycle decides, or until the required
+        readings, were they coming, would have arrived (their maximum age after the restart),
+        and only while the broker's retained command is that MPC command
+        (:meth:`_restored_command_holds`)."""
+        valid_until_s = last.time_s + 2 * BASE_PERIOD_S  # as published by _publish, at the latest
+        if last.mode != "mpc" or last.seq is None or valid_until_s <= now_s:
+            return
+        wait_s = max(self.inputs.max_age_s[name] for name in REQUIRED_SENSORS)
+        self._restored_until_s = min(valid_until_s, now_s + wait_s)
+        self.kind, self.mode = DecisionKind.MPC, "mpc"
+        self.reason = (f"restarted: the MPC command of {format_utc(last.time_s)} stays in force "
+                       "until the next cycle")
+        self.last_command = PublishedCommand(last.time_s, last.duty, "mpc",
+                                             self.settings.pwm_period_s, last.seq,
+                                             valid_until_s, True)
+
+    def _restored_command_holds(self, now_s: float) -> bool:
+        seen = self._seen_command
+        return (now_s < self._restored_until_s and seen is not None and seen.mode == "mpc"
+                and seen.valid_until.timestamp() > now_s)
+
     # -- inputs --------------------------------------------------------------------------------
-    def supply_mode(self) -> SupplyState:
+    def supply_mode(self, now_s: float) -> SupplyState:
+        """The supply at ``now_s``: the room's fixed setting, else the gateway's, else the
+        ambient running-mean rule once it has settled, else the calendar's season."""
         if self.settings.supply_mode != "auto":
             return self.settings.supply_mode
         received = self.inputs.supply_mode()
         if received is not None:
             return received
-        if self.changeover.mode is not None:
+        if self.changeover.mode is not None and self.changeover.settled(now_s):
             return self.changeover.mode
-        mean = self.changeover.mean_c
-        c = self.settings.changeover
-        return "cooling" if mean is None or mean >= 0.5 * (c.cooling_above_c +
-                                                            c.heating_below_c) else "heating"
+        local = datetime.fromtimestamp(now_s, self.timezone)
+        return calendar_mode((local.month, local.day), *self._cooling_season)
 
     def history(self, t0_s: int) -> GridHistory:
         rows = [self._history.get(t0_s - k * BASE_PERIOD_S)
@@ -268,6 +312,7 @@ class RoomController:
             if self.last_cycle_s is not None and t0_s <= self.last_cycle_s:
                 return None
             self.last_cycle_s = t0_s
+            self._restored_until_s = -math.inf
             if row is None:
                 row = self.inputs.grid_row(t0_s)
             self._history[t0_s] = row
@@ -282,7 +327,7 @@ class RoomController:
             snapshot = Snapshot(
                 time_s=t0_s, history=self.history(t0_s),
                 room_temperature_c=self.inputs.fresh_value("room_temperature", now_s),
-                forecast=self.inputs.forecast(now_s), supply_mode=self.supply_mode(),
+                forecast=self.inputs.forecast(now_s), supply_mode=self.supply_mode(now_s),
                 signal_problems=problems,
                 override_reason=None if self.override is None else self.override.reason,
                 mpc_cycles=tuple(self._mpc_cycles.values()),
@@ -293,25 +338,26 @@ class RoomController:
             if thermostat_after is not None:
                 self.thermostat = thermostat_after
             else:  # hung or failed: the shell's own thermostat decides
-                decision = self._thermostat_decision(snapshot, decision.reason)
-            self.mode, self.reason = decision.mode, decision.reason
+                decision = self._thermostat_decision(snapshot, decision.kind, decision.reason)
+            self.kind, self.mode, self.reason = decision.kind, decision.mode, decision.reason
             self.degraded = decision.degraded
             if decision.plan is not None:
-                self.plan = asdict(decision.plan)
-            self._remember_watchdog(t0_s, decision.mode, decision.reason, decision.duty,
-                                    self.plan if decision.plan is not None else None)
+                self.plan = decision.plan
+            self._remember_watchdog(t0_s, decision.kind, decision.duty, decision.plan)
             self.last_solve_ms = solve_ms
             period = self.settings.pwm_period_s if decision.mode == "mpc" else THERMOSTAT_PERIOD_S
             command = self._publish(decision.duty, decision.mode, period, now_s)
             self.metrics.cycles.labels(self.name).inc()
-            if decision.mode != "mpc" and not decision.reason.startswith("supply off"):
-                self.metrics.fallbacks.labels(self.name, fallback_kind(decision.reason)).inc()
+            if decision.kind.is_fallback:
+                self.metrics.fallbacks.labels(self.name, decision.kind.value).inc()
+            elif decision.kind is DecisionKind.FLOOR:
+                self.metrics.floors.labels(self.name).inc()
             self.metrics.cycle_seconds.observe(self._wall() - started)
             record = DecisionRecord(
-                self.name, t0_s, decision.mode, decision.reason, decision.duty, command.seq,
-                None if decision.plan is None else decision.plan.solver,
+                self.name, t0_s, decision.kind.value, decision.reason, decision.duty,
+                command.seq, None if decision.plan is None else decision.plan.solver,
                 None if decision.plan is None else decision.plan.status, solve_ms,
-                decision.degraded, self.plan if decision.plan is not None else None)
+                decision.degraded, decision.plan)
             try:
                 self.store.record_cycle(self.name, row, record)
                 self.store_error = None
@@ -326,8 +372,8 @@ class RoomController:
         (the room's ``solve_time_limit_s``, or ``solve_limit_s`` if less) plus a grace."""
         self._abandoned = [f for f in self._abandoned if not f.done()]
         if len(self._abandoned) >= MAX_ABANDONED_SOLVES:
-            return (Decision("thermostat", 0.0, f"busy: {len(self._abandoned)} earlier solves "
-                             "still running"), None, None)
+            return (Decision(DecisionKind.BUSY, 0.0, f"busy: {len(self._abandoned)} earlier "
+                             "solves still running"), None, None)
         started = self._wall()
         model = self.model
         settings = self.decision_settings  # its MPC time limit: the room's solve_time_limit_s
@@ -342,33 +388,40 @@ class RoomController:
             self._abandoned.append(future)
             log.error("room %s: the decision did not finish within %.1f s; left behind (%d "
                       "running)", self.name, limit, len(self._abandoned))
-            return (Decision("thermostat", 0.0, f"timeout: no decision within {limit:.1f} s"),
+            return (Decision(DecisionKind.TIMEOUT, 0.0,
+                             f"timeout: no decision within {limit:.1f} s"),
                     None, None)
         except Exception as exc:
             log.exception("room %s: the decision step raised", self.name)
-            return Decision("thermostat", 0.0, f"error: {type(exc).__name__}: {exc}"[:200]), \
+            return Decision(DecisionKind.ERROR, 0.0,
+                            f"error: {type(exc).__name__}: {exc}"[:200]), \
                 None, None
         elapsed_ms = 1000.0 * (self._wall() - started)
         if decision.plan is not None:
             self.metrics.solve_seconds.observe(elapsed_ms / 1000.0)
         return decision, after, elapsed_ms if decision.plan is not None else None
 
-    def _remember_watchdog(self, time_s: int, mode: str, reason: str, duty: float,
-                           plan: dict[str, Any] | None) -> None:
+    def _remember_watchdog(self, time_s: int, kind: DecisionKind, duty: float,
+                           plan: Plan | None) -> None:
         """What the comfort watchdog needs of a decision: a cycle the MPC decided with a plan,
         in the supply mode its duty acted in (a plan recorded before that mode was recorded is
-        not judged), and whether the watchdog holds the room."""
-        supply = None if plan is None else plan.get("supply_mode")
-        if mode == "mpc" and supply in ("cooling", "heating"):
+        not judged), with the MPC's own duty where the safety floor changed it, and whether the
+        watchdog holds the room."""
+        supply = _acted_in(plan)
+        if kind in (DecisionKind.MPC, DecisionKind.FLOOR) and supply is not None:
+            if kind is DecisionKind.FLOOR and plan is not None and plan.u_kwh:
+                # judged on the MPC's own first move: the floor covering for it does not clear it
+                duty = duty_from_heat(float(plan.u_kwh[0]), supply, self.settings.max_heat_kwh)
             self._mpc_cycles[time_s] = MpcCycle(time_s, duty, supply)
             self._watchdog_holding = False
-        elif reason.startswith(REASON_PREFIX):
+        elif kind is DecisionKind.COMFORT_WATCHDOG:
             self._watchdog_holding = True
 
-    def _thermostat_decision(self, snapshot: Snapshot, reason: str) -> Decision:
+    def _thermostat_decision(self, snapshot: Snapshot, kind: DecisionKind,
+                             reason: str) -> Decision:
         duty = self._thermostat_duty(snapshot.time_s, snapshot.room_temperature_c,
                                      snapshot.supply_mode)
-        return Decision("thermostat", duty, reason)
+        return Decision(kind, duty, reason)
 
     # -- every minute --------------------------------------------------------------------------
     def run_minute(self, t_s: int, now_s: float) -> None:
@@ -378,15 +431,35 @@ class RoomController:
             self._feed_changeover(now_s)
             if self.mode == "mpc":
                 problems = self.inputs.problems(now_s)
-                if not problems:
-                    return
-                self.mode, self.reason = "thermostat", "signals: " + "; ".join(problems)
-                self.metrics.fallbacks.labels(self.name, "signals").inc()
-                log.warning("room %s: thermostat takes over: %s", self.name, self.reason)
+                if problems and not self._restored_command_holds(now_s):
+                    self.kind = DecisionKind.SIGNALS
+                    self.mode, self.reason = self.kind.mode, "signals: " + "; ".join(problems)
+                    self.metrics.fallbacks.labels(self.name, self.kind.value).inc()
+                    log.warning("room %s: thermostat takes over: %s", self.name, self.reason)
+                else:
+                    floor = None if problems else self._floor_between_cycles(t_s, now_s)
+                    if floor is None:
+                        return
+                    self.kind, self.mode, self.reason = DecisionKind.FLOOR, "thermostat", floor
+                    self.metrics.floors.labels(self.name).inc()
+                    log.info("room %s: %s", self.name, floor)
             room_c = self.inputs.fresh_value("room_temperature", now_s)
-            duty = self._thermostat_duty(t_s, room_c, self.supply_mode())
+            duty = self._thermostat_duty(t_s, room_c, self.supply_mode(now_s))
             self._publish(duty, "thermostat", THERMOSTAT_PERIOD_S, now_s)
             self._publish_status(now_s)
+
+    def _floor_between_cycles(self, t_s: int, now_s: float) -> str | None:
+        """The safety floor between two cycles: why the thermostat takes the room until the
+        next cycle (the fresh room temperature outside the band on the side the supply acts
+        on), or None."""
+        band = self.decision_settings.floor_band
+        if band is None:
+            return None
+        room_c = self.inputs.fresh_value("room_temperature", now_s)
+        edge, _ = band_excursion(room_c, t_s, self.supply_mode(now_s), band)
+        if edge is None:
+            return None
+        return f"floor: {room_c:.2f} C {edge}; the thermostat keeps the room until the next cycle"
 
     def _thermostat_duty(self, t_s: int, room_c: float, supply: SupplyState) -> float:
         if supply == "off":
@@ -404,17 +477,22 @@ class RoomController:
 
     # -- override ------------------------------------------------------------------------------
     def set_override(self, reason: str, until_s: float | None, actor: str, now_s: float) -> None:
-        """Force the thermostat until ``until_s`` (or until ended); recorded and audited."""
+        """Force the thermostat until ``until_s`` (or until ended); recorded and audited. The
+        store's write and the room's state change together under the room's lock, so concurrent
+        sets and ends leave the store and the running room agreeing."""
         override = Override(self.name, now_s, until_s, reason, actor)
-        self.store.set_override(override, now_s)  # StoreError: refused, the caller says so
         with self._lock:
+            self.store.set_override(override, now_s)  # StoreError: refused, the caller says so
             self.override = override
+            self.kind = DecisionKind.OVERRIDE
             self.mode, self.reason = "thermostat", f"override: {reason}"
-        self.run_minute(int(now_s // 60) * 60, now_s)
+            self.run_minute(int(now_s // 60) * 60, now_s)
 
     def clear_override(self, actor: str, now_s: float, event: str = "override ended") -> bool:
-        ended = self.store.clear_override(self.name, now_s, event, actor)
+        """End the override (recorded and audited, atomic with the room's state as
+        :meth:`set_override`); whether there was one."""
         with self._lock:
+            ended = self.store.clear_override(self.name, now_s, event, actor)
             had = self.override is not None
             self.override = None
             if had:
@@ -432,18 +510,28 @@ class RoomController:
                 self.override = None
 
     # -- output --------------------------------------------------------------------------------
-    def observe_command_seq(self, seq: int) -> None:
+    def observe_command(self, command: ValveCommandPayload) -> str | None:
         """A valve command of this room seen on the broker (the retained one after a restart,
-        or our own echo): numbering goes on above it. Called on the MQTT network thread, so it
-        takes no lock (a cycle may hold the room's for seconds): it only raises a floor that
-        the next command reads; the network thread is its only writer."""
+        or our own echo): numbering goes on above its seq where this controller could have sent
+        it, expired or not (numbers must never repeat). Returns None where it was taken, else
+        ``"unknown_seq"`` (only noted). Called on the MQTT network thread, so it takes no lock
+        (a cycle may hold the room's for seconds): it only raises a floor that the next command
+        reads; the network thread is its only writer."""
         self.command_seen.set()
+        seq = command.seq
+        if seq >= self._seq_committed_end + SEQ_TRUST_WINDOW:
+            log.warning("room %s: a valve command with seq %d is on the broker, far above the "
+                        "numbers this controller hands out (%d); not taken as the seq floor",
+                        self.name, seq, self._seq_committed_end)
+            return "unknown_seq"
         if seq + 1 <= self._seq_floor:
-            return
+            return None
+        self._seen_command = command
         self._seq_floor = seq + 1
         if seq >= self._seq_next:
             log.info("room %s: the broker holds command seq %d; numbering goes on from %d",
                      self.name, seq, seq + 1)
+        return None
 
     def _next_seq(self) -> int:
         floor = self._seq_floor
@@ -453,6 +541,7 @@ class RoomController:
             try:
                 self._seq_next, self._seq_end = self.store.reserve_seq(
                     self.name, at_least=self._seq_next)
+                self._seq_committed_end = self._seq_end
             except StoreError as exc:  # keep counting; the broker's retained command floors it
                 self._store_failed("reserve_seq", exc)
                 self._seq_end = self._seq_next + 1
@@ -503,7 +592,7 @@ class RoomController:
         log.error("room %s: store failed in %s: %s", self.name, operation, exc)
 
     # -- what an operator sees -----------------------------------------------------------------
-    def energy_today(self, now_s: float) -> dict[str, Any]:
+    def energy_today(self, now_s: float) -> EnergyToday:
         """Thermal energy of the panels since local midnight (the site's time zone), kWh.
 
         The sum of the ``heat_energy`` of the 20-minute grid rows after midnight up to the last
@@ -516,48 +605,53 @@ class RoomController:
             values = [r.heat_energy for t, r in self._history.items()
                       if midnight_s < t <= now_s and math.isfinite(r.heat_energy)]
             last = max((t for t in self._history if midnight_s < t <= now_s), default=None)
-        return {"since_s": midnight_s, "until_s": last,
-                "cooling_kwh": round(sum(max(0.0, -e) for e in values), 6),
-                "heating_kwh": round(sum(max(0.0, e) for e in values), 6),
-                "periods": len(values)}
+        return EnergyToday(since=sim_datetime(midnight_s), until=sim_datetime(last),
+                           cooling_kwh=round(sum(max(0.0, -e) for e in values), 6),
+                           heating_kwh=round(sum(max(0.0, e) for e in values), 6),
+                           periods=len(values))
 
-    def status(self, now_s: float, next_cycle_s: float | None) -> dict[str, Any]:
+    def status(self, now_s: float, next_cycle_s: float | None) -> RoomStatus:
+        """The room at ``now_s`` as an operator sees it (``GET /status``), taken under the
+        room's lock; ``next_cycle_s``: when the scheduler runs the next cycle, if it runs."""
         with self._lock:
             ages = self.inputs.ages(now_s)
             signals = {}
             for name, age in ages.items():
                 latest = self.inputs.latest(name)
-                signals[name] = {
-                    "value": None if latest is None else latest.value,
-                    "age_s": None if age is None else round(age, 1),
-                    "max_age_s": self.inputs.max_age_s[name],
-                    "fresh": age is not None and age <= self.inputs.max_age_s[name],
-                }
+                signals[name] = SignalPublic(
+                    value=None if latest is None else latest.value,
+                    age_s=None if age is None else round(age, 1),
+                    max_age_s=self.inputs.max_age_s[name],
+                    fresh=age is not None and age <= self.inputs.max_age_s[name],
+                )
             f_age = self.inputs.forecast_age_s(now_s)
-            signals["forecast"] = {
-                "value": None, "age_s": None if f_age is None else round(f_age, 1),
-                "max_age_s": self.inputs.forecast_max_age_s,
-                "fresh": f_age is not None and f_age <= self.inputs.forecast_max_age_s}
+            signals["forecast"] = SignalPublic(
+                value=None, age_s=None if f_age is None else round(f_age, 1),
+                max_age_s=self.inputs.forecast_max_age_s,
+                fresh=f_age is not None and f_age <= self.inputs.forecast_max_age_s)
             c = self.last_command
-            return {
-                "room": self.name,
-                "mode": self.mode,
-                "reason": self.reason,
-                "degraded": self.degraded,
-                "supply_mode": self.supply_mode(),
-                "model_loaded": self.model is not None,
-                "override": None if self.override is None else asdict(self.override),
-                "signals": signals,
-                "plan": self.plan,
-                "last_command": None if c is None else asdict(c),
-                "last_cycle_s": self.last_cycle_s,
-                "next_cycle_s": next_cycle_s,
-                "energy_today": self.energy_today(now_s),
-                "store_error": self.store_error,
-                "topics": {"base": self.topics.base, "valve_command": self.topics.valve_command,
-                           "status": self.topics.controller_status,
-                           "availability": self.availability_topic},
-            }
+            return RoomStatus(
+                room=self.name,
+                mode=self.mode,
+                kind=None if self.kind is None else self.kind.value,
+                reason=self.reason,
+                degraded=self.degraded,
+                supply_mode=self.supply_mode(now_s),
+                model_loaded=self.model is not None,
+                override=None if self.override is None else OverridePublic.of(self.override),
+                signals=signals,
+                plan=self.plan,
+                last_command=None if c is None else CommandPublic(
+                    ts=sim_datetime(c.time_s), duty=c.duty, mode=c.mode, period_s=c.period_s,
+                    seq=c.seq, valid_until=sim_datetime(c.valid_until_s), queued=c.queued),
+                last_cycle=sim_datetime(self.last_cycle_s),
+                next_cycle=sim_datetime(next_cycle_s),
+                energy_today=self.energy_today(now_s),
+                store_error=self.store_error,
+                topics={"base": self.topics.base, "valve_command": self.topics.valve_command,
+                        "status": self.topics.controller_status,
+                        "availability": self.availability_topic},
+            )
 
 
 def local_midnight_s(now_s: float, timezone: ZoneInfo) -> int:

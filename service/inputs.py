@@ -1,16 +1,12 @@
 """What a room's gateway and weather source told the controller: checked readings, their ages,
 and their accumulation onto the 20-minute grid.
 
-A reading is accepted when it parses (:mod:`service.topics` checks types, finiteness and
-physical ranges) and its timestamp is plausible: not older than the sensor's maximum age
-(``stale``), not in the future beyond a tolerance (``future``), not the timestamp of the last
-accepted reading again (``duplicate``), not older than it (``out_of_order``). Each rejection has
-that reason; the caller counts and logs it.
-
-Grid rows (the measurement table's convention, stamped by the end of their interval): the
-temperatures of the row at ``t`` are the latest readings at or before ``t`` that are not older
-than their maximum age; irradiance is the mean of the readings stamped in ``(t - 20 min, t]``;
-heat energy their sum.
+A parsed reading (:mod:`service.topics`) is accepted unless its timestamp is older than the
+sensor's maximum age (``stale``), ahead beyond a tolerance (``future``), the last accepted one's
+again (``duplicate``) or older than it (``out_of_order``): :data:`ACCEPTANCE_REASONS`, counted
+and logged by the caller. The grid row at ``t`` holds the latest temperatures at or before ``t``
+within their maximum age, the mean irradiance and the summed heat energy of the readings stamped
+in ``(t - 20 min, t]``.
 """
 
 from __future__ import annotations
@@ -19,6 +15,7 @@ import math
 import threading
 from collections import deque
 from dataclasses import dataclass
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -33,6 +30,10 @@ INTERVAL_SENSORS = ("solar_irradiance", "heat_energy")
 #: signals the MPC cannot run without
 REQUIRED_SENSORS = ("room_temperature", "neighbor_temperature", "ambient_temperature",
                     "solar_irradiance")
+#: why a parsed reading or forecast was refused: label values of the rejection counters
+AcceptanceReason = Literal["future", "stale", "duplicate", "out_of_order", "not_finite",
+                           "irregular"]
+ACCEPTANCE_REASONS: tuple[str, ...] = get_args(AcceptanceReason)
 
 
 @dataclass(frozen=True)
@@ -51,8 +52,6 @@ class ForecastReading:
 class RoomInputs:
     """The latest checked inputs of one room; thread-safe (MQTT thread writes, cycles read).
 
-    Parameters
-    ----------
     max_age_s : maximum age of each sensor's reading, s (simulated time)
     forecast_max_age_s : a forecast received longer ago than this is not used
     future_tolerance_s : how far ahead of the controller's clock a timestamp may be, s
@@ -75,7 +74,7 @@ class RoomInputs:
 
     # -- accepting -----------------------------------------------------------------------------
     def _plausible(self, ts_s: float, max_age_s: float, last_ts_s: float | None,
-                   now_s: float) -> str | None:
+                   now_s: float) -> AcceptanceReason | None:
         if ts_s > now_s + self.future_tolerance_s:
             return "future"
         if ts_s < now_s - max_age_s:
@@ -87,7 +86,8 @@ class RoomInputs:
                 return "out_of_order"
         return None
 
-    def accept_sensor(self, name: str, value: float, ts_s: float, now_s: float) -> str | None:
+    def accept_sensor(self, name: str, value: float, ts_s: float,
+                      now_s: float) -> AcceptanceReason | None:
         """Keep a parsed sensor reading; returns the rejection reason, or None if accepted."""
         if not math.isfinite(value):  # parse_sensor refuses these already
             return "not_finite"
@@ -104,7 +104,8 @@ class RoomInputs:
                     recent.popleft()
             return why
 
-    def accept_forecast(self, payload: WeatherForecastPayload, now_s: float) -> str | None:
+    def accept_forecast(self, payload: WeatherForecastPayload,
+                        now_s: float) -> AcceptanceReason | None:
         times = np.array(payload.times_s(), dtype=np.float64)
         if times[-1] < now_s:
             return "stale"
@@ -123,7 +124,8 @@ class RoomInputs:
             self._forecast = ForecastReading(forecast, now_s)
         return None
 
-    def accept_supply_mode(self, value: SupplyMode, ts_s: float, now_s: float) -> str | None:
+    def accept_supply_mode(self, value: SupplyMode, ts_s: float,
+                           now_s: float) -> AcceptanceReason | None:
         with self._lock:
             last = None if self._supply is None else self._supply[1]
             # a retained supply mode may be old: it stays valid until changed
@@ -159,9 +161,24 @@ class RoomInputs:
             if age is None:
                 out.append(f"{name} missing")
             elif age > self.max_age_s[name]:
-                out.append(f"{name} {age / 60:.1f} min old (max {self.max_age_s[name] / 60:.1f} "
-                           "min)")
+                text = (f"{name} {age / 60:.1f} min old (max {self.max_age_s[name] / 60:.1f} "
+                        "min)")
+                interval = self.interval_s(name)
+                if interval is not None and 2.0 * interval > self.max_age_s[name]:
+                    text += (f"; its readings come every {interval / 60:.1f} min: set the "
+                             f"room's sensor_interval_s = {math.ceil(interval):d} (or "
+                             f"max_age_s.{name})")
+                out.append(text)
         return out
+
+    def interval_s(self, name: str) -> float | None:
+        """The median time between the sensor's recent accepted readings, s (None with fewer
+        than two)."""
+        with self._lock:
+            stamps = [r.ts_s for r in self._recent[name]]
+        if len(stamps) < 2:
+            return None
+        return float(np.median(np.diff(stamps)))
 
     def forecast(self, now_s: float) -> WeatherForecast | None:
         with self._lock:

@@ -1,22 +1,12 @@
 """The controller's Prometheus metrics, in a registry of their own (one per service instance).
 
-Reasons are bounded label values (the kind of a fallback or a rejection), never free text, so the
-number of series stays small.
+Reasons are bounded label values (a fallback's :class:`models.control.decision.DecisionKind`, a
+rejection's reason), never free text, so the number of series stays small.
 """
 
 from __future__ import annotations
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
-
-#: fallback reasons as label values: the first word(s) of a decision's reason
-FALLBACK_KINDS = ("override", "no_model", "signals", "comfort_watchdog", "warming_up", "solver",
-                  "problem", "store", "timeout", "busy", "error")
-
-
-def fallback_kind(reason: str) -> str:
-    """The label value of a fallback reason (``"warming up: 3.2 h of 9 h"`` -> ``warming_up``)."""
-    head = reason.split(":", 1)[0].strip().replace(" ", "_")
-    return next((kind for kind in FALLBACK_KINDS if head.startswith(kind)), "other")
 
 
 class Metrics:
@@ -28,6 +18,8 @@ class Metrics:
         self.cycles = Counter("icnn_mpc_cycles", "Control cycles run", ["room"], registry=r)
         self.fallbacks = Counter("icnn_mpc_fallbacks", "Cycles decided by the thermostat",
                                  ["room", "reason"], registry=r)
+        self.floors = Counter("icnn_mpc_safety_floor", "Cycles whose MPC duty the safety floor "
+                              "raised to the thermostat's or closed", ["room"], registry=r)
         self.rejected = Counter("icnn_mpc_rejected_payloads",
                                 "MQTT payloads rejected, by topic kind and reason",
                                 ["kind", "reason"], registry=r)
@@ -46,6 +38,9 @@ class Metrics:
                                     ["operation"], registry=r)
         self.store_pending = Gauge("icnn_mpc_store_pending_cycles", "Cycles kept in memory "
                                    "while the store refuses writes", registry=r)
+        self.store_rejected = Gauge("icnn_mpc_store_rejected_cycles", "Cycles the store could "
+                                    "not record for their content and dropped, since start",
+                                    registry=r)
         self.auth_failures = Counter("icnn_mpc_auth_failures", "Requests refused for a missing "
                                      "or wrong token", registry=r)
         self.solve_seconds = Histogram(

@@ -1,13 +1,11 @@
 """The controller's MQTT connection (paho-mqtt 2.x, callback API 2, MQTT 5).
 
-One client for the process: it subscribes to every room's sensors, supply mode and forecast,
-and to the room's own valve command (the retained one tells a restarted controller the last
-``seq`` the device may have seen), hands each message to a callback (the service checks and
-counts it), and publishes valve
-commands (QoS 1, retained, message expiry of two periods) and statuses (retained). Its last will
-is the site's availability topic (see :mod:`service.topics`). It reconnects with exponential
-backoff by itself and resubscribes on every connection; QoS 1 commands published while the
-broker is away are queued by the client and delivered when it returns.
+One client for the process. It subscribes to every room's sensors, supply mode, forecast and
+own valve command (the retained one carries the last ``seq``), hands each message to a callback,
+and publishes valve commands (QoS 1, retained, message expiry of two renewals) and statuses
+(retained); its last will is the site's availability topic (:mod:`service.topics`). It reconnects
+with exponential backoff and resubscribes on every connection; QoS 1 commands published while
+the broker is away are queued and delivered when it returns.
 """
 
 from __future__ import annotations
@@ -39,14 +37,10 @@ MAX_QUEUED = 20000
 class MqttLink:
     """The connection; ``start`` it, then ``publish_*``; ``stop`` ends it cleanly.
 
-    Parameters
-    ----------
-    settings : the broker connection
-    password : the broker password (a secret, from the environment), or None
-    availability_topic : the will topic
-    rooms : every room's topics, to subscribe to
-    on_message : called on the network thread with (topic, payload) for every message
-    on_connection : called with True on every (re)connection, False on every loss
+    settings : the broker connection; password : the broker password, or None;
+    availability_topic : the will topic; rooms : every room's topics, to subscribe to;
+    on_message : called on the network thread with (topic, payload) for every message;
+    on_connection : called with True on every (re)connection, False on every loss.
     """
 
     def __init__(self, settings: MqttSettings, password: str | None, availability_topic: str,

@@ -11,7 +11,6 @@ import logging
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
 from models.control.decision import RoomModel
 from models.control.horizon import build_horizon, parse_steps
@@ -20,32 +19,21 @@ from models.icnn.artifact import load
 from service.clock import SimClock
 from service.config import RoomSettings, Settings
 from service.controller import RoomController
+from service.ingest import Accepted, Rejected, ingest
 from service.metrics import Metrics
 from service.mqtt import MqttLink
 from service.scheduler import ControlScheduler
+from service.status import Ready
 from service.store import GridRow, Store, StoreError
-from service.topics import (
-    VALVE_COMMAND_SUFFIX,
-    PayloadError,
-    parse_forecast,
-    parse_sensor,
-    parse_supply_mode,
-    parse_valve_command,
-)
+from service.topics import Topics
 
 log = logging.getLogger(__name__)
 
 SECONDS_PER_DAY = 86400
-#: larger MQTT payloads are refused unread (a forecast of 10,000 steps is about 0.6 MB)
-MAX_PAYLOAD_BYTES = 1_000_000
-
 
 #: Wall seconds ``start`` waits at most for the rooms' retained valve commands, and at most
-#: after the broker acknowledged the subscriptions (``Runtime._await_retained_commands``).
-#: The retained messages follow the acknowledgement at once, but on a busy two-core machine the
-#: client's network thread was seen to deliver them more than 0.1 s later (a command numbered
-#: from the store went out first); a site whose rooms have no retained command yet waits the
-#: settle time once.
+#: after the broker acknowledged the subscriptions (``Runtime._await_retained_commands``;
+#: docs/decisions.md says why the wait is this long).
 RETAINED_COMMAND_GRACE_S = 2.0
 RETAINED_COMMAND_SETTLE_S = 0.5
 #: the least solve time limit a room's share of the site cycle budget gives, wall s (a search
@@ -134,6 +122,7 @@ class Runtime:
             raise ConfigError(f"store: {exc}") from None
         metrics = Metrics()
         metrics.store_pending.set_function(lambda: store.pending_cycles)
+        metrics.store_rejected.set_function(lambda: store.rejected_cycles)
         runtime = cls(settings, clock, store, {}, metrics)
         for room in settings.rooms:
             controller = RoomController(
@@ -164,7 +153,7 @@ class Runtime:
 
     def _await_retained_commands(self, grace_s: float) -> None:
         """Wait for the broker's retained command of every room before the first command goes
-        out: its seq is where numbering goes on (``observe_command_seq``). The broker sends the
+        out: its seq is where numbering goes on (``observe_command``). The broker sends the
         retained messages right after acknowledging the subscriptions, so the wait ends
         RETAINED_COMMAND_SETTLE_S after the acknowledgement, or as soon as every room has seen
         its command, and never lasts beyond ``grace_s`` (a broker that is away: its retained
@@ -189,12 +178,12 @@ class Runtime:
         log.info("controller stopped")
 
     # -- Publisher, for the rooms ------------------------------------------------------------
-    def publish_command(self, topics: Any, payload: bytes, expiry_s: int) -> bool:
+    def publish_command(self, topics: Topics, payload: bytes, expiry_s: int) -> bool:
         if self.link is None:
             return False
         return self.link.publish_command(topics, payload, expiry_s)
 
-    def publish_status(self, topics: Any, payload: bytes) -> None:
+    def publish_status(self, topics: Topics, payload: bytes) -> None:
         if self.link is not None:
             self.link.publish_status(topics, payload)
 
@@ -202,13 +191,10 @@ class Runtime:
     def run_cycle(self, t0_s: int, now_s: float) -> None:
         """Every room's cycle of grid instant ``t0_s``, in turn.
 
-        The rooms' measurement rows are read first, at the wake-up: a room decided after slow
-        solves of others still gets the readings of its instant (the inputs keep a period of
-        them beyond their maximum age). Each room's solve time limit is its own
-        ``solve_time_limit_s`` or its even share of what is left of ``site_cycle_budget_s``,
-        whichever is less (at least MIN_SOLVE_SHARE_S): rooms of one site often face the same
-        weather at once, and a hundred slow searches in a row must not hold the last room's
-        command for minutes.
+        The rooms' measurement rows are read first, at the wake-up, so a room decided after slow
+        solves of others still gets the readings of its instant. Each room's solve time limit is its
+        own ``solve_time_limit_s`` or its even share of what is left of ``site_cycle_budget_s``,
+        whichever is less (at least :data:`MIN_SOLVE_SHARE_S`).
         """
         started = time.perf_counter()
         deadline = started + self.settings.site_cycle_budget_s
@@ -252,60 +238,22 @@ class Runtime:
             self.metrics.reconnects.inc()
 
     def on_message(self, topic: str, payload: bytes) -> None:
-        """Route, parse, check and keep one message; count and log every rejection.
+        """Route, parse, check and keep one message (:func:`service.ingest.ingest`); count and log
+        every rejection.
 
-        Every message on a room's sensor, supply-mode or forecast topic is counted exactly once:
-        accepted, or rejected with a reason (a bounded label, see :data:`PAYLOAD_REASONS` and
-        :mod:`service.inputs`). A message on a room's own valve command topic (the retained
-        command, and the echo of each one published) is counted only when rejected, under the
-        kind ``valve_command``: only its seq is used (``_on_command``). Rejections are logged at
-        most a few times a minute per reason.
+        Every message on a room's sensor, supply-mode or forecast topic is counted exactly once,
+        accepted or rejected with a reason (:data:`service.ingest.REJECTION_REASONS`). A message on
+        a room's own valve command topic is counted (kind ``valve_command``) only when rejected or
+        not taken (``unknown_seq``, :meth:`RoomController.observe_command`). Rejections are logged
+        at most a few times a minute per reason; a message on no room's topic is ignored.
         """
-        now = self.clock.now_s()
-        if topic.endswith(VALVE_COMMAND_SUFFIX):
-            base, name, kind = topic[: -len(VALVE_COMMAND_SUFFIX)], "", "valve_command"
-        elif "/sensor/" in topic:
-            base, name = topic.rsplit("/sensor/", 1)
-            kind = "supply_mode" if name == "supply_mode" else "sensor"
-        elif topic.endswith("/forecast/weather"):
-            base, name, kind = topic[: -len("/forecast/weather")], "", "forecast"
-        else:
-            return
-        room = self._by_base.get(base)
-        if room is None:
-            return
-        if len(payload) > MAX_PAYLOAD_BYTES:
-            self._reject(kind, "oversized", f"{topic}: {len(payload)} bytes")
-            return
-        try:
-            if kind == "valve_command":
-                self._on_command(room, payload)
-                return
-            if kind == "sensor":
-                reading = parse_sensor(name, payload, now)
-                why = room.inputs.accept_sensor(name, reading.value, reading.ts.timestamp(), now)
-            elif kind == "supply_mode":
-                mode = parse_supply_mode(payload, now)
-                why = room.inputs.accept_supply_mode(mode.value, mode.ts.timestamp(), now)
-            else:
-                why = room.inputs.accept_forecast(parse_forecast(payload), now)
-        except PayloadError as exc:
-            self._reject(kind, exc.reason, str(exc))
-            return
-        except Exception as exc:  # a bug of ours, never a reason to lose the message's count
-            self._reject(kind, "internal_error", f"{topic}: {type(exc).__name__}: {exc}")
-            log.debug("internal error on %s", topic, exc_info=True)
-            return
-        if why is not None:
-            self._reject(kind, why, f"{topic}: rejected ({why})")
-        else:
-            self.metrics.accepted.labels(kind).inc()
-
-    @staticmethod
-    def _on_command(room: RoomController, payload: bytes) -> None:
-        """A valve command of one of our rooms: its seq floors the room's numbering, nothing
-        else of it is used. Raises PayloadError for one that does not follow the contract."""
-        room.observe_command_seq(parse_valve_command(payload).seq)
+        result = ingest(topic, payload, self.clock.now_s(), self._by_base)
+        if isinstance(result, Rejected):
+            self._reject(result.kind, result.reason, result.message)
+            if result.error is not None:
+                log.debug("internal error on %s", topic, exc_info=result.error)
+        elif isinstance(result, Accepted) and result.kind != "valve_command":
+            self.metrics.accepted.labels(result.kind).inc()
 
     def _reject(self, kind: str, reason: str, message: str) -> None:
         self.metrics.rejected.labels(kind, reason).inc()
@@ -333,13 +281,17 @@ class Runtime:
         return result
 
     # -- what an operator sees ----------------------------------------------------------------
-    def ready(self) -> dict[str, Any]:
+    def ready(self) -> Ready:
         broker = self.link is not None and self.link.connected
         models = all(r.model is not None or not s.models
                      for r, s in zip(self.rooms.values(), self.settings.rooms, strict=True))
-        store = self.store.writable()
-        return {"ready": broker and models and store, "broker_connected": broker,
-                "models_loaded": models, "store_writable": store}
+        writable = self.store.writable()
+        recording = all(room.store_error is None for room in self.rooms.values())
+        return Ready(ready=broker and models and writable and recording,
+                         broker_connected=broker, models_loaded=models, store_writable=writable,
+                         store_recording=recording,
+                         store_pending_cycles=self.store.pending_cycles,
+                         store_rejected_cycles=self.store.rejected_cycles)
 
     def next_cycle_s(self) -> float | None:
         return None if self.scheduler is None else self.scheduler.next_cycle_s()

@@ -1,29 +1,15 @@
 """When things run: the control cycle at :00, :20 and :40 of the (simulated) clock, the fallback
 minute, and the nightly maintenance, with APScheduler 3.
 
-Simulated time is linear in wall time (:mod:`service.clock`), so a period of ``period_s``
-simulated seconds is ``period_s / speed`` wall seconds and an interval trigger started at the wall
-instant of an aligned simulated instant stays aligned. Each job computes the grid instant it
-serves from the clock when it runs, and never runs an instant twice or one earlier than the last.
-
-The instant served is the latest one at or before now, or the next one if that is at most
-:data:`EARLY_FRACTION` of a period away (a wake-up a few milliseconds early). It is never an
-instant well in the future: a run half a period late (a busy machine, a clock stepped forward)
-serves the instant just passed, and the next run serves the next.
-
-Wall-clock jumps (an NTP step, a manual change): the trigger fires on the wall clock, and the
-simulated clock follows the wall clock.
-
-- Forward by less than a period: nothing changes, every instant is served once.
-- Forward by more: the missed runs are coalesced into one run at once that serves the instant
-  just passed; the instants jumped over are not served after the fact (their data would be a
-  stale picture of a past the valve can no longer act on), so the store shows the gap.
-- Back: the instants already served are not served again (nothing doubles), and commands keep
-  timestamps no earlier than the last one's (:meth:`RoomController._publish`); the next new
-  instant is served when the clock reaches it.
-
-Jobs never overlap themselves (``max_instances=1``) and missed runs are coalesced into one. The
-jobs run on the scheduler's worker threads, off the API's event loop.
+Each job computes the grid instant it serves from the clock when it runs: the latest one at or
+before now, or the next one if it is at most :data:`EARLY_FRACTION` of a period away (a wake-up
+a few milliseconds early); never an instant twice, nor one earlier than the last. The triggers
+fire on the wall clock, which the simulated one follows (:mod:`service.clock`). A wall-clock jump
+forward by more than a period is served as one run for the instant just passed (the instants
+jumped over are not served late; the store shows the gap); a jump back serves nothing again, and
+commands keep timestamps no earlier than the last one's. Jobs never overlap themselves
+(``max_instances=1``), missed runs are coalesced into one, and the jobs run on the scheduler's
+worker threads, off the API's event loop.
 """
 
 from __future__ import annotations

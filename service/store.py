@@ -1,37 +1,26 @@
 """The controller's store: one SQLite file in WAL mode.
 
-What it keeps, per room:
+Per room: ``readings`` (the accepted readings on the 20-minute grid, the measurement table of
+:data:`models.signals.TABLE_COLUMNS`, which ``icnn-mpc export`` writes), ``decisions`` (every
+cycle's mode, reason, duty, seq, solver status, solve time and plan), ``overrides`` and ``audit``
+(the override in force; every override event: when, why, from where) and ``state`` (what must
+survive a restart, e.g. the sequence-number high-water mark).
 
-- ``readings``: the accepted readings on the 20-minute grid, one row per grid instant, the
-  measurement table of the design notes (so ``icnn-mpc export`` writes the site's training data);
-- ``decisions``: every cycle's decision (mode, reason, duty, seq, solver status, solve time, the
-  plan as JSON);
-- ``overrides``: the override in force; ``audit``: every override event (when, why, from where);
-- ``state``: small values that must survive a restart, e.g. the sequence-number high-water mark.
-
-Durability: the controller writes a cycle's reading and decision in one transaction, once per
-cycle; WAL with ``synchronous=NORMAL`` keeps every committed transaction through a crash of the
-process (``kill -9``); only a power loss can take the last ones. Sequence numbers are handed out
-in blocks whose end is committed before the first of them is used, so a restarted controller
-never repeats a ``seq`` (it may skip some).
-
-Every method raises :class:`StoreError` (one line) on a database failure; the controller counts
-it, shows it and carries on publishing safe commands.
-
-Failures (a database locked by another process, a full disk):
-
-- a write waits at most ``busy_timeout_s`` for a lock; after a failed write, writes fail at once
-  for :data:`RETRY_AFTER_S` (wall clock) instead of each waiting again, so a hundred rooms do not
-  queue behind one lock, one timeout each;
-- a cycle that cannot be written is kept in memory (at most :data:`MAX_PENDING_CYCLES`, the oldest
-  dropped first and counted) and written, in order, with the next cycle that succeeds: a store
-  that comes back loses nothing of what the controller did meanwhile;
-- what was committed before stays committed (every write is one transaction).
+Guarantees: a cycle's reading and decision are one transaction, kept through a crash of the
+process (WAL, ``synchronous=NORMAL``; a power loss may take the last ones); ``seq`` blocks are
+committed before their first number is used, so a restart never repeats a ``seq``. Every
+failure is one :class:`StoreError`. A cycle that cannot be written stays pending in memory (at
+most :data:`MAX_PENDING_CYCLES`, the oldest dropped and counted) and is written in order with
+the next cycle that succeeds; after a failed write, writes fail at once for
+:data:`RETRY_AFTER_S` (so rooms do not queue behind one lock); a pending reading or decision
+whose own content the database refuses is dropped alone and counted
+(:attr:`Store.rejected_cycles`).
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import math
 import sqlite3
 import threading
@@ -39,18 +28,27 @@ import time
 from collections import deque
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from models.control.decision import FALLBACK_KINDS, DecisionKind, Plan
 from models.signals import SENSOR_NAMES
+from service.topics import SEQ_LIMIT
 
-SCHEMA_VERSION = 1
+log = logging.getLogger(__name__)
+
+SCHEMA_VERSION = 2
 SEQ_BLOCK = 256
 #: after a failed write, further writes fail at once for this long, s (wall clock)
 RETRY_AFTER_S = 5.0
 #: cycles kept in memory while the database fails
 MAX_PENDING_CYCLES = 10000
+#: what a read can raise: the database's errors, and a parameter it cannot bind
+_READ_FAILURES = (sqlite3.Error, OverflowError, ValueError, TypeError)
+#: what a cycle's own content can raise on insert (the database is fine, the row is not)
+_UNRECORDABLE = (OverflowError, ValueError, TypeError, sqlite3.InterfaceError,
+                 sqlite3.IntegrityError, sqlite3.DataError)
 
 _SCHEMA = f"""
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -62,7 +60,7 @@ CREATE TABLE IF NOT EXISTS readings (
 CREATE TABLE IF NOT EXISTS decisions (
     id INTEGER PRIMARY KEY, room TEXT NOT NULL, time_s INTEGER NOT NULL, mode TEXT NOT NULL,
     reason TEXT NOT NULL, duty REAL NOT NULL, seq INTEGER, solver TEXT, status TEXT,
-    solve_time_ms REAL, degraded TEXT, plan TEXT
+    solve_time_ms REAL, degraded TEXT, plan TEXT, kind TEXT
 );
 CREATE INDEX IF NOT EXISTS decisions_room_time ON decisions (room, time_s);
 CREATE TABLE IF NOT EXISTS overrides (
@@ -100,9 +98,13 @@ class GridRow:
 
 @dataclass(frozen=True)
 class DecisionRecord:
+    """One recorded cycle; ``kind`` is a :class:`models.control.decision.DecisionKind` value
+    (what decided), ``reason`` its prose; ``plan`` the MPC's solve, kept as the JSON of its
+    fields (:func:`_plan_json`)."""
+
     room: str
     time_s: int
-    mode: str
+    kind: str
     reason: str
     duty: float
     seq: int | None
@@ -110,7 +112,25 @@ class DecisionRecord:
     status: str | None = None
     solve_time_ms: float | None = None
     degraded: str | None = None
-    plan: dict[str, Any] | None = None
+    plan: Plan | None = None
+
+    def __post_init__(self) -> None:
+        DecisionKind(self.kind)  # ValueError for a kind the controller does not have
+
+    @property
+    def mode(self) -> str:
+        """The command's mode: ``mpc`` or ``thermostat``."""
+        return DecisionKind(self.kind).mode
+
+
+def _kind_of_version_1(mode: str, reason: str) -> str:
+    """A decision's kind from what schema 1 recorded (:meth:`Store._migrate_from_1`)."""
+    if mode == "mpc":
+        kind = DecisionKind.SUPPLY_OFF if reason.startswith("supply off") else DecisionKind.MPC
+        return kind.value
+    head = reason.split(":", 1)[0].strip().replace(" ", "_")
+    return next((k.value for k in FALLBACK_KINDS if head.startswith(k.value)),
+                DecisionKind.ERROR.value)
 
 
 @dataclass(frozen=True)
@@ -122,9 +142,37 @@ class Override:
     actor: str
 
 
+@dataclass(frozen=True)
+class AuditEvent:
+    """One override event: when (UTC epoch seconds), which room, what (``override set``,
+    ``override ended``, ``override expired``), why and until when (an override set; None
+    otherwise), and who (the client address, or ``expiry``)."""
+
+    time_s: float
+    room: str
+    event: str
+    reason: str | None
+    until_s: float | None
+    actor: str | None
+
+
+def _plan_json(plan: Plan) -> str:
+    """The plan as the store keeps it: a JSON object of its fields (sequences as arrays);
+    raises ValueError where a number is not finite."""
+    return json.dumps(asdict(plan), allow_nan=False)
+
+
+def _plan_from_json(text: str) -> Plan:
+    """A plan the store kept (:func:`_plan_json`); one recorded before a field existed gets
+    that field's default (``supply_mode`` before it was recorded: ``""``)."""
+    values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v
+                              for k, v in json.loads(text).items()}
+    return Plan(**values)
+
+
 def _decision(r: Sequence[Any]) -> DecisionRecord:
     return DecisionRecord(r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9],
-                          None if r[10] is None else json.loads(r[10]))
+                          None if r[10] is None else _plan_from_json(r[10]))
 
 
 def _nullable(x: float) -> float | None:
@@ -138,8 +186,6 @@ def _nan(x: float | None) -> float:
 class Store:
     """The SQLite store; thread-safe (one connection, one lock).
 
-    Parameters
-    ----------
     path : the database file (created with its folder if missing)
     max_page_count : SQLite's limit on the file's pages; tests simulate a full disk with it
     busy_timeout_s : how long a write waits for a lock held by another connection, s
@@ -156,6 +202,8 @@ class Store:
         self._pending: deque[tuple[str, GridRow | None, DecisionRecord | None]] = deque()
         #: cycles dropped from the pending queue because it was full
         self.dropped_cycles = 0
+        #: readings and decisions dropped because the database could not take their content
+        self.rejected_cycles = 0
         try:
             if str(path) != ":memory:":
                 self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -170,11 +218,33 @@ class Store:
             row = self._db.execute("SELECT value FROM meta WHERE key='schema'").fetchone()
             if row is None:
                 self._db.execute("INSERT INTO meta VALUES ('schema', ?)", (str(SCHEMA_VERSION),))
+            elif int(row[0]) == 1:
+                self._migrate_from_1()
             elif int(row[0]) != SCHEMA_VERSION:
                 raise StoreError(f"store {path}: schema version {row[0]}, this version reads "
                                  f"{SCHEMA_VERSION}")
         except (sqlite3.Error, OSError) as exc:
             raise StoreError(f"store {path}: {exc}") from None
+
+    def _migrate_from_1(self) -> None:
+        """Schema 1 to 2: the decisions get their kind column, filled in for the rows recorded
+        before it existed from their mode and the leading words of their reason (the only place
+        a reason is read: version 1 kept nothing else), in one transaction."""
+        db = self._db
+        db.execute("BEGIN IMMEDIATE")
+        try:
+            columns = {r[1] for r in db.execute("PRAGMA table_info(decisions)")}
+            if "kind" not in columns:
+                db.execute("ALTER TABLE decisions ADD COLUMN kind TEXT")
+            rows = db.execute("SELECT id, mode, reason FROM decisions WHERE kind IS NULL")
+            db.executemany("UPDATE decisions SET kind = ? WHERE id = ?",
+                           [(_kind_of_version_1(mode, reason), i) for i, mode, reason in rows])
+            db.execute("UPDATE meta SET value = ? WHERE key = 'schema'", (str(SCHEMA_VERSION),))
+            db.execute("COMMIT")
+        except BaseException:
+            db.execute("ROLLBACK")
+            raise
+        log.info("store %s: migrated from schema 1 to %d", self.path, SCHEMA_VERSION)
 
     def close(self) -> None:
         with self._lock:
@@ -199,63 +269,92 @@ class Store:
                         self._db.execute("ROLLBACK")
                     raise
                 self._db.execute("COMMIT")
+            except StoreError:
+                raise
             except sqlite3.Error as exc:
-                if self._db.in_transaction:
-                    try:
-                        self._db.execute("ROLLBACK")
-                    except sqlite3.Error:
-                        pass
+                self._rollback_quietly()
                 self._failed_at = time.monotonic()
                 self._failure = f"store {self.path}: {exc}"
                 raise StoreError(self._failure) from None
+            except Exception as exc:  # a value SQLite refused: the database itself is fine
+                self._rollback_quietly()
+                raise self._error(exc) from None
             self._failed_at = None
+
+    def _rollback_quietly(self) -> None:
+        if self._db.in_transaction:
+            try:
+                self._db.execute("ROLLBACK")
+            except sqlite3.Error:
+                pass
 
     def _query(self, sql: str, args: Sequence[Any] = ()) -> list[Any]:
         with self._lock:
             try:
                 return self._db.execute(sql, args).fetchall()
-            except sqlite3.Error as exc:
-                raise StoreError(f"store {self.path}: {exc}") from None
+            except _READ_FAILURES as exc:
+                raise self._error(exc) from None
+
+    def _error(self, exc: Exception) -> StoreError:
+        """A failure of a read, or a value the database refused, as one short line."""
+        return StoreError(f"store {self.path}: {type(exc).__name__}: {exc}"[:300])
 
     # -- a cycle ---------------------------------------------------------------------------
     def record_cycle(self, room: str, row: GridRow | None, decision: DecisionRecord | None) -> None:
         """The cycle's grid row and decision, in one transaction with any cycles still pending.
 
-        On StoreError the cycle stays pending (see the module docstring).
+        On StoreError the cycle stays pending; a pending reading or decision whose content the
+        database refuses is dropped alone and counted in :attr:`rejected_cycles`.
         """
         with self._lock:
             self._pending.append((room, row, decision))
             while len(self._pending) > MAX_PENDING_CYCLES:
                 self._pending.popleft()
                 self.dropped_cycles += 1
+            unrecordable = 0
             with self._transaction() as db:
                 for pending_room, pending_row, pending_decision in self._pending:
-                    self._insert_cycle(db, pending_room, pending_row, pending_decision)
+                    # the reading and the decision each in a savepoint of its own: a part the
+                    # database refuses is dropped alone
+                    for part in (pending_row, pending_decision):
+                        if part is None:
+                            continue
+                        db.execute("SAVEPOINT part")
+                        try:
+                            self._insert_part(db, pending_room, part)
+                        except _UNRECORDABLE as exc:
+                            db.execute("ROLLBACK TO part")
+                            unrecordable += 1
+                            log.error("store: dropped a %s of room %s at %s: %s: %s",
+                                      type(part).__name__, pending_room, part.time_s,
+                                      type(exc).__name__, str(exc)[:200])
+                        db.execute("RELEASE part")
             self._pending.clear()
+            self.rejected_cycles += unrecordable
 
     @property
     def pending_cycles(self) -> int:
         """Cycles waiting in memory for the database to accept them."""
         return len(self._pending)
 
-    def _insert_cycle(self, db: sqlite3.Connection, room: str, row: GridRow | None,
-                      decision: DecisionRecord | None) -> None:
-        if row is not None:
+    def _insert_part(self, db: sqlite3.Connection, room: str,
+                     part: GridRow | DecisionRecord) -> None:
+        if isinstance(part, GridRow):
             db.execute(
                 f"INSERT OR REPLACE INTO readings VALUES (?, ?, {', '.join('?' * 5)})",
-                (room, int(row.time_s), *(_nullable(v) for v in row.values())),
+                (room, int(part.time_s), *(_nullable(v) for v in part.values())),
             )
-        if decision is not None:
-            self._insert_decision(db, decision)
+        else:
+            self._insert_decision(db, part)
 
     @staticmethod
     def _insert_decision(db: sqlite3.Connection, d: DecisionRecord) -> None:
         db.execute(
             "INSERT INTO decisions (room, time_s, mode, reason, duty, seq, solver, status, "
-            "solve_time_ms, degraded, plan) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            "solve_time_ms, degraded, plan, kind) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
             (d.room, d.time_s, d.mode, d.reason, d.duty, d.seq, d.solver, d.status,
              d.solve_time_ms, d.degraded,
-             None if d.plan is None else json.dumps(d.plan, allow_nan=False)),
+             None if d.plan is None else _plan_json(d.plan), d.kind),
         )
 
     def readings(self, room: str, since_s: int, until_s: int) -> list[GridRow]:
@@ -269,14 +368,14 @@ class Store:
     def decisions(self, room: str, since_s: int, until_s: int,
                   limit: int = 10000) -> list[DecisionRecord]:
         rows = self._query(
-            "SELECT room, time_s, mode, reason, duty, seq, solver, status, solve_time_ms, "
+            "SELECT room, time_s, kind, reason, duty, seq, solver, status, solve_time_ms, "
             "degraded, plan FROM decisions WHERE room = ? AND time_s BETWEEN ? AND ? "
             "ORDER BY time_s, id LIMIT ?", (room, int(since_s), int(until_s), int(limit)))
         return [_decision(r) for r in rows]
 
     def last_decision(self, room: str) -> DecisionRecord | None:
         rows = self._query(
-            "SELECT room, time_s, mode, reason, duty, seq, solver, status, solve_time_ms, "
+            "SELECT room, time_s, kind, reason, duty, seq, solver, status, solve_time_ms, "
             "degraded, plan FROM decisions WHERE room = ? ORDER BY time_s DESC, id DESC LIMIT 1",
             (room,))
         if not rows:
@@ -287,19 +386,46 @@ class Store:
     def reserve_seq(self, room: str, block: int = SEQ_BLOCK, at_least: int = 0) -> tuple[int, int]:
         """A block [first, end) of sequence numbers no earlier or later call hands out, starting
         at ``at_least`` or later (numbers the controller knows were used elsewhere, e.g. the
-        device's retained command)."""
+        device's retained command). Raises StoreError where the block would reach
+        :data:`service.topics.SEQ_LIMIT`."""
         with self._transaction() as db:
-            row = db.execute("SELECT value FROM state WHERE room = ? AND key = 'seq_end'",
-                             (room,)).fetchone()
-            first = max(int(row[0]) if row else 0, at_least)
+            first = max(self._seq_end(db, room), int(at_least))
+            if first + block >= SEQ_LIMIT:
+                raise StoreError(f"store {self.path}: room {room}: seq {first} + {block} would "
+                                 f"reach the contract's limit 2**53")
             db.execute("INSERT OR REPLACE INTO state VALUES (?, 'seq_end', ?)",
                        (room, str(first + block)))
         return first, first + block
 
     def seq_end(self, room: str) -> int:
         """The end of the last block handed out (a read: it works while writes fail)."""
-        rows = self._query("SELECT value FROM state WHERE room = ? AND key = 'seq_end'", (room,))
-        return int(rows[0][0]) if rows else 0
+        with self._lock:
+            try:
+                return self._seq_end(self._db, room)
+            except _READ_FAILURES as exc:
+                raise self._error(exc) from None
+
+    def _seq_end(self, db: sqlite3.Connection, room: str) -> int:
+        """The stored block end; one that is not a number in [0, SEQ_LIMIT) (a store written by
+        an older version from a forged command) is replaced by a block above the room's
+        highest recorded seq, and logged."""
+        row = db.execute("SELECT value FROM state WHERE room = ? AND key = 'seq_end'",
+                         (room,)).fetchone()
+        if row is None:
+            return 0
+        try:
+            value = int(row[0])
+        except (TypeError, ValueError):
+            value = -1
+        if 0 <= value < SEQ_LIMIT:
+            return value
+        recorded = db.execute("SELECT MAX(seq) FROM decisions WHERE room = ? AND seq >= 0",
+                              (room,)).fetchone()[0]
+        value = (int(recorded) + 1 if recorded is not None else 0) + SEQ_BLOCK
+        log.error("store: room %s: the stored seq end %.40r is outside the contract's range; "
+                  "numbering goes on from %d, above the last recorded command", room, row[0],
+                  value)
+        return value
 
     # -- overrides and audit -----------------------------------------------------------------
     def set_override(self, override: Override, now_s: float) -> None:
@@ -324,15 +450,15 @@ class Store:
         rows = self._query("SELECT room, since_s, until_s, reason, actor FROM overrides")
         return {r[0]: Override(*r) for r in rows}
 
-    def audit(self, room: str | None = None, limit: int = 100) -> list[dict[str, Any]]:
+    def audit(self, room: str | None = None, limit: int = 100) -> list[AuditEvent]:
+        """The latest ``limit`` override events, of ``room`` or of every room, newest first."""
         sql = "SELECT time_s, room, event, reason, until_s, actor FROM audit"
         args: list[Any] = []
         if room is not None:
             sql += " WHERE room = ?"
             args.append(room)
         rows = self._query(sql + " ORDER BY id DESC LIMIT ?", [*args, int(limit)])
-        keys = ("time_s", "room", "event", "reason", "until_s", "actor")
-        return [dict(zip(keys, r, strict=True)) for r in rows]
+        return [AuditEvent(*r) for r in rows]
 
     # -- maintenance ---------------------------------------------------------------------------
     def prune(self, before_s: float) -> int:

@@ -1,42 +1,16 @@
-"""The MQTT contract: every topic name and payload schema of icnn-mpc, in one place.
+"""The MQTT contract in code: every topic name and payload schema of icnn-mpc, in one place.
 
-Topics, below ``<base>`` (default ``icnn-mpc/<site>/<room>``):
+Topics below ``<base>`` (default ``icnn-mpc/<site>/<room>``): ``sensor/<name>`` and
+``sensor/supply_mode`` (gateway -> controller), ``forecast/weather`` (weather source ->
+controller, retained), ``valve/command`` (controller -> gateway, QoS 1, retained, expiry
+:func:`command_expiry_s`) and ``controller/status`` (controller -> anyone, retained); the site's
+``icnn-mpc/<site>/controller/availability`` is the connection's last will. Timestamps are
+ISO 8601 with a UTC offset or ``Z``, in the time base of :mod:`service.clock`.
 
-============================== ============================ =====================================
-topic                          direction                    payload
-============================== ============================ =====================================
-``sensor/<name>``              gateway -> controller        :class:`SensorReading`, or a bare
-                                                            number (stamped on arrival)
-``forecast/weather``           weather source -> controller :class:`WeatherForecastPayload`,
-                                                            retained
-``valve/command``              controller -> gateway        :class:`ValveCommandPayload`, QoS 1,
-                                                            retained, message expiry two periods
-``controller/status``          controller -> anyone         :class:`ControllerStatusPayload`,
-                                                            retained; last will ``offline``
-``sensor/supply_mode``         gateway -> controller        :class:`SupplyModeReading`, optional,
-                                                            retained
-============================== ============================ =====================================
-
-Last will: MQTT gives one will per connection, and one controller process serves many rooms over
-one connection. Its will is therefore the site's availability topic
-(``icnn-mpc/<site>/controller/availability``, retained, ``online`` / ``offline``), and every
-room's status names it (``availability_topic``). A clean stop also writes ``offline`` to every
-room's status; a ``kill -9`` leaves the retained room status as it was, and the availability topic
-(and the expiry of the retained valve command) says that the controller is gone.
-
-Sensor names: ``room_temperature``, ``neighbor_temperature``, ``ambient_temperature`` (C),
-``solar_irradiance`` (W/m2, global horizontal), ``heat_energy`` (kWh metered over the last
-period, negative when cooling).
-
-Timestamps are ISO 8601 UTC with a ``Z`` (``2026-07-01T12:00:00Z``) in the simulated time base of
-the run (see :mod:`service.clock`). Forecast timestamps are interval ends, as in the measurement
-table: the value at ``ts[k]`` is the mean over the interval ending there.
-
-The ``parse_*`` functions validate (finite numbers, ranges, parseable timestamps, consistent
-lengths) and raise :class:`PayloadError` naming the topic and field; a receiver counts and logs
-rejections and carries on. Each error also carries a ``reason`` from the bounded set
-:data:`PAYLOAD_REASONS` (a metrics label), taken from the kind of the first problem found, never
-from the payload's text.
+The ``parse_*`` functions raise :class:`PayloadError` naming topic and field, with a ``reason``
+from :data:`PAYLOAD_REASONS` (the kind of the first problem, never the payload's text);
+:func:`route_topic` reads a topic back into its room's base, message kind and sensor name.
+``docs/mqtt-contract.md`` is the whole contract for a gateway's writer.
 """
 
 from __future__ import annotations
@@ -77,8 +51,11 @@ FORECAST_QOS = 1
 STATUS_QOS = 1
 #: the controller's last will on the status topic (a bare string, not JSON)
 STATUS_OFFLINE_PAYLOAD = b"offline"
-CommandMode = Literal["mpc", "fallback", "override", "thermostat", "test"]
+CommandMode = Literal["mpc", "thermostat"]
 COMMAND_MODES: tuple[str, ...] = get_args(CommandMode)
+#: every valve command's ``seq`` is below this: it survives a JSON number in any client (a
+#: double holds every integer up to 2**53) and a signed 64-bit column
+SEQ_LIMIT = 2**53
 
 
 #: why a payload was refused: the label values of the rejection counters
@@ -219,7 +196,7 @@ class ValveCommandPayload(_Payload):
     duty: Annotated[Number, Field(ge=0.0, le=1.0)]
     period_s: Annotated[int, Field(ge=60, le=86400, strict=True)]
     mode: CommandMode
-    seq: Annotated[int, Field(ge=0, strict=True)]
+    seq: Annotated[int, Field(ge=0, lt=SEQ_LIMIT, strict=True)]
     ts: Timestamp
     valid_until: Timestamp
 
@@ -248,6 +225,15 @@ class ControllerStatusPayload(BaseModel):
 
 #: The last levels of a room's valve command topic, after its base.
 VALVE_COMMAND_SUFFIX = "/valve/command"
+#: The last levels of a room's weather forecast topic, after its base.
+FORECAST_WEATHER_SUFFIX = "/forecast/weather"
+#: The level between a room's base and a sensor's name (``<base>/sensor/<name>``).
+SENSOR_LEVEL = "/sensor/"
+#: The name of the supply mode's topic below ``sensor/``: not a sensor of :data:`SENSOR_NAMES`.
+SUPPLY_MODE_NAME = "supply_mode"
+#: What a message on one of a room's topics carries: the ``kind`` label of the payload counters.
+TopicKind = Literal["sensor", "supply_mode", "forecast", "valve_command"]
+TOPIC_KINDS: tuple[str, ...] = get_args(TopicKind)
 
 
 @dataclass(frozen=True)
@@ -272,19 +258,19 @@ class Topics:
     def sensor(self, name: str) -> str:
         if name not in SENSOR_NAMES:
             raise DataError(f"unknown sensor {name!r}; expected one of {', '.join(SENSOR_NAMES)}")
-        return f"{self.base}/sensor/{name}"
+        return f"{self.base}{SENSOR_LEVEL}{name}"
 
     @property
     def sensor_wildcard(self) -> str:
-        return f"{self.base}/sensor/+"
+        return f"{self.base}{SENSOR_LEVEL}+"
 
     @property
     def supply_mode(self) -> str:
-        return f"{self.base}/sensor/supply_mode"
+        return f"{self.base}{SENSOR_LEVEL}{SUPPLY_MODE_NAME}"
 
     @property
     def forecast_weather(self) -> str:
-        return f"{self.base}/forecast/weather"
+        return self.base + FORECAST_WEATHER_SUFFIX
 
     @property
     def valve_command(self) -> str:
@@ -296,14 +282,46 @@ class Topics:
 
     def sensor_name(self, topic: str) -> str | None:
         """The sensor name of a ``<base>/sensor/<name>`` topic, or None."""
-        prefix = f"{self.base}/sensor/"
+        prefix = self.base + SENSOR_LEVEL
         if topic.startswith(prefix) and topic[len(prefix):] in SENSOR_NAMES:
             return topic[len(prefix):]
         return None
 
 
+@dataclass(frozen=True)
+class TopicRoute:
+    """Where a message on a room's topic goes: the room's ``base`` topic, the ``kind`` of
+    message, and for ``sensor`` and ``supply_mode`` the ``name`` below ``sensor/`` (for
+    ``sensor`` possibly a name the contract does not know: :func:`parse_sensor` refuses it as
+    ``unknown_sensor``); ``""`` for the other kinds."""
+
+    base: str
+    kind: TopicKind
+    name: str = ""
+
+
+def route_topic(topic: str) -> TopicRoute | None:
+    """Where a room's command or input ``topic`` goes (base, kind, sensor name); else None.
+
+    Tried in order: ``<base>/valve/command``, ``<base>/sensor/<name>`` (``<name>``: all after the
+    last ``/sensor/``; ``supply_mode`` is the supply mode's), ``<base>/forecast/weather``. Any base
+    is returned: whether it is a room's is the caller's question. The inverse of :class:`Topics`:
+    ``route_topic(Topics(b).sensor(n))`` is ``TopicRoute(b, "sensor", n)``.
+    """
+    if topic.endswith(VALVE_COMMAND_SUFFIX):
+        return TopicRoute(topic[: -len(VALVE_COMMAND_SUFFIX)], "valve_command")
+    if SENSOR_LEVEL in topic:
+        base, name = topic.rsplit(SENSOR_LEVEL, 1)
+        return TopicRoute(base, "supply_mode" if name == SUPPLY_MODE_NAME else "sensor", name)
+    if topic.endswith(FORECAST_WEATHER_SUFFIX):
+        return TopicRoute(topic[: -len(FORECAST_WEATHER_SUFFIX)], "forecast")
+    return None
+
+
 def command_expiry_s(period_s: float, speed: float = 1.0) -> int:
-    """MQTT 5 message expiry interval of a valve command: two periods, in wall-clock seconds."""
+    """MQTT 5 message expiry interval of a valve command renewed every ``period_s`` (the MPC's
+    every 20-minute cycle, the thermostat's every minute): two renewals, in wall-clock
+    seconds."""
     return max(1, math.ceil(2.0 * period_s / speed))
 
 

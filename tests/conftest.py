@@ -1,17 +1,94 @@
-"""Shared fixtures: a real mosquitto broker on a free local port."""
+"""Shared fixtures (a real mosquitto broker on a free local port, a trained model pair) and the
+rule that sorts the suite into two tiers.
+
+A test is ``slow`` when it starts a real process (broker, serve, sim-room, chromium, docker, a
+Python child), trains a model, or takes more than about a second of CPU on a two-core machine.
+At collection this file marks every test that uses a fixture of ``SLOW_FIXTURES`` (directly or
+through another fixture), carries a marker of ``SLOW_MARKERS``, or is named in ``SLOW_TESTS``;
+the rest of the slow tests carry ``@pytest.mark.slow`` in their own module. ``make check`` runs
+the fast tier (``-m "not slow"``), ``make test`` and CI everything.
+"""
 
 from __future__ import annotations
 
-import os
-import shutil
-import socket
-import subprocess
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+
+#: Fixtures that start a real process or train a model. A bare name is a fixture of this file;
+#: "test_x.py::name" is a module's own fixture of that name (names like ``site`` or ``models``
+#: mean other things elsewhere).
+SLOW_FIXTURES = frozenset({
+    "model_pair",  # trains a 20- and a 180-minute PICNN
+    "mosquitto_broker",  # a mosquitto process
+    "test_backtest.py::models",  # trains a pair
+    "test_broker_security.py::broker",  # a mosquitto with the site's ACL and TLS
+    "test_container.py::engine",  # docker
+    "test_dashboard.py::demo_models",  # trains the demo's pair in child processes
+    "test_demo.py::demo_out",  # the same
+    "test_experiment_horizon.py::season",  # trains the experiment's networks
+    "test_icnn.py::trained_mpc_networks",  # fits two PICNNs
+    "test_simroom.py::site_broker",  # a mosquitto with the site's ACL and TLS
+})
+
+#: Markers that mean a real process.
+SLOW_MARKERS = frozenset({"broker"})
+
+#: Slow tests of modules that do not mark them themselves: "test_x.py::function" is every case
+#: of the function, "test_x.py::function[id]" one case. tests/test_tiers.py checks that each
+#: still names a test function.
+SLOW_TESTS = frozenset({
+    # closed-loop days of the room
+    "test_backtest.py::test_the_oracle_plans_with_the_mpcs_margin",
+    "test_backtest.py::test_backtest_command_writes_kpi_and_figure",
+    "test_decision.py::test_the_safety_floor_holds_whatever_the_model_planned[cooling]",
+    "test_room.py::test_free_floating_payerne_june_stays_plausible",
+    "test_simdata.py::test_disturbances_change_the_data",
+    # Python children that import the packages
+    "test_layout.py::test_prediction_and_optimisation_do_not_import_torch",
+    "test_layout.py::test_models_never_import_the_service_layer",
+    "test_layout.py::test_the_live_room_device_does_not_import_the_data_generator",
+    "test_layout.py::test_the_import_graph_has_no_cycles",
+    "test_public_api.py::test_the_prediction_names_do_not_bring_torch",
+    "test_store.py::test_committed_cycles_survive_kill_9",
+    # long horizons, brute force and random plans against the solvers
+    "test_leak.py::test_exact_jacobian_is_non_negative[leak-72]",
+    "test_leak.py::test_exact_jacobian_is_non_negative[stable-72]",
+    "test_leak.py::test_exact_jacobian_is_non_negative[mass-72]",
+    "test_leak.py::test_linearisation_has_spectral_radius_below_one_at_random_states[armax]",
+    "test_leak.py::test_linearisation_has_spectral_radius_below_one_at_random_states[mass]",
+    "test_oracle.py::test_no_random_plan_beats_the_oracle",
+    "test_oracle.py::test_the_qp_optimum_is_the_brute_force_optimum",
+    # training
+    "test_multistep.py::test_the_stable_forms_learn_the_rc_room_over_six_hours[picnn-mass]",
+    "test_multistep.py::test_the_stable_forms_learn_the_rc_room_over_six_hours[picnn-stable]",
+    "test_training.py::test_amos_network_learns_a_linear_rc_room",
+    "test_training.py::test_cross_validate_shapes_its_result",
+    "test_training.py::test_cv_command_writes_json_and_plot",
+    "test_training.py::test_mpc_network_learns_a_linear_system_of_its_class",
+})
+
+
+def is_slow_by_rule(item: pytest.Item) -> bool:
+    """Whether ``item`` uses a fixture of ``SLOW_FIXTURES`` (in its closure), carries a marker
+    of ``SLOW_MARKERS`` or is named in ``SLOW_TESTS``."""
+    module = item.path.name
+    function = getattr(item, "originalname", item.name)
+    if {f"{module}::{item.name}", f"{module}::{function}"} & SLOW_TESTS:
+        return True
+    if any(item.get_closest_marker(name) is not None for name in SLOW_MARKERS):
+        return True
+    names = getattr(item, "fixturenames", ())
+    return any(name in SLOW_FIXTURES or f"{module}::{name}" in SLOW_FIXTURES for name in names)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark ``slow`` every test that :func:`is_slow_by_rule` finds."""
+    for item in items:
+        if item.get_closest_marker("slow") is None and is_slow_by_rule(item):
+            item.add_marker(pytest.mark.slow)
 
 
 @dataclass(frozen=True)
@@ -20,31 +97,10 @@ class Broker:
     port: int
 
 
-def _mosquitto_binary() -> str | None:
-    found = shutil.which("mosquitto")
-    if found:
-        return found
-    fallback = Path("/usr/sbin/mosquitto")
-    return str(fallback) if fallback.is_file() and os.access(fallback, os.X_OK) else None
-
-
-def _free_port(host: str) -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind((host, 0))
-        return int(sock.getsockname()[1])
-
-
-def _accepts(host: str, port: int) -> bool:
-    try:
-        with socket.create_connection((host, port), timeout=0.2):
-            return True
-    except OSError:
-        return False
-
-
 @pytest.fixture(scope="session")
 def model_pair(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
-    """A 20-minute and a 180-minute picnn-mpc for the whole session (trained once, ~15 s)."""
+    """A 20-minute and a 180-minute picnn-mpc trained once for the whole session: every test
+    that needs a trained pair shares it (and is slow)."""
     from service_harness import train_model_pair
 
     return train_model_pair(tmp_path_factory.mktemp("models"))
@@ -56,39 +112,16 @@ def mosquitto_broker(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Broke
 
     Tests share it, so each should use its own base topic.
     """
-    binary = _mosquitto_binary()
-    if binary is None:
-        pytest.skip("the mosquitto binary is not installed")
-    host = "127.0.0.1"
-    port = _free_port(host)
-    workdir = tmp_path_factory.mktemp("mosquitto")
-    config = workdir / "mosquitto.conf"
+    from local_broker import HOST, mosquitto_binary, running_mosquitto
+    from service_harness import free_port
+
+    mosquitto_binary()  # skips without it
+    port = free_port()
+    config = tmp_path_factory.mktemp("mosquitto") / "mosquitto.conf"
     config.write_text(
-        f"listener {port} {host}\nallow_anonymous true\npersistence false\n"
+        f"listener {port} {HOST}\nallow_anonymous true\npersistence false\n"
         "log_dest stderr\nlog_type error\nlog_type warning\n",
         encoding="utf-8",
     )
-    log_file = (workdir / "mosquitto.log").open("wb")
-    process = subprocess.Popen(
-        [binary, "-c", str(config)], stdout=log_file, stderr=subprocess.STDOUT, cwd=workdir
-    )
-    try:
-        deadline = time.monotonic() + 10.0
-        while not _accepts(host, port):
-            if process.poll() is not None:
-                log_file.flush()
-                output = (workdir / "mosquitto.log").read_text(errors="replace")
-                pytest.fail(f"mosquitto exited with {process.returncode}: {output}")
-            if time.monotonic() > deadline:
-                pytest.fail("mosquitto did not accept connections within 10 s")
-            time.sleep(0.05)
-        yield Broker(host, port)
-    finally:
-        if process.poll() is None:
-            process.terminate()
-            try:
-                process.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait(timeout=5)
-        log_file.close()
+    with running_mosquitto(config, [port]):
+        yield Broker(HOST, port)

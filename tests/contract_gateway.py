@@ -1,4 +1,4 @@
-"""A site gateway written from the MQTT contract of the design notes alone, for the tests.
+"""A site gateway written from the MQTT contract alone (docs/mqtt-contract.md), for the tests.
 
 It imports nothing of icnn-mpc (no models/, no service/): topics, payloads, PWM and the time base
 are written out again here from the contract, so a test that runs the controller against it shows

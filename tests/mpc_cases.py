@@ -42,6 +42,19 @@ def random_network(arch: str, variant: str, step_minutes: int, rng: np.random.Ge
     )
 
 
+def random_pair_files(directory: Path, seed: int = 0, variant: str = "mpc") -> list[Path]:
+    """A seeded random PICNN pair (20 and 180 minutes) saved as artifacts in ``directory``."""
+    from models.icnn.artifact import save
+
+    rng = np.random.default_rng(seed)
+    paths = []
+    for minutes in (20, 180):
+        path = directory / f"m{minutes}-{variant}.json"
+        save(path, random_network("picnn", variant, minutes, rng))
+        paths.append(path)
+    return paths
+
+
 def horizon(arch: str, rng: np.random.Generator, n20: int = 3, n180: int = 2) -> Horizon:
     segments = [(random_network(arch, "mpc", 20, rng), n20)]
     if n180:

@@ -8,17 +8,16 @@ What runs is what a site runs, made the way the broker container makes it:
 - ``deploy/mosquitto/mosquitto.conf`` is used with only its listener and file paths replaced
   (:func:`local_config`); the ACL file is the repository's own.
 
-The broker runs in the foreground as a child of the test and is stopped by its pid.
+The broker runs in the foreground as a child of the test and is stopped by its pid
+(local_broker.py).
 """
 
 from __future__ import annotations
 
 import os
 import shutil
-import socket
 import subprocess
 import threading
-import time
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -31,9 +30,11 @@ from paho.mqtt.enums import CallbackAPIVersion
 from paho.mqtt.properties import Properties
 from paho.mqtt.reasoncodes import ReasonCode
 
+from local_broker import HOST, mosquitto_binary, running_mosquitto
+from service_harness import free_port
+
 REPO = Path(__file__).resolve().parents[1]
 MOSQUITTO_DIR = REPO / "deploy" / "mosquitto"
-HOST = "127.0.0.1"
 
 
 @dataclass(frozen=True)
@@ -66,20 +67,6 @@ def _binary(name: str) -> str | None:
         if path.is_file() and os.access(path, os.X_OK):
             return str(path)
     return None
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind((HOST, 0))
-        return int(sock.getsockname()[1])
-
-
-def _accepts(port: int) -> bool:
-    try:
-        with socket.create_connection((HOST, port), timeout=0.2):
-            return True
-    except OSError:
-        return False
 
 
 def local_config(
@@ -157,8 +144,8 @@ def start_secure_broker(workdir: Path, *, with_tls: bool = False) -> Iterator[Se
     ``with_tls`` adds a TLS listener where openssl can make the certificates (``tls`` is None
     otherwise).
     """
-    mosquitto = _binary("mosquitto")
-    if mosquitto is None or _binary("mosquitto_passwd") is None:
+    mosquitto_binary()  # skips without it
+    if _binary("mosquitto_passwd") is None:
         pytest.skip("mosquitto (with mosquitto_passwd) is not installed")
     secrets_dir = workdir / "secrets"
     subprocess.run(["sh", str(REPO / "deploy" / "make-secrets.sh"), str(secrets_dir)],
@@ -178,28 +165,9 @@ def start_secure_broker(workdir: Path, *, with_tls: bool = False) -> Iterator[Se
     deployed = (MOSQUITTO_DIR / "mosquitto.conf").read_text(encoding="utf-8")
     config.write_text(local_config(deployed, port, password_file, tls_port=tls_port, tls=tls),
                       encoding="utf-8")
-    log_path = workdir / "mosquitto.log"
-    with log_path.open("wb") as log_file:
-        process = subprocess.Popen([mosquitto, "-c", str(config)], stdout=log_file,
-                                   stderr=subprocess.STDOUT, cwd=workdir)
-        try:
-            deadline = time.monotonic() + 10.0
-            while not (_accepts(port) and (tls_port is None or _accepts(tls_port))):
-                if process.poll() is not None:
-                    output = log_path.read_text(errors="replace")
-                    pytest.fail(f"mosquitto exited with {process.returncode}: {output}")
-                if time.monotonic() > deadline:
-                    pytest.fail("mosquitto did not accept connections within 10 s")
-                time.sleep(0.05)
-            yield SecureBroker(HOST, port, passwords, secrets_dir, tls_port, tls)
-        finally:
-            if process.poll() is None:
-                process.terminate()
-                try:
-                    process.wait(timeout=5)
-                except subprocess.TimeoutExpired:
-                    process.kill()
-                    process.wait(timeout=5)
+    ports = [port] if tls_port is None else [port, tls_port]
+    with running_mosquitto(config, ports):
+        yield SecureBroker(HOST, port, passwords, secrets_dir, tls_port, tls)
 
 
 def _path_with_sbin() -> str:

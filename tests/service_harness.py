@@ -1,16 +1,14 @@
 """Running the real service in tests: ``icnn-mpc serve`` and ``sim-room`` as processes on a shared
-time base, an MQTT recorder, a small trained model pair, a mosquitto that a test may stop and
-restart, a store seeded with history, and free ports on 127.0.0.1."""
+time base, stopped by their process ids, an MQTT recorder, a small trained model pair, a store
+seeded with history, and free ports on 127.0.0.1 (the demo's :func:`~service.cli.demo.free_port`).
+A broker of a test's own is in local_broker.py."""
 
 from __future__ import annotations
 
 import json
 import math
 import os
-import pwd
-import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -26,14 +24,11 @@ from paho.mqtt.enums import CallbackAPIVersion
 from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 
+from service.cli.demo import free_port as free_port
+from service.cli.demo import stop_process as stop_process
+
 REPO = Path(__file__).resolve().parents[1]
 TOKEN = "test-token-0123456789abcdef"
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 def wait_for(predicate: Callable[[], bool], timeout_s: float, what: str,
@@ -59,6 +54,18 @@ def train_model_pair(out: Path, days: int = 90, seed: int = 1) -> list[Path]:
                      "--step-minutes", str(minutes), "--out", str(path)]) == 0
         paths.append(path)
     return paths
+
+
+def demo_model_pair(out: Path) -> list[Path]:
+    """The demo's model pair in its cache ``out/models``, trained there (logs in ``out/logs``)
+    where it is missing or made by another recipe."""
+    from service.cli.demo import Children, cached_models, train_models
+
+    found = cached_models(out / "models")
+    if found is not None:
+        return found
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    return train_models(out / "models", Children(out / "logs"), threading.Event())
 
 
 def write_config(path: Path, *, broker_port: int, api_port: int, store: Path,
@@ -124,6 +131,7 @@ class Process:
 
     def __init__(self, argv: list[str], log: Path, env: dict[str, str] | None = None,
                  entry: list[str] | None = None) -> None:
+        self.name = argv[0]
         self.log_path = log
         self._log = log.open("ab")
         tests = str(Path(__file__).resolve().parent)
@@ -145,15 +153,10 @@ class Process:
         self._log.close()
 
     def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=10)
+        """SIGTERM, SIGKILL after 15 s; the exit status."""
+        code = stop_process(self.proc, 15.0, self.name)
         self._log.close()
-        return int(self.proc.returncode)
+        return code
 
 
 class Serve(Process):
@@ -207,6 +210,28 @@ def parse_metrics(text: str) -> dict[str, float]:
     return out
 
 
+
+class MemoryPublisher:
+    """A room controller's publisher without a broker: keeps every valve command it publishes
+    (``commands`` as JSON, ``seqs``) and the last one's bytes, as the broker would retain it."""
+
+    def __init__(self) -> None:
+        self.retained: bytes | None = None
+        self.commands: list[dict[str, Any]] = []
+
+    @property
+    def seqs(self) -> list[int]:
+        return [int(c["seq"]) for c in self.commands]
+
+    def publish_command(self, topics: object, payload: bytes, expiry_s: int) -> bool:
+        self.retained = payload
+        self.commands.append(json.loads(payload))
+        return True
+
+    def publish_status(self, topics: object, payload: bytes) -> None:
+        pass
+
+
 @dataclass
 class Recorder:
     """Subscribes to ``topics`` and keeps every message (topic, payload, wall time).
@@ -221,6 +246,8 @@ class Recorder:
     port: int
     topics: list[str]
     persistent: bool = False
+    username: str | None = None
+    password: str | None = None
     messages: list[tuple[str, bytes, float]] = field(default_factory=list)
     retained: list[tuple[str, bytes, float]] = field(default_factory=list)
 
@@ -229,6 +256,8 @@ class Recorder:
         self.client = mqtt.Client(callback_api_version=CallbackAPIVersion.VERSION2,
                                   client_id=f"recorder-{id(self)}", protocol=mqtt.MQTTv5)
         self.client.on_message = self._on_message
+        if self.username is not None:
+            self.client.username_pw_set(self.username, self.password)
         self.client.reconnect_delay_set(min_delay=1, max_delay=2)
         subscribed = threading.Event()
         self.client.on_connect = lambda c, *a: (
@@ -261,69 +290,6 @@ class Recorder:
     def close(self) -> None:
         self.client.disconnect()
         self.client.loop_stop()
-
-
-def mosquitto_binary() -> str:
-    found = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
-    if not os.access(found, os.X_OK):
-        import pytest
-
-        pytest.skip("the mosquitto binary is not installed")
-    return found
-
-
-class Mosquitto:
-    """A mosquitto of a test's own on 127.0.0.1:``port`` that can be stopped and started again
-    on the same port; with ``persistence`` it keeps sessions, queued and retained messages
-    across a restart (written on a clean stop).
-
-    Started as root, mosquitto drops to the user named by ``user`` (by default "mosquitto"),
-    which cannot write its persistence file into a test's private directory: the sessions were
-    then silently lost at every restart. ``user`` is therefore the user running the tests (a
-    non-root mosquitto ignores it), and :meth:`stop` checks that the file was written.
-    """
-
-    def __init__(self, workdir: Path, port: int | None = None, persistence: bool = True) -> None:
-        self.workdir = workdir
-        self.port = port or free_port()
-        self.persistence = persistence
-        self.config = workdir / "mosquitto.conf"
-        self.config.write_text(
-            f"listener {self.port} 127.0.0.1\nallow_anonymous true\n"
-            f"user {pwd.getpwuid(os.getuid()).pw_name}\n"
-            f"persistence {'true' if persistence else 'false'}\n"
-            f"persistence_location {workdir}/\nautosave_interval 0\n"
-            "max_queued_messages 100000\nlog_dest stderr\nlog_type error\n"
-            "log_type warning\n", encoding="utf-8")
-        self.proc: subprocess.Popen[bytes] | None = None
-        self.start()
-
-    def start(self) -> None:
-        log = (self.workdir / "mosquitto.log").open("ab")
-        self.proc = subprocess.Popen([mosquitto_binary(), "-c", str(self.config)], stdout=log,
-                                     stderr=subprocess.STDOUT, cwd=self.workdir)
-        log.close()
-
-        def accepts() -> bool:
-            assert self.proc is not None and self.proc.poll() is None, "mosquitto exited"
-            try:
-                with socket.create_connection(("127.0.0.1", self.port), timeout=0.2):
-                    return True
-            except OSError:
-                return False
-
-        wait_for(accepts, 10.0, f"mosquitto on port {self.port}")
-
-    def stop(self) -> None:
-        """A clean stop (SIGTERM: sessions and messages are written to the persistence file)."""
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            self.proc.wait(timeout=10)
-            if self.persistence:
-                assert (self.workdir / "mosquitto.db").is_file(), (
-                    "mosquitto wrote no persistence file: "
-                    + (self.workdir / "mosquitto.log").read_text(errors="replace")[-500:])
-        self.proc = None
 
 
 def seed_history(store: Path, room: str, end_s: float, hours: float = 25.0,

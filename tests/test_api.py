@@ -48,12 +48,13 @@ def test_health_ready_and_status(api: tuple[TestClient, Runtime]) -> None:
     assert ready.status_code == 503 and ready.json()["broker_connected"] is False
     room = client.get("/status").json()["rooms"]["r1"]
     assert room["mode"] == "thermostat" and room["model_loaded"] is False
+    assert room["kind"] is None  # no cycle yet
     assert room["signals"]["room_temperature"] == {"value": None, "age_s": None,
                                                    "max_age_s": 120.0, "fresh": False}
     assert room["topics"]["valve_command"] == "icnn-mpc/t/r1/valve/command"
     runtime.run_cycle(int(T0), T0)
     room = client.get("/status").json()["rooms"]["r1"]
-    assert room["reason"] == "no model loaded"
+    assert room["reason"] == "no model loaded" and room["kind"] == "no_model"
     assert room["last_command"]["mode"] == "thermostat"
 
 
@@ -107,11 +108,13 @@ def test_without_a_token_configured_changes_are_refused(tmp_path: Path) -> None:
 
 
 def test_repeated_failures_are_rate_limited(api: tuple[TestClient, Runtime]) -> None:
+    """Wrong tokens from an address get 429 after 5; the right one still passes from there."""
     client, _ = api
     codes = [client.delete("/rooms/r1/override", headers={"Authorization": "Bearer bad"})
              .status_code for _ in range(7)]
     assert codes[:5] == [401] * 5 and codes[5:] == [429, 429]
-    assert client.delete("/rooms/r1/override", headers=AUTH).status_code == 429
+    assert client.delete("/rooms/r1/override", headers=AUTH).status_code == 200
+    assert client.delete("/rooms/r1/override").status_code == 429
 
 
 def test_the_token_never_shows(api: tuple[TestClient, Runtime],
@@ -132,7 +135,7 @@ def test_history_ranges_are_checked(api: tuple[TestClient, Runtime]) -> None:
     runtime.run_cycle(int(T0), T0)
     h = client.get("/history", params={"room": "r1", "since": "2021-07-01T00:00:00Z",
                                        "until": "2021-07-02T00:00:00Z"}).json()
-    assert [d["mode"] for d in h["decisions"]] == ["thermostat"]
+    assert [(d["mode"], d["kind"]) for d in h["decisions"]] == [("thermostat", "no_model")]
     assert h["readings"][0]["ts"] == "2021-07-01T12:00:00Z"
     assert client.get("/history", params={"room": "x"}).status_code == 404
     bad = client.get("/history", params={"room": "r1", "since": "2021-07-03T00:00:00Z",
@@ -175,7 +178,9 @@ def test_refusals_match_the_documented_schemas(api: tuple[TestClient, Runtime]) 
     # the end of the datetime range is refused, not a 500 when it is shown
     far = client.put("/rooms/r1/override", json={"until": "9999-12-31T23:59:59-14:00"},
                      headers=AUTH)
-    assert far.status_code == 422 and "within" in far.json()["detail"][0]["msg"]
+    assert far.status_code == 422 and "between" in far.json()["detail"][0]["msg"]
+    year = client.put("/rooms/r1/override", json={"until": "2022-07-02T12:00:01Z"}, headers=AUTH)
+    assert year.status_code == 422 and "within 366 days" in year.json()["detail"][0]["msg"]
     body = client.put("/rooms/r1/override", content=b"\xff{", headers={
         **AUTH, "Content-Type": "application/json"})
     assert body.status_code in (400, 422)

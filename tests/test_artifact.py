@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from models.errors import ArtifactError
-from models.icnn import artifact
+from models.icnn import artifact, torch_factory
 from models.icnn import features as ft
 from models.icnn import torch_icnn as icnn
 from models.icnn.network import ICNN, random_icnn
@@ -63,7 +63,8 @@ def test_round_trip_predicts_bit_for_bit(tmp_path: Path, arch: str, variant: str
 
 def test_trained_torch_network_round_trips(tmp_path: Path) -> None:
     a = icnn.Architecture.paper("picnn", "mpc", 20)
-    model = icnn.build(a, input_mean=MEAN, input_std=STD, output_scale_k=0.1, seed=4).to_numpy()
+    module = torch_factory.build(a, input_mean=MEAN, input_std=STD, output_scale_k=0.1, seed=4)
+    model = module.to_numpy()
     loaded = artifact.load(artifact.save(tmp_path / "m.json", model))
     np.testing.assert_array_equal(loaded.icnn.predict(features()), model.predict(features()))
     stack0 = model.affine_stack(features(1)[0])
@@ -143,6 +144,17 @@ def test_refuses_non_finite_numbers(tmp_path: Path) -> None:
     assert "input_std: non-finite" in refused(
         tmp_path, json.dumps(doc).replace("Infinity", "1e999")
     )
+
+
+def test_refuses_absurd_magnitudes_and_unbounded_files(tmp_path: Path) -> None:
+    doc = document(tmp_path)
+    doc["scaling"]["input_std"][3] = 1e308
+    assert "input_std: an entry of magnitude 1e+308" in refused(tmp_path, json.dumps(doc))
+    doc = document(tmp_path)
+    doc["scaling"]["beta_k"] = -1e300
+    assert "must be finite and at most" in refused(tmp_path, json.dumps(doc))
+    with pytest.raises(ArtifactError, match="not a regular file"):
+        artifact.load("/dev/zero")
 
 
 def test_refuses_wrong_shapes_and_missing_keys(tmp_path: Path) -> None:

@@ -3,7 +3,7 @@
 Short runs of every controller check the closed-loop figures against an independent computation,
 that every command the gateway executed came out of RoomController, that the oracle is the bound
 (never worse in cost than the learned MPC's plan on the room's true dynamics, state by state),
-and that kpi.json carries the design notes' keys."""
+and that kpi.json carries the closed-loop figures' keys."""
 
 from __future__ import annotations
 
@@ -64,7 +64,7 @@ def _spec(controller: str, models: list[Path], **kw: Any) -> tuple[BacktestSpec,
 @pytest.fixture(scope="module")
 def runs(models: list[Path]) -> dict[str, BacktestRun]:
     out = {}
-    for controller in ("mpc", "thermostat", "oracle"):
+    for controller in ("mpc", "thermostat", "thermostat-fixed", "oracle"):
         spec, model = _spec(controller, models, warmup_days=1.5)
         out[controller] = run_backtest(spec, WeatherSource(None, 0), model)
     return out
@@ -122,7 +122,7 @@ def test_the_figures_match_an_independent_computation(runs: dict[str, BacktestRu
     assert kpi["cooling_energy_kwh"] > 0.5  # a summer day: the room was cooled
 
 
-def test_kpi_json_carries_the_design_notes_keys(runs: dict[str, BacktestRun],
+def test_kpi_json_carries_the_closed_loop_figures_keys(runs: dict[str, BacktestRun],
                                                 tmp_path: Path) -> None:
     assert KPI_KEYS == ("comfort_violation_kh", "max_violation_k", "cooling_energy_kwh",
                         "heating_energy_kwh", "solve_time_ms", "fallback_fraction")
@@ -181,6 +181,21 @@ def test_every_command_comes_out_of_the_room_controller(models: list[Path],
         assert {m for *_, m in published} == ({"mpc"} if controller == "mpc" else
                                               {"thermostat"})
         assert run.minutes.commanded.all()  # the gateway's own thermostat never had to act
+
+
+def test_the_fixed_setpoint_thermostat_is_the_gateway_alone_on_one_setpoint(
+        runs: dict[str, BacktestRun]) -> None:
+    """The typical site's baseline: no controller and no command; the gateway's thermostat
+    holds 22.5 C +- 0.25 K all day, inside every hour's band, and so cools more than the
+    band-following thermostat, which lets the room rise towards 25 C by day."""
+    fixed, band_following = runs["thermostat-fixed"], runs["thermostat"]
+    assert fixed.cycles == ()
+    assert not np.any(fixed.minutes.commanded)
+    room_c = np.asarray(fixed.minutes.room_c)
+    assert room_c.max() < 23.0 and room_c.min() > 22.0
+    kpi, base = closed_loop_figures(fixed), closed_loop_figures(band_following)
+    assert kpi["comfort_violation_kh"] == 0.0
+    assert kpi["cooling_energy_kwh"] > 1.2 * base["cooling_energy_kwh"] > 0.0
 
 
 def test_the_oracle_is_never_worse_than_the_learned_mpc(runs: dict[str, BacktestRun]) -> None:

@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from models.icnn.artifact import save
 from service.cli import main
@@ -13,6 +14,7 @@ from service.cli import main
 from mpc_cases import random_network, simulated_table
 
 
+@pytest.mark.slow  # simulates days, solves with every solver, draws the figure
 def test_bench_solver_writes_the_documented_figures(tmp_path: Path) -> None:
     data = tmp_path / "data.csv"
     simulated_table(data, "2021-07-01", 3, seed=4)
@@ -85,6 +87,7 @@ def test_bench_solver_refuses_unknown_solvers_and_missing_models(tmp_path: Path,
     assert "180" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # simulates days and runs COBYLA
 def test_bench_solver_refuses_non_mpc_models_for_the_exact_solvers(tmp_path: Path, capsys) -> None:
     data = tmp_path / "data.csv"
     simulated_table(data, "2021-07-01", 2, seed=5)

@@ -85,6 +85,14 @@ def test_secrets_come_from_the_environment_or_a_file(tmp_path: Path,
     (GOOD.replace("max_heat_kwh = 0.3", 'max_heat_kwh = 0.3\nsteps = "20:x"'),
      "steps: expected e.g. '20:3,180:2'"),
     ("site = [", "not valid TOML"),
+    (GOOD.replace("max_heat_kwh = 0.3", "max_heat_kwh = 0.3\ninput_weight = inf"),
+     "rooms.0.input_weight: Input should be a finite number"),
+    (GOOD.replace("max_heat_kwh = 0.3", "max_heat_kwh = 0.3\nslack_weight = nan"),
+     "rooms.0.slack_weight: Input should be a finite number"),
+    (GOOD.replace("max_heat_kwh = 0.3", "max_heat_kwh = 0.3\ninput_weight = 1e300"),
+     "rooms.0.input_weight: Input should be less than or equal to 1000000"),
+    (GOOD.replace("lower_c = 21.5", "lower_c = -inf"),
+     "rooms.0.comfort.lower_c: Input should be a finite number"),
 ])
 def test_a_wrong_setting_is_one_line_naming_it(tmp_path: Path, text: str, message: str) -> None:
     with pytest.raises(ConfigError) as info:
@@ -121,3 +129,42 @@ def test_the_deploy_example_is_a_valid_configuration() -> None:
     settings = load_settings(example)
     assert settings.rooms and settings.rooms[0].models == []
     assert settings.store.path == Path("/var/lib/icnn-mpc/store.sqlite")
+
+
+def test_the_deploy_example_documents_every_key() -> None:
+    """Every setting of the file (every field of every section, secrets aside) appears in
+    deploy/controller.example.toml, set or commented out, under its own section."""
+    import re
+
+    from pydantic import BaseModel
+
+    from service.config import Settings
+
+    text = (Path(__file__).resolve().parents[1] / "deploy" / "controller.example.toml"
+            ).read_text(encoding="utf-8")
+    sections: dict[str, str] = {}
+    current = ""
+    for line in text.splitlines():
+        header = re.match(r"^\[\[?([a-z.]+)\]\]?", line)
+        if header:
+            current = header.group(1)
+        sections[current] = sections.get(current, "") + line + "\n"
+
+    def keys(model: type[BaseModel], where: str) -> list[tuple[str, str]]:
+        out = []
+        for name, field in model.model_fields.items():
+            kind = field.annotation
+            if name.startswith(("api_token", "mqtt_password")):
+                continue
+            inner = [a for a in getattr(kind, "__args__", ()) if isinstance(a, type)]
+            nested = kind if isinstance(kind, type) and issubclass(kind, BaseModel) else next(
+                (a for a in inner if issubclass(a, BaseModel)), None)
+            if nested is not None:
+                out += keys(nested, f"{where}.{name}".lstrip("."))
+            else:
+                out.append((where, name))
+        return out
+
+    missing = [f"[{where}] {name}" for where, name in keys(Settings, "")
+               if not re.search(rf"^#? ?{name} =", sections.get(where, ""), re.M)]
+    assert not missing, missing

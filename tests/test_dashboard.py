@@ -11,7 +11,6 @@ import shutil
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 import zipfile
 from collections.abc import Iterator
@@ -30,7 +29,6 @@ from conftest import Broker
 from models.timebase import parse_utc
 from service.api.app import create_app
 from service.api.routes.dashboard import STATIC
-from service.cli.demo import Children, cached_models, train_models
 from service.clock import SimClock
 from service.config import ComfortSettings, RoomSettings, Settings, StoreSettings
 from service.controller import local_midnight_s
@@ -42,6 +40,7 @@ from service_harness import (
     Recorder,
     Serve,
     TimeBase,
+    demo_model_pair,
     free_port,
     wait_for,
     write_config,
@@ -210,13 +209,7 @@ def _chromium() -> tuple[str, str] | None:
 @pytest.fixture(scope="session")
 def demo_models(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
     """The demo's model pair, trained once per session (tests/test_demo.py shares the cache)."""
-    directory = tmp_path_factory.getbasetemp() / "demo" / "models"
-    found = cached_models(directory)
-    if found is not None:
-        return found
-    logs = directory.parent / "logs"
-    logs.mkdir(parents=True, exist_ok=True)
-    return train_models(directory, Children(logs), threading.Event())
+    return demo_model_pair(tmp_path_factory.getbasetemp() / "demo")
 
 
 class Page:
@@ -256,10 +249,11 @@ class Page:
         return int(self.attr(f"svg[data-chart={chart}] [data-series={series}]", "data-n") or 0)
 
     def severe_console(self) -> list[str]:
-        """Errors in the browser's console (script errors, refused loads), less the 401s of
-        the wrong token the test sends on purpose."""
+        """Errors in the browser's console (script errors, refused loads), less the 401 of the
+        wrong token and the 422 of the too long reason that the test sends on purpose."""
         return [e["message"] for e in self.driver.get_log("browser")
-                if e["level"] == "SEVERE" and "status of 401" not in e["message"]]
+                if e["level"] == "SEVERE" and "status of 401" not in e["message"]
+                and not ("/override" in e["message"] and "status of 422" in e["message"])]
 
     def quit(self) -> None:
         self.driver.quit()
@@ -313,9 +307,11 @@ def _check_live_page(page: Page, serve: Serve) -> None:
         ages.add(page.attr(age, "data-age-s"))
         clocks.add(page.attr("#clock", "data-now"))
     assert len(ages) >= 3 and len(clocks) >= 3, (ages, clocks)
-    wait_for(lambda: page.text("[data-room=umar] [data-field=mode]") == "mpc", 40,
+    # the MPC's own reason beside it (between cycles its safety floor may hand the room to
+    # the thermostat, "floor: ..."; the page shows that as it comes)
+    wait_for(lambda: page.text("[data-room=umar] [data-field=mode]") == "mpc"
+             and page.text("[data-room=umar] [data-field=reason]").startswith("mpc:"), 40,
              "the page to show the MPC in charge", every_s=0.2)
-    assert page.text("[data-room=umar] [data-field=reason]").startswith("mpc:")
     wait_for(lambda: page.count("temperature", "predicted") >= 6, 10, "the plan on the plot")
     assert d.execute_script("return window.__loadedOnce;") == "yes"
     # the plot has data: the history since the start, the band, the plan and the inputs
@@ -337,6 +333,13 @@ def _command_after(recorder: Recorder, sim_s: float, mode: str) -> bool:
                for c in recorder.commands())
 
 
+def _mpc_on_page(page: Page, room: str) -> bool:
+    """The page shows the MPC deciding: its mode, or its safety floor's reason (between cycles
+    the floor hands the room to the thermostat while it is out of the band)."""
+    reason = page.text(f"{room} [data-field=reason]")
+    return page.text(f"{room} [data-field=mode]") == "mpc" or reason.startswith("floor:")
+
+
 def _check_override_round_trip(page: Page, serve: Serve, recorder: Recorder,
                                clock: TimeBase) -> None:
     d = page.driver
@@ -355,6 +358,13 @@ def _check_override_round_trip(page: Page, serve: Serve, recorder: Recorder,
     page.css("#token-use").click()
     assert TOKEN not in d.page_source
     reason = page.css(f"{room} .override-reason")
+    # a reason the API refuses (over 200 characters, past the field's own limit): its problem
+    # in words, nothing set
+    d.execute_script("arguments[0].value = arguments[1];", reason, "x" * 201)
+    page.css(f"{room} .override-set").click()
+    wait_for(lambda: "body.reason:" in page.text(f"{room} .override-msg"), 5, "the 422 shown")
+    assert "object Object" not in page.text(f"{room} .override-msg")
+    assert serve.status("umar")["override"] is None
     reason.clear()
     reason.send_keys("window cleaning")
     Select(page.css(f"{room} .override-hours")).select_by_value("24")
@@ -374,6 +384,6 @@ def _check_override_round_trip(page: Page, serve: Serve, recorder: Recorder,
     ended_s = clock.now_s()
     page.css(f"{room} .override-end").click()
     wait_for(lambda: _command_after(recorder, ended_s, "mpc"), 15, "an MPC command after the end")
-    wait_for(lambda: page.text(f"{room} [data-field=mode]") == "mpc", 5, "mpc on the page")
+    wait_for(lambda: _mpc_on_page(page, room), 10, "the MPC on the page")
     assert serve.status("umar")["override"] is None
     assert "No override" in page.text(f"{room} [data-field=override]")

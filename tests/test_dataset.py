@@ -75,6 +75,17 @@ def test_short_temperature_gap_is_filled_and_heat_gap_is_missing(tmp_path: Path)
     assert s.filled["heat_energy"] == 0
 
 
+def test_irradiance_gaps_are_filled_inside_the_grid_and_left_at_its_ends(tmp_path: Path) -> None:
+    text = table_text(20, 10)
+    for line in (2, 5, 11):  # the first, an inner and the last row lose their irradiance
+        text = replace_cell(text, line, 4, "")
+    data = dataset.load_base_grid(write(tmp_path, text))
+    solar = data.grid.solar_irradiance_w_m2  # interval j holds row j + 1
+    assert np.isnan(solar[0]) and np.isnan(solar[9])
+    assert solar[3] == pytest.approx(0.5 * (solar[2] + solar[4]))
+    assert data.summary.filled["solar_irradiance"] == 1
+
+
 def test_long_gap_gives_missing_temperatures(tmp_path: Path) -> None:
     lines = table_text(10, 40).splitlines()
     del lines[7:20]  # 130 minutes lost
@@ -136,44 +147,36 @@ def test_missing_column_is_named(tmp_path: Path) -> None:
     assert "'heat_energy'" in msg and "line 1" in msg
 
 
-def test_unparseable_timestamp_names_column_and_line(tmp_path: Path) -> None:
-    msg = bad(tmp_path, replace_cell(table_text(20, 5), 4, 0, "01/06/2025 01:00"))
-    assert "line 4" in msg and "'timestamp'" in msg and "01/06/2025 01:00" in msg
+@pytest.mark.parametrize(
+    ("line", "column", "value", "expected"),
+    [
+        pytest.param(4, 0, "01/06/2025 01:00", ("'timestamp'", "01/06/2025 01:00"),
+                     id="unparseable timestamp"),
+        pytest.param(5, 0, stamp(T0 + 1200), ("'timestamp'", "earlier"),
+                     id="decreasing timestamp"),
+        pytest.param(4, 0, stamp(T0 + 2 * 1200), ("'timestamp'", "duplicates"),
+                     id="duplicated timestamp"),
+        pytest.param(4, 0, stamp(T0 + 2 * 1200 + 30), ("'timestamp'", "at least 60 s"),
+                     id="rows closer than a minute"),
+        pytest.param(3, 2, "warm", ("'neighbor_temperature'", "'warm'"), id="non-numeric cell"),
+        pytest.param(6, 1, "295.15", ("'room_temperature'", "Kelvin"), id="Kelvin temperature"),
+        pytest.param(2, 5, "-150", ("'heat_energy'", "Wh instead of kWh"), id="heat in Wh"),
+        pytest.param(3, 4, "2500", ("'solar_irradiance'",), id="implausible irradiance"),
+    ],
+)
+def test_a_bad_cell_is_refused_naming_its_line_and_column(
+    tmp_path: Path, line: int, column: int, value: str, expected: tuple[str, ...]
+) -> None:
+    msg = bad(tmp_path, replace_cell(table_text(20, 5), line, column, value))
+    assert f"line {line}" in msg
+    for text in expected:
+        assert text in msg
 
 
-def test_decreasing_timestamp_names_the_line(tmp_path: Path) -> None:
-    msg = bad(tmp_path, replace_cell(table_text(20, 5), 5, 0, stamp(T0 + 1200)))
-    assert "line 5" in msg and "'timestamp'" in msg and "earlier" in msg
-
-
-def test_duplicated_timestamp_names_the_line(tmp_path: Path) -> None:
-    msg = bad(tmp_path, replace_cell(table_text(20, 5), 4, 0, stamp(T0 + 2 * 1200)))
-    assert "line 4" in msg and "'timestamp'" in msg and "duplicates" in msg
-
-
-def test_rows_closer_than_a_minute_are_refused(tmp_path: Path) -> None:
-    msg = bad(tmp_path, replace_cell(table_text(20, 5), 4, 0, stamp(T0 + 2 * 1200 + 30)))
-    assert "line 4" in msg and "'timestamp'" in msg and "at least 60 s" in msg
-
-
-def test_non_numeric_cell_names_column_and_line(tmp_path: Path) -> None:
-    msg = bad(tmp_path, replace_cell(table_text(20, 5), 3, 2, "warm"))
-    assert "line 3" in msg and "'neighbor_temperature'" in msg and "'warm'" in msg
-
-
-def test_kelvin_temperature_is_refused(tmp_path: Path) -> None:
-    msg = bad(tmp_path, replace_cell(table_text(20, 5), 6, 1, "295.15"))
-    assert "line 6" in msg and "'room_temperature'" in msg and "Kelvin" in msg
-
-
-def test_heat_in_wh_is_refused(tmp_path: Path) -> None:
-    msg = bad(tmp_path, replace_cell(table_text(20, 5), 2, 5, "-150"))
-    assert "line 2" in msg and "'heat_energy'" in msg and "Wh instead of kWh" in msg
-
-
-def test_implausible_irradiance_is_refused(tmp_path: Path) -> None:
-    msg = bad(tmp_path, replace_cell(table_text(20, 5), 3, 4, "2500"))
-    assert "line 3" in msg and "'solar_irradiance'" in msg
+@pytest.mark.parametrize("column", [0, 2], ids=["timestamp", "number"])
+def test_a_huge_bad_cell_is_quoted_cut_short(tmp_path: Path, column: int) -> None:
+    msg = bad(tmp_path, replace_cell(table_text(20, 5), 3, column, "9" * 4000 + "x"))
+    assert "line 3" in msg and "(4001 characters)" in msg and len(msg) < 300, msg[:400]
 
 
 def test_short_row_names_the_missing_column(tmp_path: Path) -> None:

@@ -109,12 +109,17 @@ def test_the_first_move_of_the_optimal_plan_becomes_the_duty(hz: Horizon) -> Non
     assert decision.reason == f"mpc: {direct.status.value}"
 
 
-def test_in_heating_the_duty_follows_positive_heat(hz: Horizon) -> None:
-    rng = np.random.default_rng(2)
-    grid = _grid(120, rng)
+def _free_floating(hz: Horizon) -> tuple[GridHistory, WeatherForecast, np.ndarray]:
+    """A history and forecast, and the room's rollout there without heat (free-floating), C."""
+    grid = _grid(120, np.random.default_rng(2))
     history, forecast = _history_and_forecast(grid, 40, hz.forecast_periods)
     window = rollout_window(history, forecast, history.end_s, hz)
-    free = MPCProblem.build(hz, window, SETTINGS.comfort, SETTINGS.mpc).rollout(np.zeros(5))
+    problem = MPCProblem.build(hz, window, SETTINGS.comfort, SETTINGS.mpc)
+    return history, forecast, problem.rollout(np.zeros(hz.n_steps))
+
+
+def test_in_heating_the_duty_follows_positive_heat(hz: Horizon) -> None:
+    history, forecast, free = _free_floating(hz)
     # a lower bound just above the free-floating room: some heat is needed, and enough exists
     lower = float(free.max()) + 0.02
     cold = ComfortBand(lower_c=lower, upper_day_c=lower + 5.0, upper_night_c=lower + 5.0)
@@ -127,11 +132,7 @@ def test_in_heating_the_duty_follows_positive_heat(hz: Horizon) -> None:
 
 
 def test_a_planning_margin_heats_where_the_band_alone_needs_none(hz: Horizon) -> None:
-    rng = np.random.default_rng(2)
-    grid = _grid(120, rng)
-    history, forecast = _history_and_forecast(grid, 40, hz.forecast_periods)
-    window = rollout_window(history, forecast, history.end_s, hz)
-    free = MPCProblem.build(hz, window, SETTINGS.comfort, SETTINGS.mpc).rollout(np.zeros(5))
+    history, forecast, free = _free_floating(hz)
     lower = float(free.min()) - 0.05  # the free-floating room meets this band by 0.05 K
     upper = float(free.max()) + 20.0  # far above what full heat reaches
     band = ComfortBand(lower_c=lower, upper_day_c=upper, upper_night_c=upper)
@@ -202,6 +203,19 @@ def test_short_history_warms_up_and_short_gaps_are_filled(hz: Horizon) -> None:
     assert d.mode == "thermostat" and d.reason == f"warming up: 2.0 h of {need / 3:.1f} h history"
 
 
+def test_a_gap_at_t0_is_not_filled_however_short(hz: Horizon) -> None:
+    rng = np.random.default_rng(6)
+    history, forecast = _history_and_forecast(_grid(120, rng), 40, hz.forecast_periods)
+    room = history.room_temperature_c.copy()
+    room[-1] = np.nan  # nothing after it to interpolate towards: the history ends unknown
+    latest_missing = GridHistory(history.end_s, room, history.neighbor_temperature_c,
+                                 history.ambient_temperature_c, history.solar_irradiance_w_m2)
+    d = decide(_snapshot(latest_missing, forecast, room_temperature_c=24.0), RoomModel(hz),
+               SETTINGS, Thermostat())
+    assert d.mode == "thermostat"
+    assert d.reason == f"warming up: 0.0 h of {hz.history_periods / 3:.1f} h history"
+
+
 def test_a_forecast_short_of_the_horizon_runs_the_mpc_on_persistence(hz: Horizon) -> None:
     rng = np.random.default_rng(7)
     grid = _grid(200, rng)
@@ -239,3 +253,74 @@ def test_a_decision_never_carries_a_duty_outside_0_1() -> None:
     for duty in (math.nan, math.inf, -0.1, 1.1):
         with pytest.raises(ValueError, match="duty"):
             Decision("mpc", duty, "x")
+
+
+@pytest.mark.parametrize("supply", ["cooling", "heating"])
+def test_the_safety_floor_holds_whatever_the_model_planned(hz: Horizon, supply: str) -> None:
+    """A model that is wrong on the room (here: a plan of any first move, from a stand-in
+    solver) cannot keep the valve shut with the room outside the band on the side the supply
+    acts on, nor open on the other side. Inside the band the MPC's duty stands. Across room
+    temperatures and planned duties: the duty is at least the thermostat's where the room is
+    out on the acting side, 0 where out on the other side, the plan's first move otherwise."""
+    from models.control.decision import DecisionKind, safety_floor
+
+    band = ComfortBand()
+    rng = np.random.default_rng(11)
+    history, forecast = _history_and_forecast(_grid(120, rng), 40, hz.forecast_periods)
+    lower, upper = (float(b[0]) for b in band.bounds(np.array([history.end_s])))
+    sign = -1.0 if supply == "cooling" else 1.0
+    settings = DecisionSettings(band, replace_mode(SETTINGS.mpc, supply), floor_band=band)
+    acted = 0
+    for duty_planned in (0.0, 0.3, 1.0):
+        def planned(problem: MPCProblem, solver: str, duty: float = duty_planned) -> MPCSolution:
+            good = solve(problem, solver)
+            u = good.u_kwh.copy()
+            u[0] = sign * duty * problem.settings.max_heat_kwh
+            return MPCSolution(good.solver, good.status, u, good.room_temperature_c,
+                               good.slack_k, good.cost, 0.0)
+
+        for room_c in np.linspace(lower - 2.0, upper + 2.0, 17):
+            thermostat = Thermostat(band)
+            snapshot = _snapshot(history, forecast, room_temperature_c=float(room_c),
+                                 supply_mode=supply)
+            d = decide(snapshot, RoomModel(hz), settings, thermostat, planned)
+            acting_out = room_c > upper if supply == "cooling" else room_c < lower
+            other_out = room_c < lower if supply == "cooling" else room_c > upper
+            would = Thermostat(band).step(float(room_c), history.end_s, supply_mode=supply)
+            assert d.mode == "mpc"
+            if acting_out:
+                assert d.duty >= would == 1.0
+            elif other_out:
+                assert d.duty == 0.0
+            else:
+                assert d.duty == pytest.approx(duty_planned) and d.kind is DecisionKind.MPC
+            if d.kind is DecisionKind.FLOOR:
+                acted += 1
+                assert d.reason.startswith("floor: ") and d.duty != pytest.approx(duty_planned)
+            # the thermostat's own state is not stepped by the floor's look at it
+            assert thermostat.step(float(room_c), history.end_s, supply_mode=supply) == would
+    assert acted > 0
+    # the floor holds for the cycle only: a planned shut valve with the room back inside the
+    # band, however close to the edge it just was, stands
+    inside = upper - 0.01 if supply == "cooling" else lower + 0.01
+
+    def shut(problem: MPCProblem, solver: str) -> MPCSolution:
+        good = solve(problem, solver)
+        return MPCSolution(good.solver, good.status, np.zeros_like(good.u_kwh),
+                           good.room_temperature_c, good.slack_k, good.cost, 0.0)
+
+    d = decide(_snapshot(history, forecast, room_temperature_c=inside, supply_mode=supply),
+               RoomModel(hz), settings, Thermostat(band), shut)
+    assert d.kind is DecisionKind.MPC and d.duty == 0.0
+    # off: the plan's duty stands whatever the room
+    d = decide(_snapshot(history, forecast, room_temperature_c=upper + 2.0, supply_mode="cooling"),
+               RoomModel(hz), DecisionSettings(band, SETTINGS.mpc), Thermostat(band))
+    assert d.kind is DecisionKind.MPC
+    assert safety_floor(0.4, _snapshot(history, forecast, room_temperature_c=math.nan),
+                        band) == (0.4, None)
+
+
+def replace_mode(settings: MPCSettings, mode: str) -> MPCSettings:
+    from dataclasses import replace
+
+    return replace(settings, mode=mode)  # type: ignore[arg-type]

@@ -17,12 +17,15 @@ import urllib.request
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
+from local_broker import have_mosquitto
+from secure_broker import Session
 from service.cli import main
-from service.cli.demo import BASE, RECIPE, Children, cached_models, train_models
-from service_harness import REPO, Recorder, free_port, wait_for
+from service.cli.demo import BASE, RECIPE, accepts, cached_models
+from service_harness import REPO, Recorder, demo_model_pair, free_port, wait_for
 
 SPEED = 2400.0  # the 8-hour warm-up in 12 s
 
@@ -31,9 +34,7 @@ SPEED = 2400.0  # the 8-hour warm-up in 12 s
 def demo_out(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The demo's output directory with its model cache (shared with tests/test_dashboard.py)."""
     out = tmp_path_factory.getbasetemp() / "demo"
-    if cached_models(out / "models") is None:
-        (out / "logs").mkdir(parents=True, exist_ok=True)
-        train_models(out / "models", Children(out / "logs"), threading.Event())
+    demo_model_pair(out)
     return out
 
 
@@ -118,14 +119,6 @@ def _alive(pid: int, cmdline: str) -> bool:
     return now.decode(errors="replace") == cmdline
 
 
-def _accepts(port: int) -> bool:
-    try:
-        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-            return True
-    except OSError:
-        return False
-
-
 @pytest.fixture
 def ports() -> Iterator[tuple[int, int]]:
     api = free_port()
@@ -135,14 +128,33 @@ def ports() -> Iterator[tuple[int, int]]:
     yield api, mqtt
 
 
-@pytest.mark.slow
-@pytest.mark.skipif(shutil.which("mosquitto") is None and not Path("/usr/sbin/mosquitto").exists(),
-                    reason="the mosquitto binary is not installed")
-def test_the_demo_reaches_the_mpc_and_ctrl_c_leaves_nothing(
-        demo_out: Path, ports: tuple[int, int]) -> None:
+@pytest.fixture
+def demo(demo_out: Path, ports: tuple[int, int]) -> Iterator[Demo]:
+    """The demo at :data:`SPEED` on the free ``ports`` (API, broker), started; the test stops
+    it with the signal it tests (SIGTERM here should it not have)."""
     api_port, mqtt_port = ports
-    demo = Demo(["demo", "--speed", f"{SPEED:g}", "--out", str(demo_out), "--api-port",
-                 str(api_port), "--mqtt-port", str(mqtt_port)])
+    started = Demo(["demo", "--speed", f"{SPEED:g}", "--out", str(demo_out), "--api-port",
+                    str(api_port), "--mqtt-port", str(mqtt_port)])
+    yield started
+    if started.proc.poll() is None:
+        started.stop(signal.SIGTERM)
+
+
+def _children_once_up(demo: Demo) -> dict[int, str]:
+    """The demo's processes once it has printed the API token (all of them started)."""
+    demo.line("API token", 60)
+    return _descendants(demo.proc.pid)
+
+
+needs_mosquitto = pytest.mark.skipif(not have_mosquitto(),
+                                     reason="the mosquitto binary is not installed")
+
+
+@pytest.mark.slow
+@needs_mosquitto
+def test_the_demo_reaches_the_mpc_and_ctrl_c_leaves_nothing(
+        demo: Demo, ports: tuple[int, int]) -> None:
+    api_port, mqtt_port = ports
     recorder: Recorder | None = None
     children: dict[int, str] = {}
     conf = ""
@@ -151,7 +163,14 @@ def test_the_demo_reaches_the_mpc_and_ctrl_c_leaves_nothing(
         assert demo.line("dashboard", 60) == f"dashboard  http://127.0.0.1:{api_port}/"
         token = demo.line("API token", 5).split()[2]
         assert re.fullmatch(r"[0-9a-f]{32}", token)
-        recorder = Recorder("127.0.0.1", mqtt_port, [f"{BASE}/valve/command"])
+        # the broker takes no anonymous client; the read-only viewer's password is in a file
+        broker_line = demo.line("broker", 5)
+        viewer_file = Path(broker_line.rsplit(" ", 1)[1])
+        assert viewer_file.stat().st_mode & 0o077 == 0
+        anonymous = Session(SimpleNamespace(host="127.0.0.1", port=mqtt_port), None)
+        assert anonymous.connect().is_failure
+        recorder = Recorder("127.0.0.1", mqtt_port, [f"{BASE}/valve/command"],
+                            username="viewer", password=viewer_file.read_text().strip())
         wait_for(lambda: any(c["mode"] == "mpc" for c in recorder.commands()), 60,
                  "the first MPC command on the broker")
         first = next(c for c in recorder.commands() if c["mode"] == "mpc")
@@ -177,21 +196,16 @@ def test_the_demo_reaches_the_mpc_and_ctrl_c_leaves_nothing(
         rc = demo.stop(signal.SIGINT)
     assert rc == 0, demo.output()[-3000:]
     assert [p for p, cmd in children.items() if _alive(p, cmd)] == []
-    assert not _accepts(api_port) and not _accepts(mqtt_port)
+    assert not accepts(api_port) and not accepts(mqtt_port)
     assert not Path(conf).parent.exists()  # the temporary configuration is gone
     assert "stopped serve" in demo.output()
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(shutil.which("mosquitto") is None and not Path("/usr/sbin/mosquitto").exists(),
-                    reason="the mosquitto binary is not installed")
-def test_sigterm_stops_the_demo_as_well(demo_out: Path, ports: tuple[int, int]) -> None:
-    api_port, mqtt_port = ports
-    demo = Demo(["demo", "--speed", f"{SPEED:g}", "--out", str(demo_out), "--api-port",
-                 str(api_port), "--mqtt-port", str(mqtt_port)])
+@needs_mosquitto
+def test_sigterm_stops_the_demo_as_well(demo: Demo) -> None:
     try:
-        demo.line("API token", 60)
-        children = _descendants(demo.proc.pid)
+        children = _children_once_up(demo)
         assert len(children) == 3, children
     finally:
         rc = demo.stop(signal.SIGTERM)
@@ -227,15 +241,10 @@ def test_bad_arguments_end_in_one_line(capsys: pytest.CaptureFixture[str],
 
 @pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
-@pytest.mark.skipif(shutil.which("mosquitto") is None and not Path("/usr/sbin/mosquitto").exists(),
-                    reason="the mosquitto binary is not installed")
-def test_a_killed_demo_takes_its_children_along(demo_out: Path, ports: tuple[int, int]) -> None:
-    api_port, mqtt_port = ports
-    demo = Demo(["demo", "--speed", f"{SPEED:g}", "--out", str(demo_out), "--api-port",
-                 str(api_port), "--mqtt-port", str(mqtt_port)])
+@needs_mosquitto
+def test_a_killed_demo_takes_its_children_along(demo: Demo) -> None:
     try:
-        demo.line("API token", 60)
-        children = _descendants(demo.proc.pid)
+        children = _children_once_up(demo)
         conf = next(cmd for cmd in children.values() if "mosquitto" in cmd).split()[-1]
     finally:
         demo.stop(signal.SIGKILL)  # no handler runs: the kernel ends the children

@@ -84,6 +84,7 @@ def test_regressions_without_the_shortcut_the_search_proves_the_same(name: str) 
 
 
 # -- trivial optima ---------------------------------------------------------------------------
+@pytest.mark.slow  # four seeds of a five-step problem per case
 @pytest.mark.parametrize(
     ("settings", "fractions"),
     [
@@ -149,6 +150,7 @@ class LyingBackend:
         return replace(r, status=SolveStatus.OPTIMAL, x=x, y=1.5 * r.y + 0.1)
 
 
+@pytest.mark.slow  # three seeds, every exact backend
 def test_a_backend_status_is_not_a_proof() -> None:
     for seed in range(3):
         problem = random_problem(seed, COOLING, upper_fraction=0.5, lower_fraction=None)
@@ -169,6 +171,7 @@ def test_a_backend_status_is_not_a_proof() -> None:
 
 
 # -- never worse ----------------------------------------------------------------------------------
+@pytest.mark.slow  # COBYLA on many problems
 @pytest.mark.parametrize("settings", [COOLING, HEATING])
 def test_never_worse_than_no_heat_full_heat_or_the_baseline(settings) -> None:
     u_min, u_max = settings.input_bounds_kwh

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from models.timebase import parse_utc
-from service.backtest import experiment
+from service.backtest import catalogue, experiment
 
 from reference_weather import PAYERNE, reference_file
 
@@ -24,18 +24,18 @@ DAY = "2016-06-23"
 def season(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Path], float]:
     """The one-model controllers' networks, trained as the experiment trains them."""
     root = tmp_path_factory.mktemp("experiment-models")
-    recipe = experiment.TrainingRecipe("cooling", "2021-06-01", 30, seed=4, epochs=3)
+    recipe = catalogue.TrainingRecipe("cooling", "2021-06-01", 30, seed=4, epochs=3)
     needed = experiment.networks_for(["picnn-mass-7h", "armax-7h"])
     assert needed == ["picnn-mass-20", "armax-20"]
     return experiment.train_season(recipe, root, lambda _: None, needed)
 
 
 def _task(controller: str, season: tuple[dict[str, Path], float], out: Path,
-          days: int = 1) -> experiment.RunTask:
+          days: int = 1) -> catalogue.RunTask:
     paths, capacity = season
-    mpc = experiment.MPC_CONTROLLERS.get(controller)
+    mpc = catalogue.MPC_CONTROLLERS.get(controller)
     models = () if mpc is None else tuple(str(paths[n]) for n in mpc.networks)
-    return experiment.RunTask(
+    return catalogue.RunTask(
         "payerne-hot", "perfect", controller, str(reference_file(PAYERNE)), parse_utc(DAY),
         days, models, capacity, 0, 2.0, str(out / controller),
         steps=None if mpc is None else mpc.steps)

@@ -22,19 +22,11 @@ from pathlib import Path
 
 import pytest
 
-from contract_gateway import ContractGateway
+from live_site import live_site
+from local_broker import Mosquitto
 from models.timebase import parse_utc
 from service.store import Store
-from service_harness import (
-    Mosquitto,
-    Recorder,
-    Serve,
-    TimeBase,
-    free_port,
-    seed_history,
-    wait_for,
-    write_config,
-)
+from service_harness import wait_for
 
 pytestmark = pytest.mark.slow  # a real serve or many generated files: 10-60 s
 
@@ -44,22 +36,12 @@ PERIOD_S = 1200
 
 
 def test_a_broker_outage_loses_and_doubles_nothing(model_pair: list[Path], tmp_path: Path) -> None:
-    broker = Mosquitto(tmp_path)
-    clock = TimeBase.now("2021-07-05T10:08:00Z", SPEED)
-    store = tmp_path / "store.sqlite"
-    seed_history(store, "r", clock.start_s, ambient_c=ContractGateway.ambient_c,
-                 solar_w_m2=ContractGateway.solar_w_m2)
-    api_port = free_port()
-    config = write_config(
-        tmp_path / "controller.toml", broker_port=broker.port, api_port=api_port, store=store,
-        site="outage", sections={"mqtt": {"reconnect_min_s": 1.0, "reconnect_max_s": 2.0}},
-        rooms=[{"name": "r", "base": BASE, "models": [str(p) for p in model_pair],
-                "max_heat_kwh": 0.25, "sensor_interval_s": 60}])
-    recorder = Recorder("127.0.0.1", broker.port, [f"{BASE}/valve/command"], persistent=True)
-    gateway = ContractGateway("127.0.0.1", broker.port, BASE, clock.start_s, SPEED,
-                              clock.anchor_wall_s).start()
-    serve = Serve(config, clock, api_port, tmp_path / "serve.log")
-    try:
+    with Mosquitto(tmp_path) as broker, live_site(
+            broker, tmp_path, name="outage", start="2021-07-05T10:08:00Z", speed=SPEED,
+            models=model_pair, bases={"r": BASE}, persistent=True) as site:
+        clock, recorder, store = site.clock, site.recorder, site.store
+        serve = site.serve(site.config(
+            sections={"mqtt": {"reconnect_min_s": 1.0, "reconnect_max_s": 2.0}}))
         serve.wait_healthy()
         wait_for(lambda: any(c["mode"] == "mpc" for c in recorder.commands()), 40,
                  "the first MPC command")
@@ -79,11 +61,7 @@ def test_a_broker_outage_loses_and_doubles_nothing(model_pair: list[Path], tmp_p
                         if k.startswith("icnn_mpc_commands_published_total"))
         wait_for(lambda: len({c["seq"] for c in recorder.commands()}) >= published, 10,
                  "every published command at the subscriber")
-    finally:
-        code = serve.stop()
-        gateway.stop()
-        recorder.close()
-        broker.stop()
+    code = serve.stop()  # stopped at the site's end: its exit status
     assert code == 0, serve.output()[-2000:]
     log = serve.output()
     print(f"outage {stopped_at - t_outage:+.0f} s .. {restarted_at - t_outage:+.0f} s around the "

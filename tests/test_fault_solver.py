@@ -13,6 +13,7 @@ import pytest
 
 from conftest import Broker
 from contract_gateway import ContractGateway
+from live_site import live_site
 from models.control.mpc import MPCProblem, MPCSolution
 from models.control.solvers import SOLVERS
 from models.timebase import BASE_PERIOD_S
@@ -22,15 +23,7 @@ from service.controller import MAX_ABANDONED_SOLVES, SOLVE_GRACE_S
 from service.runtime import Runtime
 from service.store import Store
 from service.topics import Topics, forecast_payload, sensor_payload
-from service_harness import (
-    Recorder,
-    Serve,
-    TimeBase,
-    free_port,
-    seed_history,
-    wait_for,
-    write_config,
-)
+from service_harness import seed_history, wait_for
 
 pytestmark = pytest.mark.slow  # a real serve or many generated files: 10-60 s
 
@@ -41,26 +34,14 @@ LIMIT_S = 1.0
 
 def test_a_hanging_or_raising_solver_in_serve(mosquitto_broker: Broker, model_pair: list[Path],
                                               tmp_path: Path) -> None:
-    clock = TimeBase.now("2021-07-05T10:10:00Z", SPEED)
-    store = tmp_path / "store.sqlite"
-    seed_history(store, "r", clock.start_s, ambient_c=ContractGateway.ambient_c,
-                 solar_w_m2=ContractGateway.solar_w_m2)
     faults = tmp_path / "faults.txt"
     faults.write_text("ok hang ok raise ok")
-    api_port = free_port()
-    config = write_config(
-        tmp_path / "controller.toml", broker_port=mosquitto_broker.port, api_port=api_port,
-        store=store, site="solverfault",
-        rooms=[{"name": "r", "base": BASE, "models": [str(p) for p in model_pair],
-                "max_heat_kwh": 0.25, "sensor_interval_s": 60, "solver": "fault",
-                "solve_time_limit_s": LIMIT_S}])
-    recorder = Recorder(mosquitto_broker.host, mosquitto_broker.port, [f"{BASE}/valve/command"])
-    gateway = ContractGateway(mosquitto_broker.host, mosquitto_broker.port, BASE, clock.start_s,
-                              SPEED, clock.anchor_wall_s).start()
-    serve = Serve(config, clock, api_port, tmp_path / "serve.log",
-                  env={"ICNN_MPC_TEST_FAULTS": str(faults)},
-                  entry=[str(Path(__file__).parent / "serve_with_fault_solver.py")])
-    try:
+    with live_site(mosquitto_broker, tmp_path, name="solverfault", start="2021-07-05T10:10:00Z",
+                   speed=SPEED, models=model_pair, bases={"r": BASE}) as site:
+        clock, recorder, store = site.clock, site.recorder, site.store
+        serve = site.serve(site.config(room={"solver": "fault", "solve_time_limit_s": LIMIT_S}),
+                           env={"ICNN_MPC_TEST_FAULTS": str(faults)},
+                           entry=[str(Path(__file__).parent / "serve_with_fault_solver.py")])
         serve.wait_healthy()
 
         def decisions() -> list[Any]:
@@ -83,10 +64,7 @@ def test_a_hanging_or_raising_solver_in_serve(mosquitto_broker: Broker, model_pa
         wait_for(lambda: len(solved_cycles()) >= 6, 8 * BASE_PERIOD_S / SPEED + 10,
                  "six cycles")
         metrics = serve.metrics()
-    finally:
-        assert serve.stop() == 0, serve.output()[-2000:]
-        gateway.stop()
-        recorder.close()
+    assert serve.stop() == 0, serve.output()[-2000:]
     cycles = solved_cycles()[:6]
     reasons = [d.reason for d in cycles]
     limit = LIMIT_S + SOLVE_GRACE_S

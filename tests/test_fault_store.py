@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import sqlite3
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import paho.mqtt.client as mqtt
@@ -15,19 +14,11 @@ import paho.mqtt.publish as publish
 import pytest
 
 from conftest import Broker
-from contract_gateway import ContractGateway
+from live_site import LiveSite, live_site
 from models.timebase import parse_utc
 from service.store import Store
 from service.topics import valve_command_payload
-from service_harness import (
-    Recorder,
-    Serve,
-    TimeBase,
-    free_port,
-    seed_history,
-    wait_for,
-    write_config,
-)
+from service_harness import Serve, wait_for
 
 pytestmark = pytest.mark.slow  # a real serve or many generated files: 10-60 s
 
@@ -37,31 +28,12 @@ PERIOD_WALL_S = PERIOD_S / SPEED
 BASE = "icnn-mpc/storefault/r"
 
 
-@dataclass
-class Site:
-    broker: Broker
-    clock: TimeBase
-    store: Path
-    tmp: Path
-    models: list[Path]
-    recorder: Recorder
-    api_port: int
-
-    def serve(self, log: str, **store: object) -> Serve:
-        config = write_config(
-            self.tmp / f"{log}.toml", broker_port=self.broker.port, api_port=self.api_port,
-            store=self.store, site="storefault",
-            # half a second of waiting for a lock keeps a cycle well inside a 2 s period
-            sections={"store": {"busy_timeout_s": 0.5, **store}},
-            rooms=[{"name": "r", "base": BASE, "models": [str(p) for p in self.models],
-                    "max_heat_kwh": 0.25, "sensor_interval_s": 60}])
-        serve = Serve(config, self.clock, self.api_port, self.tmp / f"{log}.log")
-        serve.wait_healthy()
-        return serve
-
-    def mpc_commands_after(self, sim_s: float) -> list[dict[str, object]]:
-        return [c for c in self.recorder.commands()
-                if c["mode"] == "mpc" and parse_utc(str(c["ts"])) > sim_s]
+def _serve(site: LiveSite, log: str, **store: object) -> Serve:
+    # half a second of waiting for a lock keeps a cycle well inside a 2 s period
+    config = site.config(log, sections={"store": {"busy_timeout_s": 0.5, **store}})
+    serve = site.serve(config, log)
+    serve.wait_healthy()
+    return serve
 
 
 def _decisions(path: Path) -> list[int]:
@@ -72,23 +44,14 @@ def _decisions(path: Path) -> list[int]:
 
 
 @pytest.fixture
-def site(mosquitto_broker: Broker, model_pair: list[Path], tmp_path: Path) -> Iterator[Site]:
-    clock = TimeBase.now("2021-07-05T10:00:00Z", SPEED)
-    store = tmp_path / "store.sqlite"
-    seed_history(store, "r", clock.start_s, ambient_c=ContractGateway.ambient_c,
-                 solar_w_m2=ContractGateway.solar_w_m2)
-    recorder = Recorder(mosquitto_broker.host, mosquitto_broker.port, [f"{BASE}/valve/command"])
-    gateway = ContractGateway(mosquitto_broker.host, mosquitto_broker.port, BASE, clock.start_s,
-                              SPEED, clock.anchor_wall_s).start()
-    try:
-        yield Site(mosquitto_broker, clock, store, tmp_path, model_pair, recorder, free_port())
-    finally:
-        gateway.stop()
-        recorder.close()
+def site(mosquitto_broker: Broker, model_pair: list[Path], tmp_path: Path) -> Iterator[LiveSite]:
+    with live_site(mosquitto_broker, tmp_path, name="storefault", start="2021-07-05T10:00:00Z",
+                   speed=SPEED, models=model_pair, bases={"r": BASE}) as s:
+        yield s
 
 
-def test_a_locked_then_full_store_never_stops_a_command(site: Site) -> None:
-    serve = site.serve("serve-1")
+def test_a_locked_then_full_store_never_stops_a_command(site: LiveSite) -> None:
+    serve = _serve(site, "serve-1")
     try:
         wait_for(lambda: len(_decisions(site.store)) >= 2, 6 * PERIOD_WALL_S + 10,
                  "two recorded cycles")
@@ -134,7 +97,7 @@ def test_a_locked_then_full_store_never_stops_a_command(site: Site) -> None:
                    now, now + 120), qos=1, retain=True, hostname=site.broker.host,
                    port=site.broker.port, protocol=mqtt.MQTTv5)  # fmt: skip
     restarted_at = site.clock.now_s()
-    serve = site.serve("serve-2", max_page_count=pages)
+    serve = _serve(site, "serve-2", max_page_count=pages)
     try:
         wait_for(lambda: "database or disk is full" in str(serve.status("r")["store_error"]),
                  20 * PERIOD_WALL_S, "the disk to be full")

@@ -231,6 +231,7 @@ def test_rollout_equals_the_affine_expressions_evaluated() -> None:
     np.testing.assert_allclose(result.delta_k, delta, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.slow  # 1000 rollouts of a week
 def test_long_rollouts_need_memory_linear_in_the_steps() -> None:
     """1000 rollouts of 504 steps (a week of 20 minutes): once 41.7 GiB, now a few MB."""
     import tracemalloc

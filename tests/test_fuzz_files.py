@@ -1,13 +1,20 @@
-"""Bad files to the commands, property-based: generated measurement tables (``train``), weather
-files (``simulate-data --weather``), model artifacts (``bench-solver --model``) and
-configuration files (``serve --config``, up to the point where it would start serving) —
-truncated, huge, wrong types, NaN and infinities, wrong units, shuffled or duplicated rows,
-missing or unknown keys. Each command either does its work (exit 0) or says what is wrong in one
-line and exits with status 2; no exception ever escapes it.
+"""Bad files, property-based: generated measurement tables, weather files, model artifacts and
+configuration files (truncated, huge, wrong types, NaN and infinities, wrong units, shuffled or
+duplicated rows, missing or unknown keys).
 
-The commands run in this process (``service.cli.main``) so that thousands of files take
-seconds; ``test_startup_errors.py`` runs ``serve`` as a process on the worst of them. Files that
-are not UTF-8 have tests of their own, marked where a module still lets the decoding error out.
+The readers (``models.icnn.dataset``, ``models.weather.files``, ``models.icnn.artifact``) take
+many of them each: a reader either returns what its contract promises (a regular grid of
+plausible values, a loadable model that saves to the same document) or raises its error class
+with one line that names the file; nothing else escapes. The commands that read them (``train``
+up to the fit, ``simulate-data --weather``, ``bench-solver --model``, ``serve --config`` up to
+the point where it would start serving) either do their work (exit 0) or say what is wrong in
+one line and exit with status 2. The commands run in this process (``service.cli.main``);
+``test_startup_errors.py`` runs ``serve`` as a process on the worst of them. The readers' tests
+are fast; the commands' are slow (each file is simulated, solved, trained on or served), except
+for the files that are not UTF-8 or have a huge field, which the readers refuse at once.
+
+The good files are the tiny table and trained pair of ``tests/data``, made by
+``make-tiny-pair.sh``; a slow test checks that the script still makes them.
 """
 
 from __future__ import annotations
@@ -16,20 +23,38 @@ import contextlib
 import io
 import json
 import math
-from collections.abc import Iterator
+import os
+import subprocess
+import sys
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from models.errors import ArtifactError, ConfigError, DataError
+from models.icnn import artifact, dataset
+from models.timebase import BASE_PERIOD_S
+from models.weather.files import read_weather
 from service.cli import main
 
-pytestmark = pytest.mark.slow  # a real serve or many generated files: 10-60 s
+T = TypeVar("T")
 
-FAST = settings(max_examples=40, deadline=None, database=None, derandomize=True,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+DATA = Path(__file__).resolve().parent / "data"
+TINY_TABLE = DATA / "tiny-table.csv"
+TINY_PAIR = [DATA / "tiny-picnn-mpc-20.json", DATA / "tiny-picnn-mpc-180.json"]
+MAKE_TINY_PAIR = DATA / "make-tiny-pair.sh"
+
+_UNHEALTHY = [HealthCheck.too_slow, HealthCheck.data_too_large]
+#: a reader takes milliseconds a file
+READERS = settings(max_examples=100, deadline=None, database=None, derandomize=True,
+                   suppress_health_check=_UNHEALTHY)
+#: a command that goes on to work on what it read (simulate, solve, train, build a runtime)
+COMMANDS = settings(max_examples=40, deadline=None, database=None, derandomize=True,
+                    suppress_health_check=_UNHEALTHY)
 NOT_UTF8 = (b"\xff\xfe\x00\x01", b"caf\xe9", b"\xc3\x28", b"\xed\xa0\x80")
 HUGE_FIELD_BYTES = 200_000
 
@@ -43,13 +68,28 @@ def run(argv: list[str]) -> tuple[int, str]:
 
 
 def assert_one_line_or_success(code: int, stderr: str, command: str) -> None:
+    """Exit 0, or exit 2 with one error line of under 2000 characters (an offending value is
+    quoted cut short, whatever its length)."""
     assert code in (0, 2), (code, stderr[-2000:])
     assert "Traceback" not in stderr
     if code == 2:
         errors = [line for line in stderr.splitlines() if line.startswith(f"icnn-mpc {command}:")]
         assert len(errors) == 1 and errors[0].startswith(f"icnn-mpc {command}: error: "), \
             stderr[-2000:]
-        assert len(errors[0]) < 2000
+        assert len(errors[0]) < 2000, errors[0][:2000]
+
+
+def read_or_refused(read: Callable[[], T], errors: tuple[type[Exception], ...],
+                    path: Path) -> T | None:
+    """What ``read()`` returns, or None where it raised one of ``errors`` with one line that
+    names ``path``; any other exception fails the test."""
+    try:
+        return read()
+    except errors as exc:
+        message = str(exc)
+        assert message and "\n" not in message, message[:2000]
+        assert str(path) in message, message[:2000]
+        return None
 
 
 # -- generic mutations of a text file ----------------------------------------------------------
@@ -119,15 +159,68 @@ def mutated_csv(draw: st.DrawFn, base: str) -> str:
     return "\n".join([header, *rows]) + "\n"
 
 
-# -- measurement tables to train -----------------------------------------------------------------
+# -- measurement tables: the reader, and train --------------------------------------------------
 
 @pytest.fixture(scope="module")
-def table(tmp_path_factory: pytest.TempPathFactory) -> str:
-    path = tmp_path_factory.mktemp("table") / "data.csv"
-    code, err = run(["simulate-data", "--out", str(path), "--start", "2021-05-01", "--days", "3",
-                     "--seed", "2", "--mode", "cooling"])
-    assert code == 0, err
-    return path.read_text(encoding="utf-8")
+def table() -> str:
+    """Three simulated summer days at 20-minute rows (``tests/data/tiny-table.csv``)."""
+    return TINY_TABLE.read_text(encoding="utf-8")
+
+
+@pytest.fixture(scope="module")
+def scratch(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("scratch")
+
+
+def assert_plausible_grid(data: dataset.GridData) -> None:
+    """An accepted table: a regular 20-minute grid of finite or missing (NaN) values inside the
+    plausibility limits, as many points as its summary says."""
+    grid = data.grid
+    assert len(grid) == data.summary.grid_points >= 1
+    assert grid.start_s % BASE_PERIOD_S == 0
+    limits = {
+        "room_temperature_c": dataset.TEMPERATURE_RANGE_C,
+        "neighbor_temperature_c": dataset.TEMPERATURE_RANGE_C,
+        "ambient_temperature_c": dataset.TEMPERATURE_RANGE_C,
+        "solar_irradiance_w_m2": dataset.IRRADIANCE_RANGE_W_M2,
+    }
+    heat_kwh = dataset.MAX_HEAT_RATE_KWH_PER_H * BASE_PERIOD_S / 3600.0 * (1 + 1e-9)
+    limits["heat_energy_kwh"] = (-heat_kwh, heat_kwh)
+    for name, (lo, hi) in limits.items():
+        values = getattr(grid, name)
+        known = values[~np.isnan(values)]
+        assert np.all((known >= lo) & (known <= hi)), (name, known.min(), known.max())
+
+
+def _read_table(path: Path) -> dataset.GridData | None:
+    return read_or_refused(lambda: dataset.load_base_grid(path), (DataError,), path)
+
+
+def test_the_base_table_is_good(table: str, tmp_path: Path) -> None:
+    path = tmp_path / "table.csv"
+    path.write_text(table, encoding="utf-8")
+    data = _read_table(path)
+    assert data is not None and len(data.grid) == 3 * 72 + 1
+    assert_plausible_grid(data)
+
+
+@READERS
+@given(data=st.data())
+def test_the_table_reader_on_generated_tables(table: str, scratch: Path,
+                                              data: st.DataObject) -> None:
+    path = scratch / "table.csv"
+    path.write_text(data.draw(mutated_csv(table)), encoding="utf-8")
+    read = _read_table(path)
+    if read is not None:
+        assert_plausible_grid(read)
+
+
+class Fitting(Exception):
+    """Raised in place of the fit: the command accepted the table and went on to train."""
+
+
+def _no_fit(*args: object, **kwargs: object) -> None:
+    raise Fitting
 
 
 def _train(path: Path, tmp: Path) -> tuple[int, str]:
@@ -136,15 +229,31 @@ def _train(path: Path, tmp: Path) -> tuple[int, str]:
                 "--out", str(tmp / "m.json")])
 
 
-@pytest.fixture(scope="module")
-def scratch(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return tmp_path_factory.mktemp("scratch")
+def _train_until_the_fit(path: Path, tmp: Path) -> tuple[int, str]:
+    """``_train`` with the fit left out: exit 0 where the command reached it."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr("models.icnn.forms.train_model", _no_fit)
+        try:
+            return _train(path, tmp)
+        except Fitting:
+            return 0, ""
 
 
-@FAST
+@pytest.mark.slow  # the command on top of the reader: seconds for all the files
+@settings(READERS, max_examples=150)
 @given(data=st.data())
-def test_train_on_generated_measurement_tables(table: str, scratch: Path,
-                                               data: st.DataObject) -> None:
+def test_train_until_the_fit_on_generated_tables(table: str, scratch: Path,
+                                                 data: st.DataObject) -> None:
+    path = scratch / "table.csv"
+    path.write_text(data.draw(mutated_csv(table)), encoding="utf-8")
+    assert_one_line_or_success(*_train_until_the_fit(path, scratch), "train")
+
+
+@pytest.mark.slow  # trains a model a file
+@settings(COMMANDS, max_examples=10)
+@given(data=st.data())
+def test_train_to_the_end_on_generated_tables(table: str, scratch: Path,
+                                              data: st.DataObject) -> None:
     path = scratch / "table.csv"
     path.write_text(data.draw(mutated_csv(table)), encoding="utf-8")
     assert_one_line_or_success(*_train(path, scratch), "train")
@@ -164,7 +273,7 @@ def test_train_on_a_table_with_a_huge_field(table: str, tmp_path: Path) -> None:
     assert_one_line_or_success(*_train(path, tmp_path), "train")
 
 
-# -- weather files to simulate-data --------------------------------------------------------------
+# -- weather files: the reader, and simulate-data ------------------------------------------------
 
 @pytest.fixture(scope="module")
 def weather() -> str:
@@ -179,6 +288,17 @@ def weather() -> str:
     return "\n".join(lines) + "\n"
 
 
+def _read_weather(path: Path) -> None:
+    """The reader's contract on ``path``: a regular series of finite values whose irradiance is
+    not negative, or a one-line DataError naming the file."""
+    series = read_or_refused(lambda: read_weather(path), (DataError, ConfigError), path)
+    if series is not None:
+        assert series.step_s > 0 and np.all(np.diff(series.time_s) == series.step_s)
+        assert np.all(np.isfinite(series.ambient_temperature_c))
+        assert np.all(np.isfinite(series.solar_irradiance_w_m2))
+        assert np.all(series.solar_irradiance_w_m2 >= 0.0)
+
+
 def _simulate(path: Path, tmp: Path) -> tuple[int, str]:
     return run(["simulate-data", "--weather", str(path), "--start", "2021-05-01T06:00:00Z",
                 "--days", "1", "--out", str(tmp / "sim.csv")])
@@ -187,10 +307,21 @@ def _simulate(path: Path, tmp: Path) -> tuple[int, str]:
 def test_the_base_weather_file_is_good(weather: str, tmp_path: Path) -> None:
     path = tmp_path / "w.csv"
     path.write_text(weather, encoding="utf-8")
+    assert len(read_weather(path)) == 72
     assert _simulate(path, tmp_path)[0] == 0
 
 
-@FAST
+@READERS
+@given(data=st.data())
+def test_the_weather_reader_on_generated_files(weather: str, scratch: Path,
+                                               data: st.DataObject) -> None:
+    path = scratch / "weather.csv"
+    path.write_text(data.draw(mutated_csv(weather)), encoding="utf-8")
+    _read_weather(path)
+
+
+@pytest.mark.slow  # simulates a day a file
+@COMMANDS
 @given(data=st.data())
 def test_simulate_data_on_generated_weather_files(weather: str, scratch: Path,
                                                   data: st.DataObject) -> None:
@@ -267,8 +398,35 @@ def mutated_artifact(draw: st.DrawFn, text: str) -> str:
 
 
 @pytest.fixture(scope="module")
-def model_20(model_pair: list[Path]) -> str:
-    return model_pair[0].read_text(encoding="utf-8")
+def model_20() -> str:
+    """A trained 20-minute picnn-mpc (``tests/data/tiny-picnn-mpc-20.json``)."""
+    return TINY_PAIR[0].read_text(encoding="utf-8")
+
+
+def _load(path: Path) -> None:
+    """The reader's contract on ``path``: a model whose document loads back to itself (bit for
+    bit), or a one-line ArtifactError naming the file."""
+    loaded = read_or_refused(lambda: artifact.load(path), (ArtifactError,), path)
+    if loaded is not None:
+        document = artifact.to_document(loaded.icnn, loaded.metadata)
+        again, metadata = artifact.from_document(json.loads(json.dumps(document)))
+        assert artifact.to_document(again, metadata) == document
+
+
+def test_the_base_artifact_is_good(model_20: str, tmp_path: Path) -> None:
+    path = tmp_path / "model.json"
+    path.write_text(model_20, encoding="utf-8")
+    assert artifact.load(path).icnn.step_minutes == 20
+    _load(path)
+
+
+@READERS
+@given(data=st.data())
+def test_the_artifact_reader_on_generated_artifacts(model_20: str, scratch: Path,
+                                                    data: st.DataObject) -> None:
+    path = scratch / "model.json"
+    path.write_text(data.draw(mutated_artifact(model_20)), encoding="utf-8")
+    _load(path)
 
 
 @pytest.fixture(scope="module")
@@ -284,8 +442,8 @@ def _bench(model: Path, table_file: Path, tmp: Path) -> tuple[int, str]:
                 str(tmp / "bench.json")])
 
 
-@settings(max_examples=60, deadline=None, database=None, derandomize=True,
-          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@pytest.mark.slow  # solves a file's problems
+@settings(COMMANDS, max_examples=60)
 @given(data=st.data())
 def test_bench_solver_on_generated_model_artifacts(model_20: str, table_file: Path,
                                                    scratch: Path, data: st.DataObject) -> None:
@@ -328,8 +486,8 @@ def not_serving() -> Iterator[None]:
 
 
 @pytest.fixture(scope="module")
-def config_text(model_pair: list[Path], scratch: Path) -> str:
-    models = ", ".join(json.dumps(str(p)) for p in model_pair)
+def config_text(scratch: Path) -> str:
+    models = ", ".join(json.dumps(str(p)) for p in TINY_PAIR)
     return (f'site = "fuzz"\ntimezone = "Europe/Zurich"\n[mqtt]\nhost = "127.0.0.1"\nport = 1883\n'
             f'[api]\nport = 0\n[store]\npath = {json.dumps(str(scratch / "store.sqlite"))}\n'
             f'[[rooms]]\nname = "r1"\nmodels = [{models}]\nmax_heat_kwh = 0.25\n'
@@ -388,8 +546,8 @@ def test_the_base_configuration_is_good(config_text: str, scratch: Path,
     assert _serve(path)[0] == 0 and len(NotServing.runs) == before + 1
 
 
-@settings(max_examples=80, deadline=None, database=None, derandomize=True,
-          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@pytest.mark.slow  # builds a runtime a file
+@settings(COMMANDS, max_examples=80)
 @given(data=st.data())
 def test_serve_on_generated_configuration_files(config_text: str, scratch: Path,
                                                 not_serving: None, data: st.DataObject) -> None:
@@ -405,3 +563,44 @@ def test_serve_on_a_configuration_that_is_not_utf8(config_text: str, tmp_path: P
     path.write_bytes(config_text.encode()[:30] + junk + config_text.encode()[30:])
     code, err = _serve(path)
     assert code == 2 and "cannot read: UnicodeDecodeError" in err
+
+
+# -- the tiny files of tests/data ----------------------------------------------------------------
+
+def _same(made: Any, kept: Any, where: str = "") -> None:
+    """``made`` is ``kept``: the same keys, lengths and strings, numbers to rounding."""
+    if isinstance(kept, dict):
+        assert isinstance(made, dict) and made.keys() == kept.keys(), where
+        for key in kept:
+            _same(made[key], kept[key], f"{where}.{key}")
+    elif isinstance(kept, list):
+        assert isinstance(made, list) and len(made) == len(kept), where
+        for i, (a, b) in enumerate(zip(made, kept, strict=True)):
+            _same(a, b, f"{where}[{i}]")
+    elif isinstance(kept, float) and not isinstance(made, bool):
+        assert isinstance(made, (int, float)), where
+        assert math.isclose(made, kept, rel_tol=1e-6, abs_tol=1e-9), (where, made, kept)
+    else:
+        assert made == kept, (where, made, kept)
+
+
+@pytest.mark.slow  # trains the pair
+def test_the_tiny_files_are_what_their_script_makes(tmp_path: Path) -> None:
+    subprocess.run(["sh", str(MAKE_TINY_PAIR), str(tmp_path)], check=True, capture_output=True,
+                   env={**os.environ, "PYTHON": sys.executable}, timeout=600)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        p.name for p in [TINY_TABLE, *TINY_PAIR])
+
+    def cells(path: Path) -> list[list[Any]]:
+        def cell(text: str) -> Any:
+            with contextlib.suppress(ValueError):
+                return float(text)
+            return text
+        return [[cell(c) for c in line.split(",")] for line in path.read_text().splitlines()]
+
+    _same(cells(tmp_path / TINY_TABLE.name), cells(TINY_TABLE), TINY_TABLE.name)
+    for kept in TINY_PAIR:
+        made, expected = (json.loads(p.read_text()) for p in (tmp_path / kept.name, kept))
+        for doc in (made, expected):  # when and how fast it ran
+            del doc["created_at"], doc["training"]["seconds"]
+        _same(made, expected, kept.name)

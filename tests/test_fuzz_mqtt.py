@@ -25,6 +25,7 @@ import math
 import threading
 import time
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,20 +38,13 @@ from paho.mqtt.enums import CallbackAPIVersion
 
 from conftest import Broker
 from contract_gateway import ContractGateway
+from live_site import LiveSite, live_site
+from local_broker import BrokerAddress
 from models.signals import SENSOR_NAMES
 from models.timebase import format_utc
 from service.store import Store
 from service.topics import SENSOR_RANGES, forecast_payload, sensor_payload, supply_mode_payload
-from service_harness import (
-    TOKEN,
-    Recorder,
-    Serve,
-    TimeBase,
-    free_port,
-    seed_history,
-    wait_for,
-    write_config,
-)
+from service_harness import TOKEN, TimeBase, wait_for
 
 pytestmark = pytest.mark.slow  # a real serve or many generated files: 10-60 s
 
@@ -71,7 +65,7 @@ class Source:
     broker keeps the order of publication, so junk that repeats a good timestamp reaches the
     service after the good reading it repeats."""
 
-    broker: Broker
+    broker: BrokerAddress
     clock: TimeBase
     last_ts: dict[str, float] = field(default_factory=dict)
     supply_ts: float = 0.0
@@ -233,7 +227,8 @@ def sensor_junk(draw: st.DrawFn) -> Junk:
         value = draw(st.one_of(
             st.floats(min_value=hi, exclude_min=True, allow_infinity=False, allow_nan=False),
             st.floats(max_value=lo, exclude_max=True, allow_infinity=False, allow_nan=False),
-            st.just(good + 273.15 if hi < 273 else hi * 1000.0)))  # kelvin, or kW for W
+            st.just(good + 273.15 if hi < 273 else hi * 1000.0),  # kelvin, or kW for W
+            st.integers(10**15, 2**70), st.integers(-(2**70), -(10**15))))  # past 64 bits too
         bare = draw(st.booleans())
         return Junk("sensor", reason, topic, ("json", value if bare else
                                               {"value": value, "ts": TS}))
@@ -376,29 +371,26 @@ def _counts(metrics: dict[str, float], prefix: str) -> Counter[tuple[str, ...]]:
     return out
 
 
-def test_ten_thousand_malformed_payloads_change_nothing(
-        mosquitto_broker: Broker, model_pair: list[Path], tmp_path: Path) -> None:
-    clock = TimeBase.now("2021-07-05T10:02:00Z", SPEED)
-    store = tmp_path / "store.sqlite"
+@pytest.fixture
+def site(mosquitto_broker: Broker, model_pair: list[Path], tmp_path: Path) -> Iterator[LiveSite]:
+    """The junk room and its twin, with the same models and history; no gateway (the source
+    publishes their signals)."""
+    with live_site(mosquitto_broker, tmp_path, name="fuzz", start="2021-07-05T10:02:00Z",
+                   speed=SPEED, models=model_pair, bases={"junk": JUNK_BASE, "twin": TWIN_BASE},
+                   room_c=24.6, gateways=False) as s:
+        yield s
+
+
+def test_ten_thousand_malformed_payloads_change_nothing(site: LiveSite) -> None:
+    clock, recorder, store = site.clock, site.recorder, site.store
     # readings every simulated minute, stale after ten: a service busy with junk for a moment
     # (a second of wall time is four simulated minutes) must not turn good readings stale
-    room = {"models": [str(p) for p in model_pair], "max_heat_kwh": 0.25,
-            "sensor_interval_s": 300}
-    for name in ("junk", "twin"):
-        seed_history(store, name, clock.start_s, room_c=24.6,
-                     ambient_c=ContractGateway.ambient_c, solar_w_m2=ContractGateway.solar_w_m2)
-    api_port = free_port()
-    config = write_config(
-        tmp_path / "controller.toml", broker_port=mosquitto_broker.port, api_port=api_port,
-        store=store, site="fuzz", rooms=[{"name": "junk", "base": JUNK_BASE, **room},
-                                         {"name": "twin", "base": TWIN_BASE, **room}])
-    recorder = Recorder(mosquitto_broker.host, mosquitto_broker.port,
-                        [f"{JUNK_BASE}/valve/command", f"{TWIN_BASE}/valve/command"])
-    serve = Serve(config, clock, api_port, tmp_path / "serve.log")
+    serve = site.serve(site.config(room={"sensor_interval_s": 300}))
     serve.wait_healthy()
     wait_for(lambda: serve.http.get("/ready").json()["broker_connected"], 10, "the broker")
     time.sleep(0.5)  # its subscriptions acknowledged
-    source = Source(mosquitto_broker, clock).start()
+    source = Source(site.broker, clock).start()
+    source_from = clock.now_s()  # a cycle before it (a slow start) has no readings yet
     expected: Counter[tuple[str, str]] = Counter()
     batch_waits: list[float] = []
 
@@ -446,7 +438,6 @@ def test_ten_thousand_malformed_payloads_change_nothing(
     finally:
         source.stop()
         code = serve.stop()
-        recorder.close()
     assert code == 0 and health == 200
     log = serve.output()
     assert "Traceback" not in log and TOKEN not in log
@@ -482,6 +473,7 @@ def test_ten_thousand_malformed_payloads_change_nothing(
     assert len(junk) >= math.floor((fuzz_to - fuzz_from) / 1200) + 1
     assert [(d.time_s, d.mode, d.reason, d.duty) for d in junk] == \
         [(d.time_s, d.mode, d.reason, d.duty) for d in twin]
-    assert all(d.mode == "mpc" for d in junk), [d.reason for d in junk]
+    assert all(d.mode == "mpc" for d in junk if d.time_s > source_from), \
+        [d.reason for d in junk]
     stamps = [d.time_s for d in junk]
     assert stamps == list(range(stamps[0], stamps[-1] + 1, 1200))  # the pace kept

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from models.icnn import features as ft
-from models.icnn import rollout, training
+from models.icnn import rollout, torch_factory, training
 from models.icnn import torch_icnn as icnn
 from models.icnn.features import BaseGrid
 from models.icnn.network import ICNN, random_icnn
@@ -66,7 +66,7 @@ def random_grid(rng: np.random.Generator, n: int = 400) -> BaseGrid:
 def test_torch_and_numpy_predictions_agree(arch: str, variant: str) -> None:
     rng = np.random.default_rng(0)
     a = icnn.Architecture.paper(arch, variant, 20)  # type: ignore[arg-type]
-    module = icnn.build(
+    module = torch_factory.build(
         a,
         members=3,
         input_mean=MEAN + rng.normal(0, 0.1, (3, 11)),
@@ -87,7 +87,7 @@ def test_torch_and_numpy_predictions_agree(arch: str, variant: str) -> None:
 @pytest.mark.parametrize(("arch", "variant"), NETWORKS)
 def test_from_numpy_is_the_inverse_of_to_numpy(arch: str, variant: str) -> None:
     nets = [numpy_net(arch, variant, s, hidden=(7, 5, 3)) for s in range(2)]
-    module = icnn.from_numpy(nets)
+    module = torch_factory.from_numpy(nets)
     x = MEAN + STD * np.random.default_rng(3).normal(0, 1, (50, 11))
     with torch.no_grad():
         out = module(torch.from_numpy(x)).numpy()
@@ -105,7 +105,7 @@ def test_table_1_defaults_and_layer_count() -> None:
     a180 = icnn.Architecture.paper("ficnn", "amos", 180)
     assert (a20.hidden, a20.beta_k, a20.epochs) == ((9, 9, 9, 9), 0.8, 20)
     assert (a180.hidden, a180.beta_k, a180.epochs) == ((8, 8, 8, 8), 12.0, 40)
-    net = icnn.build(a20).to_numpy()
+    net = torch_factory.build(a20).to_numpy()
     # "4 layers" = 4 hidden layers + the output layer
     assert [b.shape[0] for b in net.layers.b] == [9, 9, 9, 9, 1]
     with pytest.raises(ValueError, match="Table 1"):
@@ -116,7 +116,7 @@ def test_table_1_defaults_and_layer_count() -> None:
 # -- constraints and initialisation ---------------------------------------------------------------
 @pytest.mark.parametrize(("arch", "variant"), NETWORKS)
 def test_projection_keeps_the_constraints(arch: str, variant: str) -> None:
-    module = icnn.build(icnn.Architecture.paper(arch, variant, 20))  # type: ignore[arg-type]
+    module = torch_factory.build(icnn.Architecture.paper(arch, variant, 20))  # type: ignore[arg-type]
     opt = torch.optim.Adam(module.parameters(), lr=0.5)
     x = torch.randn(64, 11, dtype=torch.float64)
     for _ in range(5):
@@ -136,7 +136,7 @@ def test_projection_keeps_the_constraints(arch: str, variant: str) -> None:
 @pytest.mark.parametrize(("arch", "variant"), NETWORKS)
 def test_output_starts_in_the_active_region(arch: str, variant: str) -> None:
     a = icnn.Architecture.paper(arch, variant, 180)  # type: ignore[arg-type]
-    module = icnn.build(a, input_mean=MEAN, input_std=STD, output_scale_k=0.4, seed=2)
+    module = torch_factory.build(a, input_mean=MEAN, input_std=STD, output_scale_k=0.4, seed=2)
     x = torch.from_numpy(MEAN + STD * np.random.default_rng(4).normal(0, 1, (500, 11)))
     with torch.no_grad():
         assert torch.all(module.output_preactivation(x) > 0.0)
@@ -208,7 +208,7 @@ def test_torch_initialised_mpc_networks_are_convex_over_rollouts() -> None:
     rng = np.random.default_rng(7)
     for arch in ("ficnn", "picnn"):
         a = icnn.Architecture.paper(arch, "mpc", 20)  # type: ignore[arg-type]
-        net = icnn.build(
+        net = torch_factory.build(
             a, input_mean=MEAN, input_std=ROLLOUT_STD, output_scale_k=ROLLOUT_SCALE_K, seed=3
         )
         assert_convex(net.to_numpy(), random_grid(rng), rng)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from models.timebase import BASE_PERIOD_S
-from service.inputs import RoomInputs
+from service.inputs import ACCEPTANCE_REASONS, RoomInputs
 from service.topics import parse_forecast
 
 T0 = 1_625_140_800  # 2021-07-01T12:00:00Z, on the grid
@@ -31,6 +31,8 @@ def test_implausible_timestamps_are_rejected_with_a_reason() -> None:
     assert inputs.accept_sensor("room_temperature", 24.1, T0 + 600, now) == "future"
     assert inputs.accept_sensor("room_temperature", math.nan, T0 + 10, now) == "not_finite"
     assert inputs.latest("room_temperature").value == 24.0  # type: ignore[union-attr]
+    assert {"duplicate", "out_of_order", "stale", "future", "not_finite"} < set(
+        ACCEPTANCE_REASONS)
 
 
 def test_ages_and_problems_name_each_signal() -> None:
@@ -91,3 +93,21 @@ def test_only_the_readings_a_grid_row_can_use_are_kept() -> None:
     expected = np.mean([float(k % 100) for k in range(24 * 60)
                         if grid_t - BASE_PERIOD_S < T0 + 60 * k <= grid_t])
     assert inputs.grid_row(grid_t).solar_irradiance == pytest.approx(expected)
+
+
+def test_a_stale_reading_of_a_slow_gateway_says_which_setting_to_change() -> None:
+    """A gateway that publishes every 5 minutes against the default maximum age of 2 minutes:
+    the problem names the cadence and the setting; a fast sensor that merely stopped does not
+    get the hint."""
+    inputs = _inputs()
+    t0 = 1_625_140_800.0
+    for k in range(4):
+        assert inputs.accept_sensor("room_temperature", 23.0, t0 + 300 * k, t0 + 300 * k) is None
+        assert inputs.accept_sensor("ambient_temperature", 20.0, t0 + 60 * k, t0 + 60 * k) is None
+    now = t0 + 900 + 200
+    problems = inputs.problems(now)
+    slow = next(p for p in problems if p.startswith("room_temperature"))
+    assert slow.endswith("its readings come every 5.0 min: set the room's sensor_interval_s = "
+                         "300 (or max_age_s.room_temperature)")
+    stopped = next(p for p in problems if p.startswith("ambient_temperature"))
+    assert "sensor_interval_s" not in stopped

@@ -18,7 +18,7 @@ import pytest
 import torch
 
 from models.errors import ArtifactError
-from models.icnn import armax, artifact, multistep, stability, stepping
+from models.icnn import armax, artifact, multistep, stability, stepping, torch_factory
 from models.icnn import torch_icnn as icnn
 from models.icnn.armax import ArxModel
 from models.icnn.leak import Leak
@@ -76,7 +76,7 @@ def torch_advance(model: StepModel) -> object:
         row_t = torch.tensor(row, dtype=torch.float64)
         return lambda s, x: (x[..., 0] @ row_t + const)[..., None]
     assert isinstance(model, ICNN)
-    module = icnn.from_numpy(model)
+    module = torch_factory.from_numpy(model)
     return lambda s, x: module(x[..., 0])[0][..., None]
 
 
@@ -209,7 +209,9 @@ def test_slope_bound_bounds_the_true_slope_and_the_projection_meets_it() -> None
     # torch: a network above the cap is scaled onto it, one inside is left alone
     a = icnn.Architecture.paper("picnn", "stable", 20, hidden=(6, 6))
     mean, std = scaling(LEVELS, 1)
-    module = icnn.build(a, members=2, input_mean=mean, input_std=std / 50, output_scale_k=0.3)
+    module = torch_factory.build(
+        a, members=2, input_mean=mean, input_std=std / 50, output_scale_k=0.3
+    )
     with torch.no_grad():
         before = module.temperature_slope_bound().clone()  # type: ignore[operator]
     module.project_()
@@ -249,7 +251,9 @@ def test_torch_numpy_and_artifact_agree(variant: str, tmp_path: Path) -> None:
     assert schema == (levels_mass(20) if variant == "mass" else LEVELS)
     rng = np.random.default_rng(2)
     mean, std = scaling(schema, 1)
-    module = icnn.build(a, members=2, input_mean=mean, input_std=std, output_scale_k=0.1, seed=3)
+    module = torch_factory.build(
+        a, members=2, input_mean=mean, input_std=std, output_scale_k=0.1, seed=3
+    )
     module.project_()
     x = mean + std * rng.normal(0, 1, (100, schema.n_features))
     with torch.no_grad():
@@ -261,7 +265,7 @@ def test_torch_numpy_and_artifact_agree(variant: str, tmp_path: Path) -> None:
         np.testing.assert_allclose(stack.predict(x[:1])[0], net.predict(x[:1])[0], atol=1e-12)
         loaded = artifact.load(artifact.save(tmp_path / f"{e}.json", net)).icnn
         np.testing.assert_array_equal(loaded.predict(x), net.predict(x))
-    back = icnn.from_numpy([module.to_numpy(e) for e in range(2)])
+    back = torch_factory.from_numpy([module.to_numpy(e) for e in range(2)])
     with torch.no_grad():
         np.testing.assert_allclose(back(torch.from_numpy(x)).numpy(), out, atol=1e-12)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -92,6 +93,7 @@ CASES = [
 ]
 
 
+@pytest.mark.slow  # a dense grid of rollouts per case
 @pytest.mark.parametrize(("arch", "settings", "bounds", "n20"), CASES)
 def test_exact_solver_matches_dense_grid_search(arch, settings, bounds, n20) -> None:
     for seed in range(3):
@@ -136,7 +138,10 @@ def test_relaxation_is_exact_in_value_with_upper_bounds(arch) -> None:
         assert cert.primal_residual <= 1e-7 and cert.dual_residual <= 1e-6
 
 
-@pytest.mark.parametrize("solver", sorted(SOLVERS))
+@pytest.mark.parametrize(
+    "solver",
+    [pytest.param(s, marks=pytest.mark.slow) if s == "cobyla" else s for s in sorted(SOLVERS)],
+)  # COBYLA takes seconds where the QP solvers take milliseconds
 @pytest.mark.parametrize(
     ("settings", "fraction", "margin_k"),
     [(COOLING, 1.0, None), (COOLING, 0.5, 0.15), (HEATING, 1.0, None), (HEATING, 0.6, 0.1)],
@@ -183,6 +188,7 @@ def test_out_of_reach_band_uses_full_cooling_and_reports_slack() -> None:
     assert sol.duty(COOLING) == pytest.approx(1.0, abs=1e-5)
 
 
+@pytest.mark.slow  # COBYLA
 def test_exact_solver_is_never_worse_than_cobyla() -> None:
     rng = np.random.default_rng(21)
     for arch, settings, bounds in [
@@ -257,19 +263,19 @@ def test_problem_checks_its_data() -> None:
 
 
 @pytest.fixture(scope="module")
-def trained_problems(tmp_path_factory: pytest.TempPathFactory) -> list[MPCProblem]:
-    """States of a simulated summer with a 20- and a 180-minute PICNN trained on it."""
+def trained_problems(
+    model_pair: list[Path], tmp_path_factory: pytest.TempPathFactory
+) -> list[MPCProblem]:
+    """States of a simulated June for the session's trained 20- and 180-minute PICNN."""
+    from models.icnn.artifact import load
     from models.icnn.dataset import load_base_grid
-    from models.icnn.features import training_samples
-    from models.icnn.training import fit
 
     data = tmp_path_factory.mktemp("trained") / "data.csv"
     simulated_table(data, "2021-06-01", 20, seed=3)
     grid = load_base_grid(data).grid
-    nets = {
-        m: fit(training_samples(grid, m), "picnn", "mpc", epochs=4, seed=1).icnn for m in (20, 180)
-    }
-    hz = Horizon.from_segments([(nets[20], 3), (nets[180], 2)])
+    nets = [load(path).icnn for path in model_pair]
+    assert [net.step_minutes for net in nets] == [20, 180]
+    hz = Horizon.from_segments([(nets[0], 3), (nets[1], 2)])
     from models.icnn.rollout import valid_starts
 
     starts = valid_starts(grid, hz)

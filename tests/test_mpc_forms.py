@@ -28,6 +28,7 @@ from mpc_cases import banded_problem, random_network
 
 COOLING = MPCSettings(mode="cooling", time_limit_s=30.0, max_heat_kwh=0.2)
 HEATING = MPCSettings(mode="heating", time_limit_s=30.0, max_heat_kwh=0.2)
+SLOW = pytest.mark.slow
 
 
 def grid_search(problem: MPCProblem, points: int) -> tuple[float, float]:
@@ -64,8 +65,11 @@ def grid_search(problem: MPCProblem, points: int) -> tuple[float, float]:
     return float(cost[best]), float(max(around) - cost[best])
 
 
-@pytest.mark.parametrize(("steps", "solver"), [(2, "daqp"), (3, "daqp"), (2, "clarabel")])
-@pytest.mark.parametrize("variant", FORMS)
+# the fast tier keeps the two-step daqp cases of the lightest forms; the rest take seconds each
+@pytest.mark.parametrize(("steps", "solver"), [
+    (2, "daqp"), pytest.param(3, "daqp", marks=SLOW), pytest.param(2, "clarabel", marks=SLOW)])
+@pytest.mark.parametrize(
+    "variant", [pytest.param(v, marks=SLOW) if v in ("stable", "mass") else v for v in FORMS])
 def test_epigraph_qp_is_exact_against_brute_force(variant: str, steps: int, solver: str) -> None:
     for seed in range(2):
         rng = np.random.default_rng(10 * seed + steps)
@@ -88,7 +92,8 @@ def test_epigraph_qp_is_exact_against_brute_force(variant: str, steps: int, solv
         assert abs(sol.certificate.primal_objective - sol.cost) <= 1e-6 * max(1.0, sol.cost)
 
 
-@pytest.mark.parametrize("variant", FORMS)
+@pytest.mark.parametrize(
+    "variant", [pytest.param(v, marks=SLOW) if v == "mass" else v for v in FORMS])
 def test_lower_bound_is_met_by_the_sequential_method(variant: str) -> None:
     rng = np.random.default_rng(31)
     hz = Horizon.from_segments([(random_form(variant, rng), 2)])
@@ -103,7 +108,7 @@ def test_lower_bound_is_met_by_the_sequential_method(variant: str) -> None:
         assert sol.cost <= best + 1e-6 * max(1.0, best)
 
 
-@pytest.mark.parametrize("steps", [ONE_MODEL_STEPS[20], 72])
+@pytest.mark.parametrize("steps", [ONE_MODEL_STEPS[20], pytest.param(72, marks=SLOW)])
 def test_one_model_horizon_solves_exactly(steps: int) -> None:
     rng = np.random.default_rng(steps)
     model = random_form("mass", rng)
@@ -158,6 +163,7 @@ def test_a_negative_coefficient_on_an_auxiliary_is_refused() -> None:
     assert sol.status == SolveStatus.ERROR and "non-negative" in sol.message
 
 
+@SLOW  # simulates days and runs COBYLA
 def test_bench_solver_takes_a_one_model_horizon_of_the_new_forms(tmp_path: Path) -> None:
     from models.icnn.artifact import save
     from service.cli import main

@@ -14,20 +14,15 @@ from service.clock import SimClock
 from service.config import RoomSettings, Settings, StoreSettings
 from service.runtime import Runtime
 from service.store import GridRow
+from service_harness import MemoryPublisher
 
-from mpc_cases import random_network
+from mpc_cases import random_network, random_pair_files
 
 T0 = 1_625_140_800.0
 
 
 def _artifacts(tmp_path: Path, variant: str = "mpc") -> list[Path]:
-    rng = np.random.default_rng(0)
-    paths = []
-    for minutes in (20, 180):
-        path = tmp_path / f"m{minutes}-{variant}.json"
-        save(path, random_network("picnn", variant, minutes, rng))
-        paths.append(path)
-    return paths
+    return random_pair_files(tmp_path, variant=variant)
 
 
 def _settings(tmp_path: Path, models: list[Path], rooms: int = 1) -> Settings:
@@ -168,7 +163,7 @@ def test_each_room_solves_within_its_share_of_the_site_cycle_budget(
 
     def fake_decide(snapshot: object, model: object, settings: DecisionSettings,
                     thermostat: object, *args: object) -> Decision:
-        return Decision("thermostat", 0.0, f"limit {settings.mpc.time_limit_s}")
+        return Decision("solver", 0.0, f"limit {settings.mpc.time_limit_s}")
 
     monkeypatch.setattr(controller_module, "decide", fake_decide)
     settings = _settings(tmp_path, [], rooms=5).model_copy(update={"site_cycle_budget_s": 30.0})
@@ -212,17 +207,39 @@ def test_each_room_solves_within_its_share_of_the_site_cycle_budget(
     single.store.close()
 
 
-def test_every_fallback_reason_of_the_decision_step_has_its_label() -> None:
-    from service.metrics import fallback_kind
+def test_a_store_of_schema_1_gets_each_decision_s_kind(tmp_path: Path) -> None:
+    """A store written before decisions had a kind column opens migrated: each recorded
+    decision's kind from its mode and the leading words of its reason; the watchdog's hold is
+    then restored from the kind alone."""
+    import sqlite3
 
-    assert fallback_kind("no model loaded") == "no_model"
-    assert fallback_kind("warming up: 3.2 h of 8.0 h history") == "warming_up"
-    assert fallback_kind("signals: room_temperature missing") == "signals"
-    assert fallback_kind("override: cleaning") == "override"
-    assert fallback_kind("solver: time_limit, no plan (x)") == "solver"
-    assert fallback_kind("comfort watchdog: the MPC let the room leave the band by 2.1 K h in the "
-                         "last 24 h with capacity unused (budget 2.0 K h)") == "comfort_watchdog"
-    assert fallback_kind("something new") == "other"
+    from models.control.decision import DecisionKind
+    from service.store import Store
+
+    path = tmp_path / "v1.sqlite"
+    Store(path).close()
+    db = sqlite3.connect(path, isolation_level=None)
+    db.execute("ALTER TABLE decisions DROP COLUMN kind")
+    db.execute("UPDATE meta SET value = '1' WHERE key = 'schema'")
+    reasons = {
+        "mpc: optimal": "mpc", "supply off: valve closed": "supply_off",
+        "no model loaded": "no_model", "warming up: 3.2 h of 8.0 h history": "warming_up",
+        "signals: room_temperature missing": "signals", "override: cleaning": "override",
+        "solver: time_limit, no plan (x)": "solver", "timeout: no decision within 12.0 s":
+            "timeout", "comfort watchdog: the MPC let the room leave the band by 2.1 K h":
+            "comfort_watchdog", "something new": "error"}
+    for k, reason in enumerate(reasons):
+        mode = "mpc" if reasons[reason] in ("mpc", "supply_off") else "thermostat"
+        db.execute("INSERT INTO decisions (room, time_s, mode, reason, duty) "
+                   "VALUES ('r', ?, ?, ?, 0.0)", (int(T0) - 1200 * (len(reasons) - k), mode,
+                                                  reason))
+    db.close()
+    store = Store(path)
+    recorded = store.decisions("r", 0, int(T0))
+    assert {d.reason: d.kind for d in recorded} == reasons
+    assert store._query("SELECT value FROM meta WHERE key = 'schema'") == [("2",)]
+    assert all(DecisionKind(d.kind).mode == d.mode for d in recorded)
+    store.close()
 
 
 def test_an_mpc_command_lives_two_cycles_whatever_its_pulse_period(tmp_path: Path) -> None:
@@ -282,7 +299,6 @@ def test_two_restarts_while_the_store_refuses_writes_never_repeat_a_seq(tmp_path
     one reads the old block's end from the store, below the numbers already used. The retained
     command on the broker (delivered through ``on_message`` like any message) carries the last
     seq, and numbering goes on above it: across two such restarts no seq repeats."""
-    import json
     import sqlite3
     import threading
     import time
@@ -290,25 +306,11 @@ def test_two_restarts_while_the_store_refuses_writes_never_repeat_a_seq(tmp_path
     from service.store import SEQ_BLOCK
     from service.topics import valve_command_payload
 
-    class Broker:
-        """The retained valve command: what the broker hands a subscriber on connection."""
-
-        def __init__(self) -> None:
-            self.retained: bytes | None = None
-            self.seqs: list[int] = []
-
-        def publish_command(self, topics: object, payload: bytes, expiry_s: int) -> bool:
-            self.retained = payload
-            self.seqs.append(int(json.loads(payload)["seq"]))
-            return True
-
-        def publish_status(self, topics: object, payload: bytes) -> None:
-            pass
 
     path = tmp_path / "s.sqlite"
     settings = Settings(site="t", store=StoreSettings(path=path, busy_timeout_s=0.05),
                         rooms=[RoomSettings(name="r")])
-    broker = Broker()
+    broker = MemoryPublisher()
     first = _create(settings)
     first.rooms["r"].publisher = broker
     first.start()
@@ -339,7 +341,7 @@ def test_two_restarts_while_the_store_refuses_writes_never_repeat_a_seq(tmp_path
     # an unreadable command on the topic is counted and ignored, not a crash, and leaves the
     # numbering alone; a readable one is taken even while a cycle holds the room (the network
     # thread must never wait for a solve)
-    from service.runtime import MAX_PAYLOAD_BYTES
+    from service.ingest import MAX_PAYLOAD_BYTES
 
     runtime = _create(settings)
     room = runtime.rooms["r"]
@@ -375,3 +377,170 @@ def test_two_restarts_while_the_store_refuses_writes_never_repeat_a_seq(tmp_path
     room._publish(0.5, "mpc", 1200, T0 + 10**6)
     assert broker.seqs[-1] == high + 1
     runtime.store.close()
+
+
+def test_no_valve_command_on_the_broker_stops_the_recording(tmp_path: Path) -> None:
+    """A command on the room's own topic with a seq past the contract's bound (2**53) is refused
+    and counted; one within the bound but far above what this controller numbers is only noted.
+    Neither becomes the seq floor: the cycles after them are recorded, commands keep going out
+    numbered as before, and a restart numbers on from the store, not from the forged seq."""
+    import json
+
+    from service.store import Store
+    from service.topics import SEQ_LIMIT, valve_command_payload
+
+
+    settings = Settings(site="t", store=StoreSettings(path=tmp_path / "s.sqlite"),
+                        rooms=[RoomSettings(name="r")])
+    broker = MemoryPublisher()
+    runtime = _create(settings)
+    runtime.rooms["r"].publisher = broker
+    good = json.loads(valve_command_payload(0.8, 1200, "mpc", 3, T0, T0 + 2400))
+    forged = [{**good, "seq": s} for s in (10**20, 9223372036854775000, SEQ_LIMIT)]
+    for payload in forged:
+        runtime.on_message("icnn-mpc/t/r/valve/command", json.dumps(payload).encode())
+    runtime.on_message("icnn-mpc/t/r/valve/command", valve_command_payload(
+        0.8, 1200, "mpc", SEQ_LIMIT - 1, T0, T0 + 2400))
+    rejected = runtime.metrics.rejected
+    assert rejected.labels("valve_command", "out_of_range")._value.get() == 3
+    assert rejected.labels("valve_command", "unknown_seq")._value.get() == 1
+    t0 = int(T0 // 1200) * 1200
+    for k in range(3):
+        runtime.run_cycle(t0 + 1200 * k, t0 + 1200 * k + 1)
+    assert broker.seqs == [0, 1, 2]
+    assert runtime.store.decisions("r", t0 - 1, t0 + 3600)[-1].seq == 2
+    ready = runtime.ready()
+    assert ready.store_recording and ready.store_rejected_cycles == 0, ready
+    assert runtime.metrics.store_errors.labels("record_cycle")._value.get() == 0
+    runtime.stop()
+    # a store that an older version floored at a forged seq numbers on above its records
+    store = Store(tmp_path / "s.sqlite")
+    with store._transaction() as db:
+        db.execute("UPDATE state SET value = ? WHERE key = 'seq_end'", (str(10**20),))
+    store.close()
+    restarted = _create(settings)
+    restarted.rooms["r"].publisher = broker
+    restarted.run_cycle(t0 + 3600, t0 + 3601)
+    assert 2 < broker.seqs[-1] < SEQ_LIMIT
+    assert restarted.ready().store_recording
+    restarted.stop()
+
+
+def test_concurrent_overrides_leave_the_store_and_the_room_agreeing(tmp_path: Path) -> None:
+    """Sets and ends of one room's override from many threads: after each round the override in
+    the store is the one the running room holds (a restart brings back what was in force).
+    The store's writes are slowed a little so that the threads interleave."""
+    import random
+    import threading
+    import time
+
+    settings = Settings(site="t", store=StoreSettings(path=tmp_path / "s.sqlite"),
+                        rooms=[RoomSettings(name="r")])
+    runtime = _create(settings)
+    room = runtime.rooms["r"]
+    store = room.store
+    slow_set, slow_clear = store.set_override, store.clear_override
+
+    def set_slowly(*args: object) -> None:
+        slow_set(*args)  # type: ignore[arg-type]
+        time.sleep(random.random() * 0.002)
+
+    def clear_slowly(*args: object) -> bool:
+        ended = slow_clear(*args)  # type: ignore[arg-type]
+        time.sleep(random.random() * 0.002)
+        return ended
+
+    store.set_override = set_slowly  # type: ignore[method-assign]
+    store.clear_override = clear_slowly  # type: ignore[method-assign]
+    mismatches = 0
+    for round_ in range(30):
+        def act(k: int, round_: int = round_) -> None:
+            if k % 2:
+                room.set_override(f"r{round_}-{k}", None, "127.0.0.1", T0 + round_)
+            else:
+                room.clear_override("127.0.0.1", T0 + round_)
+
+        threads = [threading.Thread(target=act, args=(k,)) for k in range(10)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        stored = store.overrides().get("r")
+        held = room.override
+        if (stored is None) != (held is None) or (stored and held and
+                                                   stored.reason != held.reason):
+            mismatches += 1
+    assert mismatches == 0
+    runtime.stop()
+
+
+@pytest.mark.parametrize("retained_mode", ["mpc", "thermostat"])
+def test_a_restart_keeps_a_valid_mpc_command_in_force(tmp_path: Path, retained_mode: str) -> None:
+    """A controller restarted while its last MPC command (duty 0.80) is valid and retained on
+    the broker sends no thermostat command over it until the readings, were they coming, would
+    have arrived; then (none came) the thermostat decides. Where the broker holds a thermostat
+    command instead, the thermostat goes on at once."""
+
+    from service.store import DecisionRecord, Store
+    from service.topics import valve_command_payload
+
+
+    t0 = int(T0) - 1200
+    path = tmp_path / "s.sqlite"
+    store = Store(path)
+    store.record_cycle("r", GridRow(t0, 23.5), DecisionRecord("r", t0, "mpc", "mpc: optimal",
+                                                              0.8, 5))
+    store.close()
+    settings = Settings(site="t", store=StoreSettings(path=path), rooms=[RoomSettings(name="r")])
+    runtime = _create(settings)
+    room = runtime.rooms["r"]
+    broker = MemoryPublisher()
+    room.publisher = broker
+    room.restore(T0)  # what Runtime.start does first
+    runtime.on_message("icnn-mpc/t/r/valve/command", valve_command_payload(
+        0.8 if retained_mode == "mpc" else 0.0, 1200 if retained_mode == "mpc" else 60,
+        retained_mode, 5, t0, t0 + 2400))
+    room.run_minute(int(T0) + 60, T0 + 60)
+    if retained_mode == "mpc":
+        assert broker.commands == [] and room.mode == "mpc"
+        assert room.reason.startswith("restarted: the MPC command of")
+        command = room.status(T0 + 60, None).last_command
+        assert command is not None and command.duty == 0.8
+        room.run_minute(int(T0) + 180, T0 + 180)  # past the readings' maximum age (120 s)
+        assert room.reason.startswith("signals:")
+    assert [c["mode"] for c in broker.commands] == ["thermostat"]
+    assert room.mode == "thermostat"
+    runtime.stop()
+
+
+def test_a_july_start_is_not_locked_into_heating(tmp_path: Path) -> None:
+    """Without a supply mode from the gateway: a controller started at 04:00 UTC on 24 July
+    with a 12 C morning cools (the calendar decides until the running mean has run a day);
+    a day of 8 C readings then gives heating; and a restart with that day recorded heats at
+    once, its mean fed from the store."""
+    from models.timebase import parse_utc
+
+    start = parse_utc("2026-07-24T04:00:00Z")
+    settings = Settings(site="t", store=StoreSettings(path=tmp_path / "s.sqlite"),
+                        rooms=[RoomSettings(name="r")])
+    runtime = _create(settings)
+    room = runtime.rooms["r"]
+    room.restore(start)
+    assert room.inputs.accept_sensor("ambient_temperature", 12.0, start, start) is None
+    room.run_minute(start, start)
+    assert room.supply_mode(start) == "cooling"
+    t = start
+    for k in range(1, 26 * 3):  # 26 h of cycles at 8 C
+        t = start + 1200 * k
+        for name, value in (("ambient_temperature", 8.0), ("room_temperature", 23.0),
+                            ("neighbor_temperature", 23.0), ("solar_irradiance", 0.0)):
+            assert room.inputs.accept_sensor(name, value, t - 10, t) is None
+        room.run_cycle(t, t + 1)
+        if t - start < 23 * 3600:
+            assert room.supply_mode(t + 1) == "cooling", (t - start) / 3600
+    assert room.supply_mode(t + 1) == "heating"
+    runtime.stop()
+    restarted = _create(settings)
+    restarted.rooms["r"].restore(t + 60)
+    assert restarted.rooms["r"].supply_mode(t + 60) == "heating"
+    restarted.stop()

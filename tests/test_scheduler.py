@@ -107,6 +107,7 @@ def _wait_periods(n: float, speed: float) -> None:
     time.sleep(n * BASE_PERIOD_S / speed)
 
 
+@pytest.mark.slow  # waits on the real clock at 1200x
 def test_clock_jumps_neither_double_nor_skip_a_cycle(tmp_path: Path,
                                                      stepped_wall: SteppedWall) -> None:
     speed = 1200.0  # one period a second
@@ -185,6 +186,7 @@ def _drive(runtime: Runtime, scheduler: ControlScheduler, set_wall: Callable[[fl
         t += 60
 
 
+@pytest.mark.slow  # two days of cycles through the controller
 @pytest.mark.parametrize(("day_before", "change_day", "hours_before", "hours_on"), [
     # spring: CET (UTC+1) until 01:00 UTC on 28 March, CEST (UTC+2) after
     ("2021-03-27", "2021-03-28", (5, 21), (4, 20)),

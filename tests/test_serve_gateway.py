@@ -15,35 +15,38 @@ import pytest
 
 from conftest import Broker
 from contract_gateway import ContractGateway
+from live_site import LiveSite, live_site
 from models.timebase import parse_utc
 from service.scheduler import EARLY_FRACTION
-from service_harness import (
-    Recorder,
-    Serve,
-    TimeBase,
-    free_port,
-    wait_for,
-    write_config,
-)
+from service_harness import Recorder, Serve, TimeBase, wait_for
 
-SPEED = 1200.0
+SPEED = 600.0
 BASE = "icnn-mpc/gw/bedroom"
 PERIOD_WALL_S = 1200.0 / SPEED
 
 
 @dataclass
 class Site:
-    broker: Broker
-    clock: TimeBase
+    """The live site, its controller's configuration and the ``serve`` now running."""
+
+    live: LiveSite
     config: Path
-    api_port: int
-    tmp: Path
-    gateway: ContractGateway
-    recorder: Recorder
     serve: Serve
 
+    @property
+    def clock(self) -> TimeBase:
+        return self.live.clock
+
+    @property
+    def gateway(self) -> ContractGateway:
+        return self.live.gateway
+
+    @property
+    def recorder(self) -> Recorder:
+        return self.live.recorder
+
     def restart(self) -> None:
-        self.serve = Serve(self.config, self.clock, self.api_port, self.tmp / "serve-2.log")
+        self.serve = self.live.serve(self.config, "serve-2")
         self.serve.wait_healthy()
 
     def commands_after(self, sim_s: float) -> list[dict[str, object]]:
@@ -54,37 +57,26 @@ class Site:
 def site(mosquitto_broker: Broker, model_pair: list[Path],
          tmp_path_factory: pytest.TempPathFactory) -> Iterator[Site]:
     tmp = tmp_path_factory.mktemp("gateway-site")
-    models = model_pair
-    api_port = free_port()
-    config = write_config(
-        tmp / "controller.toml", broker_port=mosquitto_broker.port, api_port=api_port,
-        store=tmp / "store.sqlite", site="gw",
-        rooms=[{"name": "bedroom", "base": BASE, "models": [str(p) for p in models],
-                "max_heat_kwh": 0.25, "sensor_interval_s": 150}])
-    clock = TimeBase.now("2021-07-05T00:00:00Z", SPEED)
-    recorder = Recorder(mosquitto_broker.host, mosquitto_broker.port,
-                        [f"{BASE}/valve/command", f"{BASE}/controller/status",
-                         "icnn-mpc/gw/controller/availability"])
-    gateway = ContractGateway(mosquitto_broker.host, mosquitto_broker.port, BASE,
-                              clock.start_s, SPEED, clock.anchor_wall_s).start()
-    serve = Serve(config, clock, api_port, tmp / "serve-1.log")
-    s = Site(mosquitto_broker, clock, config, api_port, tmp, gateway, recorder, serve)
-    try:
+    # no history: the controller warms up on the gateway's readings
+    with live_site(mosquitto_broker, tmp, name="gw", start="2021-07-05T00:00:00Z", speed=SPEED,
+                   models=model_pair, bases={"bedroom": BASE}, history=False,
+                   also_record=[f"{BASE}/controller/status",
+                                "icnn-mpc/gw/controller/availability"]) as live:
+        config = live.config(room={"sensor_interval_s": 150})
+        s = Site(live, config, live.serve(config, "serve-1"))
         s.serve.wait_healthy()
         yield s
-    finally:
-        s.serve.stop()
-        gateway.stop()
-        recorder.close()
 
 
-def _mode(site: Site) -> str:
-    return str(site.serve.status("bedroom")["mode"])
+def _mpc_in_charge(site: Site) -> bool:
+    """The MPC decides the room: its plan, or its safety floor (which hands the room to the
+    thermostat between cycles while the room is out of the band)."""
+    return str(site.serve.status("bedroom")["kind"]) in ("mpc", "floor")
 
 
 def test_a_gateway_of_the_contract_alone_gets_mpc_commands(site: Site) -> None:
     # 8 h of history first (the 180-minute model's features), then the MPC decides
-    wait_for(lambda: _mode(site) == "mpc", 9.5 * 3600 / SPEED + 10, "the MPC to take over")
+    wait_for(lambda: _mpc_in_charge(site), 9.5 * 3600 / SPEED + 10, "the MPC to take over")
     start = site.clock.now_s()
     wait_for(lambda: len([c for c in site.commands_after(start) if c["mode"] == "mpc"]) >= 3,
              4 * PERIOD_WALL_S + 5, "three MPC cycles")
@@ -109,7 +101,7 @@ def test_override_round_trip_over_http(site: Site) -> None:
     assert http.put("/rooms/bedroom/override", json={"reason": "x"}).status_code == 401
     assert http.put("/rooms/bedroom/override", json={"reason": "x"},
                     headers={"Authorization": "Bearer wrong-token-0123456789"}).status_code == 401
-    assert _mode(site) == "mpc"
+    assert _mpc_in_charge(site)
     put_at = site.clock.now_s()
     response = http.put("/rooms/bedroom/override", headers=site.serve.auth(),
                         json={"reason": "window cleaning"})
@@ -137,11 +129,10 @@ def test_override_round_trip_over_http(site: Site) -> None:
 
 def test_a_stale_room_sensor_hands_over_and_back(site: Site) -> None:
     max_age_s = 300.0
-    wait_for(lambda: _mode(site) == "mpc", 2 * PERIOD_WALL_S + 3, "MPC mode")
+    wait_for(lambda: _mpc_in_charge(site), 2 * PERIOD_WALL_S + 3, "MPC mode")
     site.gateway.publish_room_temperature = False
     stopped_at = site.clock.now_s()
-    wait_for(lambda: any(c["mode"] == "thermostat" for c in site.commands_after(stopped_at)),
-             5.0, "the fallback")
+    wait_for(lambda: site.serve.status("bedroom")["kind"] == "signals", 5.0, "the fallback")
     status = site.serve.status("bedroom")
     assert status["reason"].startswith("signals: room_temperature")
     first = next(c for c in site.commands_after(stopped_at) if c["mode"] == "thermostat")

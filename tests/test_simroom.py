@@ -47,6 +47,7 @@ from service.topics import (
     ts_seconds,
     valve_command_payload,
 )
+from service_harness import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -233,7 +234,7 @@ def test_device_rejects_malformed_commands_counting_and_logging_each(
     caplog: pytest.LogCaptureFixture,
 ) -> None:
     device = _device()
-    good = json.loads(valve_command_payload(0.5, 1200, "test", 1, T0, T0 + 3600))
+    good = json.loads(valve_command_payload(0.5, 1200, "mpc", 1, T0, T0 + 3600))
 
     def variant(**changes: object) -> bytes:
         return json.dumps({**good, **changes}).encode()
@@ -247,6 +248,8 @@ def test_device_rejects_malformed_commands_counting_and_logging_each(
         json.dumps(good).replace('"seq": 1', '"seq": ' + "9" * 5000).encode(),
         variant(period_s=1200.5), variant(period_s="1200"), variant(period_s=10**30),
         variant(seq=-1), variant(seq=1.0), variant(mode="party"), variant(extra=1),
+        variant(seq=2**53), variant(seq=10**20), variant(seq=9223372036854775000),
+        variant(mode="test"), variant(mode="override"), variant(mode="fallback"),
         variant(ts=T0), variant(ts=str(int(T0))), variant(ts="2026-07-01T12:00:00"),
         variant(valid_until="9999-12-31T23:59:59-14:00"), variant(valid_until=T0 - 60),
         json.dumps({k: v for k, v in good.items() if k != "valid_until"}).encode(),
@@ -267,7 +270,7 @@ def test_device_orders_commands_by_ts_then_seq() -> None:
     device = _device()
 
     def send(seq: int, ts: float) -> None:
-        _deliver(device, valve_command_payload(0.5, 1200, "test", seq, ts, T0 + 3600))
+        _deliver(device, valve_command_payload(0.5, 1200, "mpc", seq, ts, T0 + 3600))
 
     send(5, T0 - 60)
     send(4, T0 - 60)  # the same second, an older seq: stale
@@ -376,6 +379,28 @@ def _wait(predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
         time.sleep(0.02)
 
 
+@contextmanager
+def _device_running(device: SimRoomDevice) -> Iterator[None]:
+    stop = threading.Event()
+    errors: list[BaseException] = []
+
+    def target() -> None:
+        try:
+            device.run(stop)
+        except BaseException as exc:  # surfaced in the test
+            errors.append(exc)
+
+    thread = threading.Thread(target=target, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join(10.0)
+    assert not thread.is_alive()
+    assert not errors, errors
+
+
 @pytest.fixture
 def running_device(
     mosquitto_broker: Broker, request: pytest.FixtureRequest
@@ -389,25 +414,11 @@ def running_device(
         clock,
         params=replace(RoomParameters(), mode="cooling", initial_temperature_c=27.0),
     )
-    stop = threading.Event()
-    errors: list[BaseException] = []
-
-    def target() -> None:
-        try:
-            device.run(stop)
-        except BaseException as exc:  # surfaced in the test
-            errors.append(exc)
-
-    thread = threading.Thread(target=target, daemon=True)
-    thread.start()
     try:
-        yield device, recorder
+        with _device_running(device):
+            yield device, recorder
     finally:
-        stop.set()
-        thread.join(10.0)
         recorder.close()
-    assert not thread.is_alive()
-    assert not errors, errors
 
 
 @pytest.mark.broker
@@ -442,7 +453,7 @@ def test_device_executes_commands_and_falls_back(
 
     # a valid duty of 0.25: five of every twenty minutes open, exactly
     sent = clock.now_s()
-    recorder.publish(valve_command_payload(0.25, 1200, "test", 1, sent, sent + 7200),
+    recorder.publish(valve_command_payload(0.25, 1200, "mpc", 1, sent, sent + 7200),
                      expiry_s=command_expiry_s(1200, SPEED))
     period = (math.floor((sent + 60) / 1200) + 1) * 1200
     _wait(lambda: period + 1200 - 60 in recorder.energy_by_minute(), 10.0, "a full period")
@@ -453,14 +464,14 @@ def test_device_executes_commands_and_falls_back(
 
     # expired, malformed, NaN, out-of-range and stale commands are refused; the device lives on
     now = clock.now_s()
-    recorder.publish(valve_command_payload(1.0, 1200, "test", 2, now - 1200, now - 600),
+    recorder.publish(valve_command_payload(1.0, 1200, "mpc", 2, now - 1200, now - 600),
                      retain=False)
     for bad in (b"not json", b'{"duty": NaN, "period_s": 1200}', b"",
-                valve_command_payload(0.5, 1200, "test", 3, now, now + 600).replace(b"0.5", b"7"),
-                valve_command_payload(0.5, 1200, "test", 4, now, now + 600)
+                valve_command_payload(0.5, 1200, "mpc", 3, now, now + 600).replace(b"0.5", b"7"),
+                valve_command_payload(0.5, 1200, "mpc", 4, now, now + 600)
                 .replace(b"1200", b"1200.5")):
         recorder.publish(bad, retain=False)
-    recorder.publish(valve_command_payload(0.9, 1200, "test", 5, sent - 300, now + 600),
+    recorder.publish(valve_command_payload(0.9, 1200, "mpc", 5, sent - 300, now + 600),
                      retain=False)
     _wait(lambda: device.counters().commands_stale >= 1, 5.0, "the stale command (sent last)")
     counters = device.counters()
@@ -472,7 +483,7 @@ def test_device_executes_commands_and_falls_back(
     # a closed valve until valid_until, then the thermostat takes over (the room is warm)
     sent = clock.now_s()
     until = sent + 1500
-    recorder.publish(valve_command_payload(0.0, 1200, "test", 6, sent, until), expiry_s=600)
+    recorder.publish(valve_command_payload(0.0, 1200, "mpc", 6, sent, until), expiry_s=600)
     _wait(lambda: max(recorder.energy_by_minute()) >= until + 300, 10.0, "expiry of valid_until")
     energy = recorder.energy_by_minute()
     held = [e for t, e in energy.items() if sent + 120 <= t < until - 60]
@@ -482,7 +493,7 @@ def test_device_executes_commands_and_falls_back(
 
     # MQTT message expiry (wall-clock seconds) ends a command too: 1 s = 1800 simulated s
     sent = clock.now_s()
-    recorder.publish(valve_command_payload(0.0, 1200, "test", 7, sent, sent + 36000), expiry_s=1)
+    recorder.publish(valve_command_payload(0.0, 1200, "mpc", 7, sent, sent + 36000), expiry_s=1)
     _wait(lambda: max(recorder.energy_by_minute()) >= sent + 1800 + 300, 10.0, "message expiry")
     energy = recorder.energy_by_minute()
     held = [e for t, e in energy.items() if sent + 120 <= t < sent + 1500]
@@ -496,13 +507,25 @@ def test_device_executes_commands_and_falls_back(
 def test_sim_room_command_stops_cleanly_on_sigterm(mosquitto_broker: Broker) -> None:
     base = "test/simroom/cli"
     recorder = Recorder(mosquitto_broker, base)
-    process = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "sim-room", "--host", mosquitto_broker.host,
-         "--port", str(mosquitto_broker.port), "--base", base, "--speed", "600",
-         "--clock-start", "2021-07-01T10:00:00Z", "--warmup-days", "0"],
-        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-        env={**os.environ, "PYTHONPATH": str(REPO)},
-    )
+    try:
+        code, output = _sim_room_until_sigterm(
+            ["--host", mosquitto_broker.host, "--port", str(mosquitto_broker.port), "--base", base,
+             "--speed", "600", "--clock-start", "2021-07-01T10:00:00Z", "--warmup-days", "0"],
+            {**os.environ, "PYTHONPATH": str(REPO)}, recorder)
+    finally:
+        recorder.close()
+    assert code == 0, output.decode()
+    assert b"received SIGTERM" in output
+
+
+def _sim_room_until_sigterm(argv: list[str], env: dict[str, str],
+                            recorder: Recorder) -> tuple[int, bytes]:
+    """``icnn-mpc sim-room`` with ``argv`` as a process, stopped by SIGTERM once ``recorder``
+    has its first room temperature (killed if it is still running after that): its exit status
+    and its output."""
+    process = subprocess.Popen([sys.executable, "-m", "service.cli", "sim-room", *argv],
+                               cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                               env=env)
     try:
         _wait(lambda: len(recorder.sensor("room_temperature")) >= 1, 20.0, "a sensor message")
         process.send_signal(signal.SIGTERM)
@@ -511,19 +534,13 @@ def test_sim_room_command_stops_cleanly_on_sigterm(mosquitto_broker: Broker) -> 
         if process.poll() is None:
             process.kill()
             process.wait()
-        recorder.close()
-    assert process.returncode == 0, output.decode()
-    assert b"received SIGTERM" in output
+    return process.returncode, output
 
 
 def test_sim_room_command_reports_an_unreachable_broker(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
+    port = free_port()
     rc = main(["sim-room", "--port", str(port), "--warmup-days", "0"])
     assert rc == 2
     assert f"127.0.0.1:{port}" in capsys.readouterr().err
@@ -589,28 +606,6 @@ def site_broker(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SecureBrok
         yield broker
 
 
-@contextmanager
-def _device_running(device: SimRoomDevice) -> Iterator[None]:
-    stop = threading.Event()
-    errors: list[BaseException] = []
-
-    def target() -> None:
-        try:
-            device.run(stop)
-        except BaseException as exc:  # surfaced in the test
-            errors.append(exc)
-
-    thread = threading.Thread(target=target, daemon=True)
-    thread.start()
-    try:
-        yield
-    finally:
-        stop.set()
-        thread.join(10.0)
-    assert not thread.is_alive()
-    assert not errors, errors
-
-
 @pytest.mark.broker
 @pytest.mark.parametrize("tls", [False, True], ids=["plain", "tls"])
 def test_the_device_logs_in_and_obeys_the_controller(site_broker: SecureBroker,
@@ -647,23 +642,16 @@ def test_sim_room_logs_in_with_a_password_file(site_broker: SecureBroker) -> Non
     recorder = Recorder(site_broker, base, "controller", site_broker.passwords["controller"])
     password_file = site_broker.secrets_dir / "mqtt_simroom_password"
     env = {k: v for k, v in os.environ.items() if k != PASSWORD_VARIABLE}
-    process = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "sim-room", "--host", site_broker.host,
-         "--port", str(site_broker.port), "--base", base, "--username", "simroom",
-         "--speed", "600", "--clock-start", "2021-07-01T10:00:00Z", "--warmup-days", "0"],
-        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-        env={**env, "PYTHONPATH": str(REPO), PASSWORD_FILE_VARIABLE: str(password_file)},
-    )
     try:
-        _wait(lambda: len(recorder.sensor("room_temperature")) >= 1, 20.0, "a sensor message")
-        process.send_signal(signal.SIGTERM)
-        output, _ = process.communicate(timeout=10)
+        code, output = _sim_room_until_sigterm(
+            ["--host", site_broker.host, "--port", str(site_broker.port), "--base", base,
+             "--username", "simroom", "--speed", "600", "--clock-start",
+             "2021-07-01T10:00:00Z", "--warmup-days", "0"],
+            {**env, "PYTHONPATH": str(REPO), PASSWORD_FILE_VARIABLE: str(password_file)},
+            recorder)
     finally:
-        if process.poll() is None:
-            process.kill()
-            process.wait()
         recorder.close()
-    assert process.returncode == 0, output.decode()
+    assert code == 0, output.decode()
     assert site_broker.passwords["simroom"].encode() not in output
 
 

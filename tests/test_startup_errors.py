@@ -18,18 +18,8 @@ from typing import Any
 import pytest
 
 from conftest import Broker
-from contract_gateway import ContractGateway
-from service_harness import (
-    REPO,
-    TOKEN,
-    Recorder,
-    Serve,
-    TimeBase,
-    free_port,
-    seed_history,
-    wait_for,
-    write_config,
-)
+from live_site import live_site
+from service_harness import REPO, TOKEN, free_port, wait_for, write_config
 
 pytestmark = pytest.mark.slow  # a real serve or many generated files: 10-60 s
 
@@ -68,6 +58,7 @@ def _bad_models(tmp: Path, model_pair: list[Path]) -> dict[str, tuple[list[Path]
     binary.write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00")
     cases["binary"] = ([binary, m180], "not a UTF-8 text file")
     cases["missing"] = ([tmp / "absent.json", m180], "cannot read")
+    cases["dev_zero"] = ([Path("/dev/zero"), m180], "not a regular file")
     cases["two_20_minute_models"] = ([m20, m20], "two models with a 20-minute step")
     return cases
 
@@ -130,25 +121,14 @@ def test_a_swapped_artifact_is_checked_before_it_is_used(
     shutil.copy(model_pair[0], m20)
     shutil.copy(model_pair[1], m180)
     good_text = m20.read_text()
-    clock = TimeBase.now("2021-07-05T10:00:00Z", SPEED)
-    store = tmp_path / "store.sqlite"
-    seed_history(store, "r", clock.start_s, ambient_c=ContractGateway.ambient_c,
-                 solar_w_m2=ContractGateway.solar_w_m2)
-    api_port = free_port()
-    config = write_config(
-        tmp_path / "controller.toml", broker_port=mosquitto_broker.port, api_port=api_port,
-        store=store, site="reload",
-        rooms=[{"name": "r", "base": BASE, "models": [str(m20), str(m180)],
-                "max_heat_kwh": 0.25, "sensor_interval_s": 60}])
-    recorder = Recorder(mosquitto_broker.host, mosquitto_broker.port, [f"{BASE}/valve/command"])
-    gateway = ContractGateway(mosquitto_broker.host, mosquitto_broker.port, BASE, clock.start_s,
-                              SPEED, clock.anchor_wall_s).start()
-    serve = Serve(config, clock, api_port, tmp_path / "serve.log")
+    with live_site(mosquitto_broker, tmp_path, name="reload", start="2021-07-05T10:00:00Z",
+                   speed=SPEED, models=[m20, m180], bases={"r": BASE}) as site:
+        clock, recorder = site.clock, site.recorder
+        serve = site.serve(site.config())
 
-    def mpc_after(sim_s: float) -> bool:
-        return any(c["mode"] == "mpc" and c["ts"] > _iso(sim_s) for c in recorder.commands())
+        def mpc_after(sim_s: float) -> bool:
+            return any(c["mode"] == "mpc" and c["ts"] > _iso(sim_s) for c in recorder.commands())
 
-    try:
         serve.wait_healthy()
         wait_for(lambda: mpc_after(clock.start_s), 20, "the MPC")
         assert serve.http.post("/reload").status_code == 401
@@ -177,10 +157,7 @@ def test_a_swapped_artifact_is_checked_before_it_is_used(
         r = serve.http.post("/reload", headers=serve.auth())
         assert r.json()["rooms"]["r"] == "reloaded"
         assert serve.http.get("/status").json()["reload_error"] is None
-    finally:
-        code = serve.stop()
-        gateway.stop()
-        recorder.close()
+    code = serve.stop()  # stopped at the site's end: its exit status
     assert code == 0
     log = serve.output()
     assert "Traceback" not in log and TOKEN not in log

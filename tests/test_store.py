@@ -3,25 +3,32 @@ StoreError (not a crash), retention prunes."""
 
 from __future__ import annotations
 
+import json
 import math
 import sqlite3
 import subprocess
 import sys
 import textwrap
 import time
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import pytest
 
+from models.control.decision import Plan
 from service.store import DecisionRecord, GridRow, Override, Store, StoreError
 
 REPO = Path(__file__).resolve().parents[1]
+PLAN = Plan(start_s=2400, step_end_s=(3600, 6000), u_kwh=(-0.1, -0.0),
+            room_temperature_c=(24.5, 24.25), lower_c=(21.0, 21.0), upper_c=(25.0, 25.0),
+            solver="clarabel", status="optimal", cost=1.5, solve_time_s=0.0125,
+            supply_mode="cooling")
 
 
-def _cycle(store: Store, room: str, t: int) -> None:
+def _cycle(store: Store, room: str, t: int, plan: Plan = PLAN) -> None:
     store.record_cycle(room, GridRow(t, 24.0, 23.0, 20.0, 100.0, -0.01),
                        DecisionRecord(room, t, "mpc", "mpc: optimal", 0.4, t // 1200, "clarabel",
-                                      "optimal", 12.5, None, {"u_kwh": [-0.1]}))
+                                      "optimal", 12.5, None, plan))
 
 
 def test_a_cycle_round_trips_with_missing_values(tmp_path: Path) -> None:
@@ -32,8 +39,27 @@ def test_a_cycle_round_trips_with_missing_values(tmp_path: Path) -> None:
     assert [r.time_s for r in rows] == [1200, 2400]
     assert rows[0].room_temperature == 24.0 and math.isnan(rows[0].solar_irradiance)
     last = store.last_decision("a")
-    assert last is not None and last.plan == {"u_kwh": [-0.1]} and last.duty == 0.4
+    assert last is not None and last.plan == PLAN and last.duty == 0.4
     assert store.readings("b", 0, 10**10) == []
+
+
+def test_a_plan_is_kept_as_the_json_of_its_fields(tmp_path: Path) -> None:
+    """The plan column holds a JSON object of the plan's fields, sequences as arrays; a plan
+    recorded before its supply mode was reads with the mode's default."""
+    path = tmp_path / "s.sqlite"
+    store = Store(path)
+    _cycle(store, "a", 2400)
+    legacy = {k: v for k, v in json.loads(json.dumps(asdict(PLAN))).items()
+              if k != "supply_mode"}
+    db = sqlite3.connect(path)
+    stored = db.execute("SELECT plan FROM decisions").fetchone()[0]
+    with db:
+        db.execute("UPDATE decisions SET plan = ?", (json.dumps(legacy),))
+    db.close()
+    assert stored == json.dumps(asdict(PLAN))
+    assert json.loads(stored)["u_kwh"] == [-0.1, -0.0]
+    last = store.last_decision("a")
+    assert last is not None and last.plan == replace(PLAN, supply_mode="")
 
 
 def test_committed_cycles_survive_kill_9(tmp_path: Path) -> None:
@@ -75,7 +101,7 @@ def test_overrides_and_their_audit_survive(tmp_path: Path) -> None:
     assert again.overrides()["a"] == Override("a", 100.0, 5000.0, "cleaning", "10.0.0.7")
     assert again.clear_override("a", 200.0, "override ended", "10.0.0.8")
     assert not again.clear_override("a", 201.0, "override ended", "x")
-    events = [(e["event"], e["actor"]) for e in again.audit("a")]
+    events = [(e.event, e.actor) for e in again.audit("a")]
     assert events == [("override ended", "10.0.0.8"), ("override set", "10.0.0.7")]
 
 
@@ -146,3 +172,25 @@ def test_reads_of_the_sequence_work_while_writes_fail(tmp_path: Path) -> None:
         store.reserve_seq("a")
     assert store.seq_end("a") == 256 and store.seq_end("b") == 0
     other.close()
+
+
+def test_a_cycle_the_database_cannot_take_never_blocks_the_ones_after_it(tmp_path: Path) -> None:
+    """A pending decision whose content SQLite refuses (an integer past 64 bits, a plan that is
+    not JSON) is dropped and counted; its reading and the cycles around it are recorded, and
+    every failure inside a transaction comes out as StoreError."""
+    store = Store(tmp_path / "s.sqlite")
+    poisoned = [DecisionRecord("a", 1200, "mpc", "mpc: optimal", 0.5, 10**20),
+                DecisionRecord("a", 2400, "mpc", "mpc: optimal", 0.5, 7,
+                               plan=replace(PLAN, cost=math.nan))]
+    store.record_cycle("a", GridRow(0, 22.0), DecisionRecord("a", 0, "mpc", "ok", 0.1, 1))
+    for record in poisoned:
+        store.record_cycle("a", GridRow(record.time_s, 22.0), record)
+    store.record_cycle("a", GridRow(3600, 22.0), DecisionRecord("a", 3600, "mpc", "ok", 0.2, 8))
+    assert [d.seq for d in store.decisions("a", -1, 4000)] == [1, 8]
+    assert [r.time_s for r in store.readings("a", -1, 4000)] == [0, 1200, 2400, 3600]
+    assert store.rejected_cycles == 2 and store.pending_cycles == 0
+    with pytest.raises(StoreError, match="OverflowError"):
+        store.readings("a", 10**20, 10**21)
+    with pytest.raises(StoreError, match="limit"):
+        store.reserve_seq("a", at_least=2**53)
+    assert store.writable()

@@ -8,15 +8,20 @@ import json
 
 import pytest
 
+from models.signals import SENSOR_NAMES
 from service.topics import (
     PAYLOAD_REASONS,
+    TOPIC_KINDS,
     PayloadError,
+    TopicRoute,
+    Topics,
     ValveCommandPayload,
     judge_valve_command,
     parse_forecast,
     parse_sensor,
     parse_supply_mode,
     parse_valve_command,
+    route_topic,
     valve_command_payload,
 )
 
@@ -97,3 +102,65 @@ def test_the_command_rule_of_the_contract() -> None:
     assert judge_valve_command(command(4, T0), now, (T0, 5), None, 300.0)[0] == "stale"
     assert judge_valve_command(command(6, T0), now, (T0, 5), None, 300.0)[0] == "accepted"
     assert judge_valve_command(command(1, T0 + 1), now, (T0, 5), None, 300.0)[0] == "accepted"
+
+
+HUGE_INTEGERS = ["100000000000000000000", "9223372036854775808", "-9223372036854775809",
+                 "9007199254740992", "1" + "0" * 400]
+
+
+@pytest.mark.parametrize("number", HUGE_INTEGERS)
+def test_huge_integers_in_every_numeric_field_are_refused_by_reason(number: str) -> None:
+    """Every number the contract takes is bounded: an integer past 2**53 or 64 bits (or one
+    float cannot hold) in any numeric field is a PayloadError with a bounded reason."""
+    from service.topics import (
+        PAYLOAD_REASONS,
+        PayloadError,
+        parse_forecast,
+        parse_sensor,
+        parse_valve_command,
+    )
+
+    ts, until = '"2026-07-01T12:00:00Z"', '"2026-07-01T13:00:00Z"'
+    command = {"duty": "0.5", "period_s": "1200", "mode": '"mpc"', "seq": "1", "ts": ts,
+               "valid_until": until}
+    cases = [lambda: parse_sensor("room_temperature", number.encode(), 1.78e9),
+             lambda: parse_sensor("solar_irradiance",
+                                  f'{{"value": {number}, "ts": {ts}}}'.encode(), 1.78e9)]
+    for key in ("ambient_temperature", "solar_irradiance"):
+        body = {"ts": '["2026-07-01T12:20:00Z"]', "ambient_temperature": "[20]",
+                "solar_irradiance": "[0]", key: f"[{number}]"}
+        text = "{" + ", ".join(f'"{k}": {v}' for k, v in body.items()) + "}"
+        cases.append(lambda text=text: parse_forecast(text.encode()))
+    for key in ("duty", "period_s", "seq"):
+        fields = {**command, key: number}
+        text = "{" + ", ".join(f'"{k}": {v}' for k, v in fields.items()) + "}"
+        cases.append(lambda text=text: parse_valve_command(text.encode()))
+    for case in cases:
+        with pytest.raises(PayloadError) as info:
+            case()
+        assert info.value.reason in PAYLOAD_REASONS and info.value.reason != "invalid"
+
+
+def test_a_rooms_topics_route_back_to_its_base_kind_and_sensor_name() -> None:
+    """The inverse of ``Topics``: each of a room's command and input topics gives its base, its
+    kind and the sensor's name; any other topic gives None."""
+    topics = Topics.for_room("nest", "umar-bedroom-1")
+    base = topics.base
+    for name in SENSOR_NAMES:
+        assert route_topic(topics.sensor(name)) == TopicRoute(base, "sensor", name)
+    assert route_topic(topics.supply_mode) == TopicRoute(base, "supply_mode", "supply_mode")
+    assert route_topic(topics.forecast_weather) == TopicRoute(base, "forecast")
+    assert route_topic(topics.valve_command) == TopicRoute(base, "valve_command")
+    assert {route.kind for route in (route_topic(topics.supply_mode),
+                                     route_topic(topics.forecast_weather),
+                                     route_topic(topics.valve_command),
+                                     route_topic(topics.sensor("heat_energy")))
+            if route is not None} == set(TOPIC_KINDS)
+    # a name the contract does not know is still a sensor topic (refused as unknown_sensor)
+    assert route_topic(f"{base}/sensor/humidity") == TopicRoute(base, "sensor", "humidity")
+    # the name is all after the last /sensor/; the command's levels are tried first
+    assert route_topic("a/sensor/b/sensor/c") == TopicRoute("a/sensor/b", "sensor", "c")
+    assert route_topic("a/sensor/valve/command") == TopicRoute("a/sensor", "valve_command")
+    for other in (topics.controller_status, "icnn-mpc/nest/controller/availability",
+                  f"{base}/forecast/other", f"{base}/valve/command/x", ""):
+        assert route_topic(other) is None, other

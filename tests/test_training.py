@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from models.icnn import artifact, crossval, training
+from models.icnn import artifact, crossval, fit_loop, masks, torch_factory, training
 from models.icnn import features as ft
 from models.icnn import torch_icnn as icnn
 from models.icnn.features import BaseGrid
@@ -52,7 +52,7 @@ def persistence_1h(grid: BaseGrid, mask: np.ndarray) -> float:
 def test_window_inside_and_time_split() -> None:
     mask = np.array([1, 1, 1, 0, 1, 1, 1, 1], dtype=bool)
     starts = np.arange(8)
-    inside = training.window_inside(mask, starts, before=1, after=1)
+    inside = masks.window_inside(mask, starts, before=1, after=1)
     assert inside.tolist() == [False, True, False, False, False, True, True, False]
     train, val = training.time_split(8, 0.25)
     assert train.tolist() == [True] * 6 + [False] * 2 and val.tolist() == [False] * 6 + [True] * 2
@@ -121,7 +121,7 @@ def test_fit_checks_its_arguments_and_reports_progress() -> None:
     samples = ft.training_samples(grid, 20)
     with pytest.raises(ValueError, match="samples are of 20 minutes"):
         training.fit(samples, "picnn", "mpc", 180)
-    reports: list[training.EpochReport] = []
+    reports: list[fit_loop.EpochReport] = []
     result = training.fit(samples, "ficnn", "mpc", epochs=2, hidden=(3,), progress=reports.append)
     assert [r.epoch for r in reports] == [1, 2] and reports[0].epochs == 2
     assert result.architecture.hidden == (3,) and result.metrics["n_train"] == samples.target_k.size
@@ -131,7 +131,7 @@ def test_evaluate_defines_the_horizons_of_each_sampling_time() -> None:
     grid = rc_grid(days=5)
     rng = np.random.default_rng(0)
     for step, keys in ((20, {"one_step", "1h", "6h", "24h"}), (180, {"one_step", "6h", "24h"})):
-        net = icnn.build(icnn.Architecture.paper("picnn", "amos", step), seed=1).to_numpy()
+        net = torch_factory.build(icnn.Architecture.paper("picnn", "amos", step), seed=1).to_numpy()
         metrics = training.evaluate(net, grid, rng.uniform(size=len(grid)) < 2)
         assert {k for k in metrics if not k.endswith("_count")} == keys
         assert all(metrics[f"{k}_count"] for k in keys)

@@ -14,7 +14,6 @@ from models.control.comfort import ComfortBand
 from models.control.decision import Decision, DecisionSettings, RoomModel, decide
 from models.control.mpc import MPCProblem, MPCSolution, SolveStatus, solution_from_plan
 from models.control.watchdog import ComfortWatchdog, MpcCycle
-from models.icnn.artifact import save
 from models.room.thermostat import Thermostat
 from models.timebase import BASE_PERIOD_S
 from service import controller as controller_module
@@ -22,8 +21,9 @@ from service.clock import SimClock
 from service.config import RoomSettings, Settings, StoreSettings
 from service.inputs import REQUIRED_SENSORS
 from service.runtime import Runtime
+from service_harness import MemoryPublisher
 
-from mpc_cases import random_network
+from mpc_cases import random_pair_files
 
 #: 2021-01-11 12:00 UTC, 13:00 in Zurich: day band 22..25 C
 NOON_S = 1_610_366_400
@@ -94,15 +94,12 @@ def _no_heat(problem: MPCProblem, solver: str) -> MPCSolution:
                               np.zeros(problem.n_steps), 0.001)
 
 
-def _room(tmp_path: Path, budget_kh: float = 2.0) -> Settings:
-    rng = np.random.default_rng(0)
-    models = []
-    for minutes in (20, 180):
-        path = tmp_path / f"m{minutes}.json"
-        save(path, random_network("picnn", "mpc", minutes, rng))
-        models.append(path)
+def _room(tmp_path: Path, budget_kh: float = 2.0, safety_floor: bool = False) -> Settings:
+    """A heating room; the safety floor is off by default, so that the watchdog is judged
+    alone (with it on, a room out of the band never gets the MPC's shut valve)."""
+    models = random_pair_files(tmp_path)
     room = RoomSettings(name="r", models=models, supply_mode="heating",
-                        comfort_watchdog_kh=budget_kh)
+                        comfort_watchdog_kh=budget_kh, safety_floor=safety_floor)
     return Settings(site="t", store=StoreSettings(path=tmp_path / "s.sqlite"), rooms=[room])
 
 
@@ -123,6 +120,65 @@ def _start(settings: Settings, now_s: int) -> Runtime:
     for room in runtime.rooms.values():
         room.restore(now_s)
     return runtime
+
+
+def test_the_safety_floor_opens_the_valve_a_failing_mpc_keeps_shut(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The MPC of the watchdog's case (no heat, the room 1 K below the band in heating) with
+    the floor on: from its first cycle every duty is the thermostat's 1.0; the floor's cycles
+    are counted, and the watchdog, which judges the MPC's own duty, still takes the room after
+    the same six cycles."""
+    from models.control.decision import DecisionKind
+
+    real_decide = decide
+    monkeypatch.setattr(controller_module, "decide", lambda s, m, st, th: real_decide(
+        s, m, st, th, _no_heat))
+    t = NOON_S - 40 * P
+    runtime = _start(_room(tmp_path, safety_floor=True), t)
+    decisions = [_cycle(runtime, t + k * P) for k in range(40)]
+    warmed = [d for d in decisions if d.kind is not DecisionKind.WARMING_UP]
+    assert len(warmed) == 16 and all(d.duty == 1.0 for d in warmed)
+    assert [d.kind for d in warmed] == [DecisionKind.FLOOR] * 6 + \
+        [DecisionKind.COMFORT_WATCHDOG] * 10
+    assert runtime.metrics.floors.labels("r")._value.get() == 6
+    assert runtime.metrics.fallbacks.labels("r", "comfort_watchdog")._value.get() == 10
+    runtime.store.close()
+
+
+def test_between_cycles_the_floor_hands_the_room_to_the_thermostat(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The same failing MPC with the room inside the band at the cycle (its duty 0 stands):
+    when a reading between two cycles finds the room below the band, the thermostat's open
+    valve goes out within that minute and keeps the room until the next cycle; with the room
+    back inside the band there, the MPC's duty stands again."""
+
+    from models.control.decision import DecisionKind
+
+
+    real_decide = decide
+    monkeypatch.setattr(controller_module, "decide", lambda s, m, st, th: real_decide(
+        s, m, st, th, _no_heat))
+    t = NOON_S - 40 * P
+    runtime = _start(_room(tmp_path, safety_floor=True), t)
+    room = runtime.rooms["r"]
+    broker = MemoryPublisher()
+    room.publisher = broker
+    for k in range(30):  # past the warm-up, the room 0.3 K inside the band
+        _cycle(runtime, t + k * P, room_c=22.3)
+    t0 = t + 29 * P
+    assert room.kind is DecisionKind.MPC and broker.commands[-1]["duty"] == 0.0
+    for minute in range(1, 4):
+        now = t0 + 60 * minute
+        assert room.inputs.accept_sensor("room_temperature", 22.1 - 0.2 * minute, now - 5,
+                                         now) is None
+        room.run_minute(now, now)
+    last = broker.commands[-3:]
+    assert [(c["mode"], c["duty"], c["period_s"]) for c in last] == [("thermostat", 1.0, 60)] * 3
+    assert room.kind is DecisionKind.FLOOR and room.reason.startswith("floor: 21.90 C below")
+    assert runtime.metrics.floors.labels("r")._value.get() == 1
+    d = _cycle(runtime, t0 + P, room_c=22.6)  # inside the band, below the closing 23.0 C
+    assert d.kind is DecisionKind.MPC and d.duty == 0.0 and room.mode == "mpc"
+    runtime.store.close()
 
 
 def test_a_failing_mpc_goes_to_the_thermostat_until_its_charge_has_left_the_window(

@@ -69,6 +69,17 @@ def test_short_gap_is_interpolated_linearly(tmp_path: Path) -> None:
     assert np.allclose(w.solar_irradiance_w_m2, 100.0)
 
 
+def test_short_gaps_at_the_ends_of_the_file_are_held(tmp_path: Path) -> None:
+    times = _minutes("2021-06-01T00:00:00Z", 120)
+    rows = [(t, f"{10.0 + i * 0.1:.1f}", "100") for i, t in enumerate(times)]
+    for i in [*range(0, 5), *range(110, 120)]:
+        rows[i] = (times[i], "", "")
+    w = read_weather_csv(_write_csv(tmp_path / "w.csv", rows))
+    assert np.all(w.ambient_temperature_c[:5] == w.ambient_temperature_c[5])
+    assert np.all(w.ambient_temperature_c[110:] == w.ambient_temperature_c[109])
+    assert w.ambient_temperature_c[5] == 10.5 and w.ambient_temperature_c[109] == 20.9
+
+
 def test_missing_rows_are_gaps_too(tmp_path: Path) -> None:
     times = _minutes("2021-06-01T00:00:00Z", 60)
     rows = [(t, f"{i:.1f}", "5") for i, t in enumerate(times) if not 10 <= i < 20]

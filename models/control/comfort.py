@@ -17,12 +17,6 @@ from numpy.typing import ArrayLike, NDArray
 
 from models.errors import ConfigError
 
-
-def _utc_offset_s(time_s: float, zone: ZoneInfo) -> float:
-    offset = datetime.fromtimestamp(time_s, tz=UTC).astimezone(zone).utcoffset()
-    return 0.0 if offset is None else offset.total_seconds()
-
-
 #: How far inside the band the MPC plans unless a room says otherwise, K (see ``tightened``).
 DEFAULT_PLANNING_MARGIN_K = 0.2
 

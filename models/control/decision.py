@@ -1,36 +1,31 @@
 """The decision of one control cycle: snapshot in, decision out. No I/O, no clock, no globals.
 
-The same function decides live (``icnn-mpc serve``), in accelerated simulation and in unit tests;
-the service builds the :class:`Snapshot` from what it received and measured (ages of signals),
-and publishes and records the :class:`Decision`.
+The same function decides live (``icnn-mpc serve``), in the backtest and in unit tests; the
+service builds the :class:`Snapshot` from what it received and measured, and publishes and
+records the :class:`Decision`. The first check that applies decides:
 
-Order of the checks; the first that applies decides:
+1. an operator override: the thermostat;
+2. supply ``off``: the valve stays closed (duty 0, mode ``mpc``);
+3. no model loaded: the thermostat;
+4. a required signal missing, stale or out of range: the thermostat;
+5. the comfort watchdog (:mod:`models.control.watchdog`) trips or holds the room: the thermostat;
+6. grid history shorter than the features need: the thermostat (``warming up: ...``);
+7. a forecast that does not cover the horizon: the MPC on a persistence forecast
+   (``degraded: persistence forecast``);
+8. no usable plan from the solver: the thermostat (``solver: ...``).
 
-1. an operator override forces the thermostat;
-2. supply ``off``: nothing to control, the valve stays closed (duty 0, mode ``mpc``: the
-   controller is in charge and decided so);
-3. no model loaded (a new site): the thermostat;
-4. a required signal missing, stale or out of range (the service lists them): the thermostat;
-5. the comfort watchdog (:mod:`models.control.watchdog`): the MPC let the room leave the band with
-   capacity unused for its budget over the last 24 hours, or did and the watchdog holds the room
-   until those cycles have left the window: the thermostat, reason ``comfort watchdog: ...``;
-6. the history on the 20-minute grid does not cover the features (9 h for the paper's 180-minute
-   model): the thermostat, reason ``warming up: 3.2 h of 9.0 h history``;
-7. a forecast that does not cover the horizon: the MPC still runs, on a persistence forecast
-   built from the measured ambient temperature and irradiance (``degraded: persistence
-   forecast``);
-8. the solver returns no plan, or an unusable one: the thermostat, reason ``solver: ...``.
-
-Otherwise the first move of the plan becomes the duty cycle
-(:func:`models.room.valve.duty_from_heat`).
+Otherwise the plan's first move becomes the duty (:func:`models.room.valve.duty_from_heat`),
+under the safety floor where it is on (:func:`safety_floor`, kind ``floor`` where it changed the
+duty). What decided is the decision's :class:`DecisionKind`; its reason is prose for a person,
+and nothing reads state out of it.
 """
 
 from __future__ import annotations
 
-import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from enum import StrEnum
 from typing import Literal
 
 import numpy as np
@@ -41,6 +36,7 @@ from models.control.mpc import MPCProblem, MPCSettings, MPCSolution, SolveStatus
 from models.control.solvers import DEFAULT_SOLVER, solve
 from models.control.watchdog import ComfortWatchdog, MpcCycle
 from models.errors import DataError
+from models.gaps import fill_short_gaps
 from models.icnn.rollout import Horizon, RolloutWindow
 from models.room.thermostat import Thermostat
 from models.room.valve import duty_from_heat
@@ -63,8 +59,6 @@ SolveFunction = Callable[[MPCProblem, str], MPCSolution]
 class GridHistory:
     """Measured values on the 20-minute grid, oldest first, the last at ``end_s``; NaN = missing.
 
-    Attributes
-    ----------
     end_s : UTC epoch seconds of the last grid instant (the cycle's t0), a multiple of 1200
     room_temperature_c, neighbor_temperature_c, ambient_temperature_c : shape (n,), C, at the
         grid instants ``end_s - (n - 1 - i) * 1200``
@@ -104,13 +98,11 @@ class Snapshot:
     room_temperature_c : the latest room temperature reading (NaN if none), C
     forecast : the latest weather forecast, or None
     supply_mode : "cooling", "heating" or "off"
-    signal_problems : one text per required signal that is missing, stale or out of range,
-        e.g. ``"room_temperature 5.0 min old (max 2.0 min)"``; the service measures the ages
-    override_reason : the operator's override in force (its reason), or None
-    mpc_cycles : the cycles the MPC decided in the last day (what the comfort watchdog judges,
-        against the room temperatures of ``history``)
-    watchdog_holding : the comfort watchdog decided the latest cycle that either it or the MPC
-        decided
+    signal_problems : one text per required signal missing, stale or out of range (the service
+        measures the ages), e.g. ``"room_temperature 5.0 min old (max 2.0 min)"``
+    override_reason : the reason of the operator's override in force, or None
+    mpc_cycles : the MPC's cycles of the last day (what the comfort watchdog judges)
+    watchdog_holding : the watchdog decided the latest cycle that either it or the MPC decided
     """
 
     time_s: int
@@ -138,11 +130,13 @@ class DecisionSettings:
 
     comfort : the band the MPC plans against
     watchdog : the comfort watchdog on the occupants' band, or None (off)
+    floor_band : the occupants' band of the safety floor (:func:`safety_floor`), or None (off)
     """
 
     comfort: ComfortBand = field(default_factory=ComfortBand)
     mpc: MPCSettings = field(default_factory=MPCSettings)
     watchdog: ComfortWatchdog | None = None
+    floor_band: ComfortBand | None = None
 
 
 @dataclass(frozen=True)
@@ -169,19 +163,62 @@ class Plan:
     supply_mode: str = ""  # "cooling" or "heating": what the duty of u_kwh[0] acts in
 
 
+class DecisionKind(StrEnum):
+    """What decided a cycle. The value is the label of the fallback metric and what the store
+    keeps; :attr:`mode` is the command's mode (``mpc`` where the controller's plan or its
+    "nothing to do" decided, else ``thermostat``)."""
+
+    MPC = "mpc"
+    #: the MPC's duty, raised to the thermostat's or closed by the safety floor
+    FLOOR = "floor"
+    SUPPLY_OFF = "supply_off"
+    OVERRIDE = "override"
+    NO_MODEL = "no_model"
+    SIGNALS = "signals"
+    COMFORT_WATCHDOG = "comfort_watchdog"
+    WARMING_UP = "warming_up"
+    PROBLEM = "problem"
+    SOLVER = "solver"
+    #: the service's own: the decision step overran its limit, earlier solves still hang, or
+    #: it raised
+    TIMEOUT = "timeout"
+    BUSY = "busy"
+    ERROR = "error"
+
+    @property
+    def mode(self) -> DecisionMode:
+        return "mpc" if self in (DecisionKind.MPC, DecisionKind.FLOOR,
+                                 DecisionKind.SUPPLY_OFF) else "thermostat"
+
+    @property
+    def is_fallback(self) -> bool:
+        """The thermostat decided in place of the MPC."""
+        return self.mode == "thermostat"
+
+
+#: the kinds that are fallbacks, in declaration order (the metric's label values)
+FALLBACK_KINDS: tuple[DecisionKind, ...] = tuple(k for k in DecisionKind if k.is_fallback)
+
+
 @dataclass(frozen=True)
 class Decision:
-    """What the cycle decided: the duty cycle for the coming period, who decided and why."""
+    """What the cycle decided: the duty cycle for the coming period, what decided (``kind``)
+    and why, in words (``reason``)."""
 
-    mode: DecisionMode
+    kind: DecisionKind
     duty: float
     reason: str
     plan: Plan | None = None
     degraded: str | None = None
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "kind", DecisionKind(self.kind))  # ValueError: not a kind
         if not (math.isfinite(self.duty) and 0.0 <= self.duty <= 1.0):
             raise ValueError(f"decision: duty must be finite in [0, 1], got {self.duty!r}")
+
+    @property
+    def mode(self) -> DecisionMode:
+        return self.kind.mode
 
 
 def decide(
@@ -196,26 +233,29 @@ def decide(
     ``thermostat`` is stepped (it keeps its hysteresis state) whenever it decides.
     """
     if snapshot.override_reason is not None:
-        return _thermostat(snapshot, thermostat, f"override: {snapshot.override_reason}")
+        return _thermostat(snapshot, thermostat, DecisionKind.OVERRIDE,
+                           f"override: {snapshot.override_reason}")
     if snapshot.supply_mode == "off":
-        return Decision("mpc", 0.0, "supply off: valve closed")
+        return Decision(DecisionKind.SUPPLY_OFF, 0.0, "supply off: valve closed")
     if model is None:
-        return _thermostat(snapshot, thermostat, "no model loaded")
+        return _thermostat(snapshot, thermostat, DecisionKind.NO_MODEL, "no model loaded")
     if snapshot.signal_problems:
-        return _thermostat(snapshot, thermostat, "signals: " + "; ".join(snapshot.signal_problems))
+        return _thermostat(snapshot, thermostat, DecisionKind.SIGNALS,
+                           "signals: " + "; ".join(snapshot.signal_problems))
     if settings.watchdog is not None:
         history_c = dict(zip(snapshot.history.time_s.tolist(),
                              snapshot.history.room_temperature_c.tolist(), strict=True))
         verdict = settings.watchdog.verdict(snapshot.time_s, snapshot.mpc_cycles, history_c,
                                             snapshot.watchdog_holding)
         if verdict is not None:
-            return _thermostat(snapshot, thermostat, verdict)
+            return _thermostat(snapshot, thermostat, DecisionKind.COMFORT_WATCHDOG, verdict)
     horizon = model.horizon
     need = horizon.history_periods
     history, covered = _filled_history(snapshot.history, need)
     if history is None:
-        return _thermostat(snapshot, thermostat, f"warming up: {covered * BASE_PERIOD_S / 3600:.1f}"
-                           f" h of {need * BASE_PERIOD_S / 3600:.1f} h history")
+        return _thermostat(snapshot, thermostat, DecisionKind.WARMING_UP,
+                           f"warming up: {covered * BASE_PERIOD_S / 3600:.1f} h of "
+                           f"{need * BASE_PERIOD_S / 3600:.1f} h history")
     degraded = None
     forecast = snapshot.forecast
     if forecast is None or not covers(forecast, snapshot.time_s, horizon):
@@ -227,23 +267,63 @@ def decide(
     try:
         problem = MPCProblem.build(horizon, window, settings.comfort, mpc_settings)
     except ValueError as exc:
-        return _thermostat(snapshot, thermostat, f"problem: {exc}")
+        return _thermostat(snapshot, thermostat, DecisionKind.PROBLEM, f"problem: {exc}")
     solution = solve_function(problem, model.solver)
     usable = _usable(solution)
     if usable is not None:
-        return _thermostat(snapshot, thermostat, f"solver: {usable}", _plan(problem, solution))
+        return _thermostat(snapshot, thermostat, DecisionKind.SOLVER, f"solver: {usable}",
+                           _plan(problem, solution))
     duty = duty_from_heat(float(solution.u_kwh[0]), mpc_settings.mode, mpc_settings.max_heat_kwh)
-    return Decision("mpc", duty, f"mpc: {solution.status.value}", _plan(problem, solution),
-                    degraded)
+    reason = f"mpc: {solution.status.value}"
+    kind = DecisionKind.MPC
+    if settings.floor_band is not None:
+        floored, why = safety_floor(duty, snapshot, settings.floor_band)
+        if why is not None:
+            kind, duty, reason = DecisionKind.FLOOR, floored, f"floor: {why} ({reason})"
+    return Decision(kind, duty, reason, _plan(problem, solution), degraded)
 
 
-def _thermostat(snapshot: Snapshot, thermostat: Thermostat, reason: str,
+def band_excursion(room_c: float, time_s: int, supply: SupplyState,
+                   band: ComfortBand) -> tuple[str | None, str | None]:
+    """Where ``room_c`` (C) lies outside ``band`` at ``time_s``: (the edge it passed on the
+    side the supply acts on, e.g. ``"above 25.0 C"`` in cooling; the edge on the other side),
+    each None where it did not. Both None with the supply off or without a finite reading."""
+    if supply == "off" or not math.isfinite(room_c):
+        return None, None
+    lower, upper = band.bounds(np.array([time_s]))
+    lo, hi = float(lower[0]), float(upper[0])
+    above = f"above {hi:.1f} C" if room_c > hi else None
+    below = f"below {lo:.1f} C" if room_c < lo else None
+    return (above, below) if supply == "cooling" else (below, above)
+
+
+def safety_floor(duty: float, snapshot: Snapshot, band: ComfortBand
+                 ) -> tuple[float, str | None]:
+    """The MPC's ``duty`` (in [0, 1]) under the safety floor; returns (duty, why it changed or
+    None where it stands).
+
+    With the measured room temperature outside ``band`` on the side the supply acts on
+    (:func:`band_excursion`), the duty is what the thermostat commands there: open, 1.0 (its
+    opening threshold lies inside the band). Outside on the other side the valve closes. The
+    floor holds for this cycle only: back inside the band, the MPC's duty stands. Without a
+    finite reading, or with the supply off, the duty stands.
+    """
+    t_c, supply = snapshot.room_temperature_c, snapshot.supply_mode
+    acting_edge, other_edge = band_excursion(t_c, snapshot.time_s, supply, band)
+    if acting_edge is not None and duty < 1.0:
+        return 1.0, f"{t_c:.2f} C {acting_edge}, the thermostat's duty 1.00"
+    if other_edge is not None and duty > 0.0:
+        return 0.0, f"{t_c:.2f} C {other_edge} in {supply}: valve closed"
+    return duty, None
+
+
+def _thermostat(snapshot: Snapshot, thermostat: Thermostat, kind: DecisionKind, reason: str,
                 plan: Plan | None = None) -> Decision:
     mode = snapshot.supply_mode
     if mode == "off":
-        return Decision("thermostat", 0.0, reason + "; supply off", plan)
+        return Decision(kind, 0.0, reason + "; supply off", plan)
     duty = thermostat.step(snapshot.room_temperature_c, snapshot.time_s, supply_mode=mode)
-    return Decision("thermostat", duty, reason, plan)
+    return Decision(kind, duty, reason, plan)
 
 
 def _with_mode(settings: MPCSettings, mode: Literal["cooling", "heating"]) -> MPCSettings:
@@ -292,7 +372,7 @@ def _filled_history(history: GridHistory, need: int) -> tuple[GridHistory | None
     all known; else (None, periods covered by the contiguous known suffix)."""
     arrays = [history.room_temperature_c, history.neighbor_temperature_c,
               history.ambient_temperature_c, history.solar_irradiance_w_m2]
-    filled = [_fill_gaps(a, MAX_FILLED_GAP_PERIODS) for a in arrays]
+    filled = [_fill_gaps(a) for a in arrays]
     # the neighbour temperature is used at t0 only
     known = np.isfinite(filled[0]) & np.isfinite(filled[2]) & np.isfinite(filled[3])
     known[-1] &= bool(np.isfinite(filled[1][-1]))
@@ -307,16 +387,10 @@ def _filled_history(history: GridHistory, need: int) -> tuple[GridHistory | None
     return GridHistory(history.end_s, *filled), covered
 
 
-def _fill_gaps(values: Array, max_periods: int) -> Array:
-    """Linear interpolation across interior NaN runs of at most ``max_periods`` values."""
-    out = np.array(values, dtype=np.float64)
-    known = np.flatnonzero(np.isfinite(out))
-    if known.size < 2:
-        return out
-    for a, b in itertools.pairwise(known):
-        if 1 < b - a <= max_periods + 1:
-            out[a + 1 : b] = np.interp(np.arange(a + 1, b), [a, b], [out[a], out[b]])
-    return out
+def _fill_gaps(values: Array) -> Array:
+    """``values`` with interior gaps of up to MAX_FILLED_GAP_PERIODS interpolated; gaps at the
+    ends stay missing (nothing measured lies beyond them)."""
+    return fill_short_gaps(values, MAX_FILLED_GAP_PERIODS, edges="leave")[0]
 
 
 def covers(forecast: WeatherForecast, t0_s: int, horizon: Horizon) -> bool:
@@ -332,8 +406,8 @@ def _persistence(history: GridHistory, t0_s: int, horizon: Horizon) -> WeatherFo
     """Persistence forecast from the measured history (:func:`persistence_forecast` when a day of
     irradiance is known; otherwise temperature and irradiance are both held)."""
     horizon_s = horizon.forecast_periods * BASE_PERIOD_S
-    amb = _fill_gaps(history.ambient_temperature_c, MAX_FILLED_GAP_PERIODS)
-    sun = _fill_gaps(history.solar_irradiance_w_m2, MAX_FILLED_GAP_PERIODS)
+    amb = _fill_gaps(history.ambient_temperature_c)
+    sun = _fill_gaps(history.solar_irradiance_w_m2)
     day = 86400 // BASE_PERIOD_S + 1
     if len(history) > day and np.all(np.isfinite(amb[-day:])) and np.all(np.isfinite(sun[-day:])):
         # the weather grid stamps interval starts: the interval ending at instant i starts 20 min

@@ -1,17 +1,12 @@
 """The MPC horizon and the panel capacity: the paper's defaults, shared by the controller and the
 benchmarks.
 
-Horizon: the paper's 7 hours are 3 steps of the 20-minute model followed by 2 steps of the
-180-minute model (move blocking). The paper needs the second model because its 20-minute networks
-drift within hours (no restoring force: a 6-hour rollout of 18 steps is an order of magnitude
-worse than 2 steps of the 180-minute model). A 20-minute model that stays accurate over the whole
-horizon (the stable leak forms, the linear baseline; ``cv`` reports its 6h and 24h errors) can
-carry the horizon alone: ``ONE_MODEL_STEPS`` (21 x 20 min = 7 h) or ``{20: 72}`` (24 h, for
-pre-cooling), one decision per 20 minutes.
-
-Capacity: where a site does not state it, the largest heat the panels delivered in one 20-minute
-period of the data, in the mode's direction, so that the models are never asked to extrapolate
-beyond what they were trained on.
+Horizon: by default the paper's 7 hours, 3 steps of the 20-minute model and 2 of the 180-minute
+model (:data:`PAPER_STEPS`, move blocking); a 20-minute model accurate over the whole horizon
+(the stable forms, the linear baseline) can carry it alone (:data:`ONE_MODEL_STEPS`, or
+``{20: 72}`` for 24 h), one decision per 20 minutes. Capacity, where a site does not state it:
+the largest heat the panels delivered in one 20-minute period of the data, in the mode's
+direction, so that the models are never asked to extrapolate.
 """
 
 from __future__ import annotations
@@ -65,15 +60,9 @@ def build_horizon(
 def capacity_from_data(heat_energy_kwh: NDArray[np.float64], mode: str) -> float:
     """Panel capacity, kWh per 20-minute period: the most delivered in one period of the data.
 
-    Parameters
-    ----------
-    heat_energy_kwh : shape (N,), heat per base period, kWh, negative when cooling (NaN ignored)
-    mode : "cooling" or "heating"
-
-    Raises
-    ------
-    ConfigError
-        The data hold no energy in the mode's direction.
+    heat_energy_kwh : shape (N,), heat per base period, kWh, negative when cooling (NaN ignored);
+    mode : "cooling" or "heating". Raises ConfigError when the data hold no energy in the mode's
+    direction.
     """
     heat = heat_energy_kwh[np.isfinite(heat_energy_kwh)]
     delivered = -heat.min(initial=0.0) if mode == "cooling" else heat.max(initial=0.0)

@@ -4,23 +4,13 @@
     subject to  T_min,k - eps_k <= T_{k+1}(u) <= T_max,k + eps_k,   eps_k >= 0,
                 u_min <= u_k <= u_max,                              k = 0 .. S-1
 
-``T_{k+1}(u)`` is the ICNN rollout over the horizon (``models.icnn.rollout``). Decisions are move
-blocked: ``u_k`` is the heat per 20-minute base period in kWh (the paper's -0.6 kWh .. 0 for
-cooling), held over step k, so the step delivers ``q_k = p_k u_k`` where ``p_k`` is the number of
-base periods in step k (1 for a 20-minute step, 9 for a 180-minute one). The cost weights each
-step by ``p_k``: it is the paper's stage cost summed over the 20-minute periods the step covers,
-so a three-hour block is not nine times cheaper than nine twenty-minute ones. Comfort bounds are
-imposed at the end of each step, where the model predicts.
-
-The linear slack term ``mu eps_k`` is ours, not the paper's. With the quadratic penalty alone a
-violation costs nothing at the margin (d/d eps of lambda eps^2 is 0 at eps = 0), so whenever the
-upper bound binds the optimum buys a little discomfort for energy. A linear (exact) penalty with
-``mu`` above the constraint's multiplier keeps the slack at zero whenever a plan inside the band
-exists, and still softens the band when none does. ``slack_linear_weight = 0`` is the paper's
-cost exactly.
-
-The problem is built once per control cycle from the current state and forecast; solvers read it
-and never write to it (``models.control.solvers``).
+``T_{k+1}(u)`` is the ICNN rollout over the horizon (``models.icnn.rollout``), the comfort bounds
+hold at the end of each step. Decisions are move blocked: ``u_k`` is the heat per 20-minute base
+period in kWh (the paper's -0.6 kWh .. 0 for cooling), held over step k of ``p_k`` base periods
+(1 for a 20-minute step, 9 for a 180-minute one), and the stage cost is weighted by ``p_k``. The
+linear slack term ``mu eps_k`` is ours (``slack_linear_weight``; 0 gives the paper's cost, and
+``docs/decisions.md`` says why). The problem is built once per cycle; solvers
+(``models.control.solvers``) read it and never write to it.
 """
 
 from __future__ import annotations
@@ -28,7 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from enum import StrEnum
 from functools import cached_property
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -100,19 +90,60 @@ def minimal_slack_k(temperature_c: Array, lower_c: Array, upper_c: Array,
     return np.maximum(upper, np.maximum(lower_c - temperature_c, 0.0))
 
 
+def stage_costs(settings: MPCSettings, u_kwh: Array, slack_k: Array) -> Array:
+    """The stage cost R u^2 + lambda eps^2 + mu eps of every step, element by element; u_kwh
+    (kWh per base period) and slack_k (K) of the same shape, (S,) or a batch (B, S)."""
+    st = settings
+    stage: Array = (st.input_weight * u_kwh**2 + st.slack_weight * slack_k**2
+                    + st.slack_linear_weight * slack_k)
+    return stage
+
+
 def plan_cost(settings: MPCSettings, step_periods: Array | NDArray[np.int64], u_kwh: Array,
               slack_k: Array) -> float:
     """The MPC's objective sum_k p_k (R u_k^2 + lambda eps_k^2 + mu eps_k), where p_k is the
     number of base periods of step k; u_kwh (kWh per base period) and slack_k (K) shape (S,)."""
     u = np.asarray(u_kwh, dtype=np.float64)
     eps = np.asarray(slack_k, dtype=np.float64)
-    st = settings
-    stage = st.input_weight * u**2 + st.slack_weight * eps**2 + st.slack_linear_weight * eps
-    return float(np.sum(step_periods * stage))
+    return float(np.sum(step_periods * stage_costs(settings, u, eps)))
+
+
+class PlanCost:
+    """How every problem with the MPC's cost judges a plan: the minimal slack on its band
+    ``lower_c``..``upper_c`` (S,), C, and the cost under its ``settings`` with steps of
+    ``step_periods`` (S,) base periods, both for the true temperatures at the end of every step
+    that the problem computes (:meth:`end_temperature_c`)."""
+
+    if TYPE_CHECKING:
+        lower_c: Array
+        upper_c: Array
+        settings: MPCSettings
+
+        @property
+        def step_periods(self) -> Array | NDArray[np.int64]: ...
+
+    def end_temperature_c(self, u_kwh: Array) -> Array:
+        """The true room temperature at the end of every step under ``u_kwh`` (S,), C."""
+        raise NotImplementedError
+
+    def minimal_slack(self, temperature_c: Array) -> Array:
+        """Smallest eps_k >= 0 that makes ``temperature_c`` (S,) feasible, K."""
+        return minimal_slack_k(temperature_c, self.lower_c, self.upper_c,
+                               self.settings.enforce_lower_bound)
+
+    def cost(self, u_kwh: Array, slack_k: Array) -> float:
+        """The objective sum_k p_k (R u_k^2 + lambda eps_k^2 + mu eps_k) (:func:`plan_cost`)."""
+        return plan_cost(self.settings, self.step_periods, u_kwh, slack_k)
+
+    def evaluate(self, u_kwh: Array) -> tuple[Array, Array, float]:
+        """(true temperatures, minimal slack, cost) of an input sequence: how plans are judged."""
+        temperature = self.end_temperature_c(u_kwh)
+        slack = self.minimal_slack(temperature)
+        return temperature, slack, self.cost(u_kwh, slack)
 
 
 @dataclass(frozen=True)
-class MPCProblem:
+class MPCProblem(PlanCost):
     """One instance of paper eq. 8: horizon, state and forecast, comfort band, weights.
 
     Attributes
@@ -217,20 +248,9 @@ class MPCProblem:
             d_delta[s] = grad @ d_features
         return self.initial_temperature_c + np.cumsum(delta), np.cumsum(d_delta, axis=0)
 
-    def minimal_slack(self, temperature_c: Array) -> Array:
-        """Smallest eps_k >= 0 that makes ``temperature_c`` (S,) feasible, K."""
-        return minimal_slack_k(temperature_c, self.lower_c, self.upper_c,
-                               self.settings.enforce_lower_bound)
-
-    def cost(self, u_kwh: Array, slack_k: Array) -> float:
-        """The objective sum_k p_k (R u_k^2 + lambda eps_k^2 + mu eps_k) (:func:`plan_cost`)."""
-        return plan_cost(self.settings, self.step_periods, u_kwh, slack_k)
-
-    def evaluate(self, u_kwh: Array) -> tuple[Array, Array, float]:
-        """(true temperatures, minimal slack, cost) of an input sequence: how plans are judged."""
-        temperature = self.rollout(u_kwh)
-        slack = self.minimal_slack(temperature)
-        return temperature, slack, self.cost(u_kwh, slack)
+    def end_temperature_c(self, u_kwh: Array) -> Array:
+        """The true rollout (:meth:`rollout`): how plans are judged."""
+        return self.rollout(u_kwh)
 
 
 class SolveStatus(StrEnum):
@@ -248,19 +268,14 @@ class Certificate:
     """The evidence behind a status, computed by the solver itself from the unscaled problem.
 
     lower_bound : a proven lower bound on the optimal cost of the MPC problem
-    gap : the returned plan's cost minus lower_bound (>= 0 up to rounding); the status is
-        OPTIMAL only when it is within the solver's stated tolerance
-    method : how the bound was proven ("no heat, monotone rollout", "epigraph QP",
-        "branch and bound")
+    gap : the plan's cost minus lower_bound (>= 0 up to rounding); OPTIMAL only within tolerance
+    method : "no heat, monotone rollout", "epigraph QP" or "branch and bound"
     nodes : relaxations solved to prove it (0 for the monotone argument)
-    primal_objective : objective of the root relaxation (the epigraph QP over the whole input
-        box) at the backend's point
-    duality_gap : primal_objective minus the certified bound of that QP
-    primal_residual : largest constraint or bound violation of the backend's point in that QP
-    dual_residual : infinity norm of its stationarity residual P x + q + A^T y + y_bounds: how far
-        the backend's multipliers are from exact (the bound is valid regardless)
-
-    The four QP fields are NaN where no QP was solved, and zero for the monotone argument.
+    primal_objective, duality_gap, primal_residual, dual_residual : of the root relaxation (the
+        epigraph QP over the whole input box) at the backend's point: its objective, that minus
+        the certified bound, the largest constraint or bound violation, and the infinity norm of
+        the stationarity residual ``P x + q + A^T y + y_bounds`` (the bound is valid regardless);
+        NaN where no QP was solved, zero for the monotone argument
     """
 
     primal_objective: float

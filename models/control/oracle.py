@@ -1,45 +1,20 @@
 """The oracle: paper eq. 8 on the simulated room's own dynamics and true weather, solved exactly.
 
-The bound a learned controller is measured against. It has the cost of
-:class:`models.control.mpc.MPCProblem` (``sum_k p_k (R u_k^2 + lambda eps_k^2 + mu eps_k)``), its
-comfort band at the end of every step, its move-blocked horizon (3 x 20 min + 2 x 180 min by
-default) and its input bounds; only the prediction differs: instead of a network it is the
-resistance-capacitance room of :mod:`models.room.plant` itself, driven by the weather, the
-internal gains and the solar gain factor (blinds) that actually happen.
+The bound a learned controller is measured against: the cost, comfort band, move-blocked horizon
+and input bounds of :class:`models.control.mpc.MPCProblem`, with the prediction of the
+resistance-capacitance room of :mod:`models.room.plant` itself (its explicit Euler sub-steps),
+driven by the weather, internal gains and solar gain factor that actually happen.
 
-Dynamics. The plant integrates explicit Euler with ``substeps`` per minute; the oracle propagates
-exactly those sub-steps (not a continuous-time discretisation of the same network, which would
-differ from the simulator by the Euler error), so the prediction is the simulator's own.
-
-Input. ``u_k`` is the heat per 20-minute base period in kWh, as in the MPC, held over step k as a
-constant panel power ``P_k = u_k * 3.6e6 / 1200`` W. The plant's panel power is
-``duty * K_p * (T_supply - T_air)``, bilinear in (duty, state); taking the power itself as the
-decision makes the dynamics affine in (state, u), so every temperature along the horizon is
-``a + G u``. The valve cannot deliver more than when fully open: ``|P_k| <= K_p |T_supply -
-mean air over step k|``, affine in u as well, so it stays a linear constraint (it is exact at full
-duty). With it the problem is a convex QP in (u, eps) of 2 S variables, solved by Clarabel to a
-duality gap of about 1e-9.
-
-Duty. The first step's power over the power of the fully open valve at that step's predicted mean
-air temperature, clipped to [0, 1]: the pulse-width duty that delivers the planned heat.
-
-The neighbouring room's conditioning is piecewise linear in its temperature (off, proportional,
-saturated; see the plant). Its regime in every sub-step is read off the trajectory of a nominal
-input; with that pattern fixed the dynamics are affine. :func:`solve_oracle` starts from u = 0
-and re-linearises at its own solution until the pattern no longer changes (a fixed point, in
-practice after one or two solves: the living room's own panels and capacity make it nearly
-insensitive to the bedroom's cooling), so the returned plan is exactly optimal for the pattern
-of its own trajectory.
-
-Approximations, all small and each named where it is made:
-
-1. The power is constant over a step. A pulse-width period of 1200 s concentrates it in the
-   first ``duty * 1200`` s of every period, and the air node (time constant about 12 minutes)
-   follows the pulse: the air at the period's end then misses the plan by up to 0.1 K in
-   cooling and 0.25 K in heating. A one-minute pulse-width period delivers the plan (heat within
-   0.02 %, end temperature within 0.001 K); the backtest's oracle commands use it.
-2. The capacity of a step uses its mean predicted air temperature (exact at full duty).
-3. The supply mode (cooling or heating) of t0 holds over the horizon, as in the learned MPC.
+``u_k`` is the heat per 20-minute base period in kWh, held over step k as a constant panel
+power ``P_k = u_k * 3.6e6 / 1200`` W; with the power as the decision every temperature along the
+horizon is affine in u, and the valve's capacity ``|P_k| <= K_p |T_supply - mean air of step k|``
+is a linear constraint. The problem is a convex QP in (u, eps) of 2 S variables (Clarabel).
+:func:`solve_oracle` re-linearises the neighbour's conditioning regimes (off, proportional,
+saturated) at its own plan until they no longer change, so the plan is optimal for the pattern of
+its own trajectory. The duty is the first step's power over the fully open valve's at that step's
+predicted mean air temperature, clipped to [0, 1]. Approximations (constant power within a step,
+the capacity at the step's mean air, the supply mode of t0 over the horizon) and their size:
+``docs/backtest-and-experiment.md``, "The oracle".
 """
 
 from __future__ import annotations
@@ -54,7 +29,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from models.control.comfort import ComfortBand
-from models.control.mpc import Mode, MPCSettings, SolveStatus, minimal_slack_k, plan_cost
+from models.control.mpc import Mode, MPCSettings, PlanCost, SolveStatus
 from models.room.plant import STEP_S, Room, RoomParameters, RoomState
 from models.timebase import BASE_PERIOD_S
 
@@ -169,11 +144,9 @@ class OracleSolution:
 
 
 @dataclass(frozen=True, eq=False)
-class OracleProblem:
+class OracleProblem(PlanCost):
     """One instance of paper eq. 8 with the room's true dynamics.
 
-    Attributes
-    ----------
     params : the room
     state : its node temperatures at t0 (``exogenous.start_s``)
     mode : "cooling" or "heating" over the whole horizon
@@ -317,21 +290,10 @@ class OracleProblem:
         a = self.affine(u)
         return a.end_c + a.end_gain @ u, a.mean_c + a.mean_gain @ u
 
-    # -- the MPC's cost on this model --------------------------------------------------------
-    def minimal_slack(self, temperature_c: Array) -> Array:
-        """Smallest eps_k >= 0 that makes ``temperature_c`` (S,) feasible, K."""
-        return minimal_slack_k(temperature_c, self.lower_c, self.upper_c,
-                               self.settings.enforce_lower_bound)
-
-    def cost(self, u_kwh: Array, slack_k: Array) -> float:
-        """The MPC's objective (:func:`models.control.mpc.plan_cost`)."""
-        return plan_cost(self.settings, self.step_periods, u_kwh, slack_k)
-
-    def evaluate(self, u_kwh: Array) -> tuple[Array, Array, float]:
-        """(true temperatures, minimal slack, cost) of an input sequence."""
-        temperature, _ = self.rollout(u_kwh)
-        slack = self.minimal_slack(temperature)
-        return temperature, slack, self.cost(u_kwh, slack)
+    # -- the MPC's cost on this model (PlanCost) ----------------------------------------------
+    def end_temperature_c(self, u_kwh: Array) -> Array:
+        """The room's true air temperature at the end of every step (:meth:`rollout`), C."""
+        return self.rollout(u_kwh)[0]
 
     def input_bounds_kwh(self) -> tuple[float, float]:
         m = self.settings.max_heat_kwh

@@ -1,12 +1,11 @@
 """Benchmark of the MPC solvers on the same problems: speed, optimality gap, constraint violation.
 
-Problems come from realistic states: windows of measured (or simulated) data on the base grid,
-the measured weather of the horizon as a perfect forecast, the paper's comfort band. States are
-taken from the season of the mode: in cooling mode only where the panels delivered no heating in
-the preceding day (and vice versa), so that winter nights do not pose as cooling problems. Half
-of the cases are drawn among states where the room, left alone, would leave the band (the
-controller has work to do), half uniformly; the counts are reported. Every solver sees every
-case, in turns within a case, and each time includes building the problem from the state.
+Problems come from windows of measured (or simulated) data on the base grid, with the horizon's
+measured weather as a perfect forecast and the paper's comfort band. States are taken from the
+mode's season (cooling only where the panels delivered no heating in the preceding day, and vice
+versa); half are drawn among states where the room, left alone, would leave the band, half
+uniformly. Every solver sees every case, in turns within a case; each time includes building the
+problem.
 """
 
 from __future__ import annotations
@@ -132,7 +131,8 @@ def run_cases(
 def summarise(
     cases: Sequence[BenchCase], results: Sequence[Sequence[CaseResult]], baseline: str = "cobyla"
 ) -> dict[str, object]:
-    """The ``bench.json`` document (shape in the design notes), with every case recorded.
+    """The ``bench.json`` document of ``icnn-mpc bench-solver`` (README.md, Usage), with every
+    case recorded.
 
     Gaps are measured against the best plan any solver found for the case (``J_best``) and
     against the baseline: relative ``(J - J_ref) / max(|J_ref|, COST_FLOOR)`` and absolute

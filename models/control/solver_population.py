@@ -1,17 +1,14 @@
 """The exact solver on a population of rooms: its figures where they have to hold in general.
 
-For every room of ``models.room.population``: simulate its measurement table (the project's
-simulator, under the room's own thermostat and excitation), train the paper's two PICNNs on it
-("mpc" variant, 20 and 180 minutes, Table 1 settings, the last quarter held out as ``train``
-does), and take states in each season the room's data cover (cooling; heating where the panels
-heated), half of them where the band binds without heat (``solver_benchmark.select_cases``).
-
-On each problem the default solver, COBYLA and the brute-force check (``brute_force``) run, and a
-record keeps what the claims need: costs, statuses, times (including building the problem from
-the state, as bench-solver measures), the case type and the certificate's gap. ``summarise``
-turns the records into the figures: how often, and by how much, the default solver is worse than
-COBYLA or the brute force (never by more than 1e-6 relative + 1e-9 absolute is the claim), whether
-every "optimal" was confirmed by the brute force, the speed-up over COBYLA, and times by case type.
+For every room of ``models.room.population``: simulate its measurement table, train the paper's
+two PICNNs on it ("mpc", 20 and 180 minutes, Table 1, the last quarter held out as ``train``
+does), and take states in each season the data cover, half of them where the band binds without
+heat (``solver_benchmark.select_cases``). On each problem the default solver, COBYLA and the
+brute-force check (``brute_force``) run; a record keeps costs, statuses, times (problem build
+included), the case type and the certificate's gap. ``summarise`` turns the records into the
+figures: how often and by how much the default solver is worse than COBYLA or the brute force
+(the claim: never by more than 1e-6 relative + 1e-9 absolute), whether the brute force confirms
+every "optimal", the speed-up over COBYLA, and times by case type.
 """
 
 from __future__ import annotations
@@ -194,13 +191,10 @@ def run_room(
 ) -> Record:
     """Simulate, train and check one room: its description, metrics and case records.
 
-    With ``retime_every = k``, every k-th case also times the solver and COBYLA again, one
-    right after the other (``record["same_run"]``), so that a speed-up can be measured under the
-    same machine load even when the cached COBYLA times come from an earlier run.
-
-    ``workdir`` keeps what does not depend on the solver (the measurement table, the model
-    artifacts, COBYLA's and the brute force's answers), so a second run checks a changed solver
-    on the same problems in minutes.
+    With ``retime_every = k`` every k-th case times the solver and COBYLA again back to back
+    (``record["same_run"]``), for a speed-up under one machine load. ``workdir`` keeps what does
+    not depend on the solver (table, models, COBYLA's and the brute force's answers), so a second
+    run re-checks a changed solver on the same problems.
     """
     from models.icnn import artifact
 

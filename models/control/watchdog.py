@@ -1,40 +1,20 @@
 """The comfort watchdog: the thermostat takes over from an MPC that lets the room leave the band
 while it holds back capacity.
 
-A model can pass every check at load time and still fail in closed loop on a room it was not
-trained for: on a very heavy room in heating, the population benchmark's PICNN-MPC planned almost
-no heat while the room sat below the band, 23.7 K h in five days against the thermostat's 0.2
-(``benchmarks/bench_closed_loop_population.py``). The thermostat cannot fail that way: below its
-band it opens the valve. So the watchdog charges the MPC with the discomfort it could have
-prevented, and hands the room to the thermostat once the charge over the last 24 hours reaches a
-budget.
-
-The charge of one MPC cycle, decided at grid instant t for the interval (t, t + 20 min], is the
-room temperature measured at t + 20 min against the occupants' band there (not the narrower band
-the MPC plans against), on the side the supply acts on:
-
-- heating: the room below the band while the duty was under :data:`FULL_DUTY` (heat held back),
-  or above the band while the valve was open (a duty over :data:`CLOSED_DUTY`: heating a warm
-  room); cooling mirrors it;
-- times the 20 minutes, in K h.
-
-Discomfort at full capacity is not charged: panels that cannot hold the band fail the thermostat
-alike. Cycles the thermostat decided are not charged either.
-
-Once the charge reaches the budget the thermostat keeps the room until no charged cycle is left
-in the window, that is until 24 hours after the instant that judged the MPC's last charged cycle
-(released as soon as the charge falls under the budget instead, a slowly failing MPC flapped: on
-the heavy room above it decided a few cycles at a time between fallbacks, 8.5 K h in the five
-days). Then the MPC decides
-again with a clean slate, and an MPC that keeps failing costs the room about the budget per
-retry, one retry a day at most. The watchdog keeps no state of its own: the charge is summed each
-cycle from the recorded decisions and the measured grid, and whether it holds the room from the
-recorded reasons, so both survive a restart.
+The charge of one MPC cycle, decided at grid instant t for (t, t + 20 min], is the room
+temperature measured at t + 20 min against the occupants' band there (not the MPC's narrowed
+band), on the side the supply acts on, times the 20 minutes, in K h: in heating, the room below
+the band with a duty under :data:`FULL_DUTY`, or above it with a duty over :data:`CLOSED_DUTY`;
+cooling mirrors it. Cycles at full capacity and cycles the thermostat decided are not charged.
+Once the charge over the last :data:`WINDOW_S` reaches the budget, the thermostat keeps the room
+until no charged cycle is left in the window (24 hours after the instant that judged the last
+one); then the MPC decides again. There is no state of its own: the charge and the hold are
+derived each cycle from the recorded decisions, reasons and measured grid, so they survive a
+restart. Why this rule: docs/decisions.md.
 
 Limits: the end-of-interval sample stands for the whole interval; a cycle whose interval the
-thermostat took over within (a signal gone stale, an override) is still charged to the MPC; a
-store that cannot be read at start-up starts the watchdog with a clean slate (the status shows
-the store error); and a store retention under about a day forgets charged cycles.
+thermostat took over within (a stale signal, an override) is still charged to the MPC; a store
+unreadable at start-up gives a clean slate; a retention under about a day forgets the charge.
 """
 
 from __future__ import annotations

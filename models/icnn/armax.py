@@ -1,31 +1,15 @@
 """The physics-informed linear baseline: an ARX model fitted by sign-constrained least squares.
 
-After Bünning et al., "Physics-informed linear regression is competitive with two Machine
-Learning methods in residential building MPC" (Applied Energy 310, 2022, 118491). On the same
-20-minute grid and the ``levels-mass`` features as the stable networks, one step is
+After Bünning et al. (Applied Energy 310, 2022, 118491), on the ``levels-mass`` features:
 
     dT = sum_t w_t (X_t - T_k) + theta_q q_k + theta_s . solar_k + theta_c . (sin, cos) + c
 
-with ``X_t`` in (T_amb,k, T_nb,0, T_{k-1}, T_{k-2}, T_{k-3}, M_3h,k, M_12h,k). The signs encode
-the physics:
-
-* heat flows towards the ambient, the neighbour, the earlier room and the mass: ``w_t >= 0``;
-* heat raises the temperature: ``theta_q >= 0``; the sun heats: ``theta_s >= 0``;
-* a stable free response: ``sum_t w_t <= 1`` (the new temperature is a non-negative
-  combination of the room's temperatures and the known ones) and ``w_amb + w_nb >= MIN_RESTORING``
-  (some heat leaves towards the known temperatures). The autoregressive part is then a
-  non-negative companion matrix whose first row sums to ``1 - w_amb - w_nb < 1``: its spectral
-  radius is below one, and a perturbation contracts by that factor per window, at every state.
-
-Only differences of temperatures enter, so a room at the temperature of everything around it
-and without gains stays there (level invariance, exact in an RC network). The time of day and
-the intercept (internal gains) are free. The fit is the exact least-squares optimum under these
-constraints (a 15-variable convex QP, solved by Clarabel to 1e-10); the model is linear, so the
-MPC's QP with it has no auxiliary variable and no relaxation, and even the lower comfort bound is
-convex (the convex-concave procedure ends after one subproblem).
-
-The moving-average part of an ARMAX model shapes one-step predictions from noisy measurements;
-the MPC rolls the model out on its own predictions, where it plays no role, so it is left out.
+with ``X_t`` in (T_amb,k, T_nb,0, T_{k-1}, T_{k-2}, T_{k-3}, M_3h,k, M_12h,k). Constraints:
+``w_t >= 0``, ``theta_q >= 0``, ``theta_s >= 0``, ``sum_t w_t <= 1`` and
+``w_amb + w_nb >= MIN_RESTORING``, so the free response contracts by ``1 - w_amb - w_nb`` per
+window at every state; only temperature differences enter (a room at the temperature of all
+around it, without gains, stays there); time of day and intercept are free. The fit is the exact
+constrained least-squares optimum (Clarabel). Linear, so the MPC's QP needs no relaxation.
 """
 
 from __future__ import annotations

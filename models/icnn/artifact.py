@@ -23,10 +23,8 @@ convex / context split); an FICNN takes every feature as a convex input. Weight 
 are those of ``models.icnn.network.FicnnLayers`` / ``PicnnLayers``. ``leak`` is present for the
 leak forms only ("leak", "stable", "mass"; ``slope_cap`` null for "leak"). The linear baseline
 (``"arch": "armax", "variant": "physics"``) has no hidden, scaling, weights or leak, but
-``"coefficients": {"ambient": .., "neighbor": .., ..}`` (``models.icnn.armax.TERMS``).
-
-Files of format_version 1 (the paper's four networks, written before the leak forms) load as
-they are: their schema is "paper".
+``"coefficients": {"ambient": .., "neighbor": .., ..}`` (``models.icnn.armax.TERMS``). Files
+of format_version 1 (the paper's four networks) load as they are, with the schema "paper".
 """
 
 from __future__ import annotations
@@ -44,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from models.errors import ArtifactError
+from models.files import MAX_ARTIFACT_BYTES, FileTooLarge, read_bounded
 from models.icnn import armax
 from models.icnn import features as ft
 from models.icnn.armax import ArxModel
@@ -224,6 +223,11 @@ def _get(doc: Mapping[str, Any], key: str, kind: type | tuple[type, ...], where:
     return value
 
 
+#: the largest magnitude of any number in an artifact: trained weights and scalings are many
+#: orders below it, and a rollout through layers of larger weights overflows
+MAX_ABS_VALUE = 1e9
+
+
 def _array(value: Any, shape: Shape, name: str) -> np.ndarray:
     try:
         a = np.array(value, dtype=np.float64)
@@ -235,6 +239,9 @@ def _array(value: Any, shape: Shape, name: str) -> np.ndarray:
         raise ArtifactError(f"{name}: expected shape {shape}, got {a.shape}")
     if not np.all(np.isfinite(a)):
         raise ArtifactError(f"{name}: non-finite entry")
+    if a.size and float(np.max(np.abs(a))) > MAX_ABS_VALUE:
+        raise ArtifactError(f"{name}: an entry of magnitude {float(np.max(np.abs(a))):.3g}, "
+                            f"beyond {MAX_ABS_VALUE:g} (a model's rollout would overflow)")
     a.flags.writeable = False
     return a
 
@@ -337,8 +344,10 @@ def _network_from_document(
     std = _array(_get(scaling, "input_std", list, f"{where}: scaling"), (n,), f"{where}: input_std")
     scale = float(_get(scaling, "output_scale_k", (int, float), f"{where}: scaling"))
     beta = float(_get(scaling, "beta_k", (int, float), f"{where}: scaling"))
-    if not (math.isfinite(scale) and math.isfinite(beta)):
-        raise ArtifactError(f"{where}: scaling: output_scale_k and beta_k must be finite")
+    if not (math.isfinite(scale) and math.isfinite(beta)) or max(abs(scale), abs(beta)) > \
+            MAX_ABS_VALUE:
+        raise ArtifactError(f"{where}: scaling: output_scale_k and beta_k must be finite and "
+                            f"at most {MAX_ABS_VALUE:g} in magnitude")
     weights = _get(doc, "weights", dict, where)
     shapes = expected_shapes(arch, hidden, schema)
     extra = sorted(set(weights) - set(shapes))
@@ -407,15 +416,18 @@ def _leak_of(
 def load(path: str | Path) -> LoadedModel:
     """Read an artifact; raise ArtifactError naming the key or value that is wrong.
 
-    Refused: unreadable or non-JSON files, another ``format_version``, a feature schema other
+    Refused: unreadable or non-JSON files, what is not a regular file or is larger than
+    :data:`models.files.MAX_ARTIFACT_BYTES`, another ``format_version``, a feature schema other
     than ``models.icnn.features``', missing keys, wrong shapes, non-finite numbers, and weights
     that violate the variant's constraints (``network.ICNN`` checks them).
     """
     where = str(path)
     try:
-        text = Path(path).read_text(encoding="utf-8")
+        text = read_bounded(path, MAX_ARTIFACT_BYTES).decode("utf-8")
     except OSError as exc:
         raise ArtifactError(f"{where}: cannot read ({exc.strerror})") from None
+    except FileTooLarge as exc:
+        raise ArtifactError(f"{where}: cannot read ({exc})") from None
     except UnicodeDecodeError:
         raise ArtifactError(f"{where}: not a UTF-8 text file") from None
     try:

@@ -1,14 +1,12 @@
 """The paper's cross-validation study (section 3.2, Figure 5), of the paper's four networks and
 of the leak forms and the linear baseline next to them.
 
-Folds: 12 calendar months (UTC) of the data; with more than 12 months the 12 consecutive
-months with the most data are used, with fewer the data are cut into 12 folds of equal length
-(``Folds.kind`` says which). Each repeat draws 3 validation folds at random (the same draw for
-every network, so the networks are compared on the same splits) and trains on the other 9.
-
-For every network and repeat the MSE in K^2 of the room temperature at the end of the horizon,
-over every rollout of the validation folds (none is subsampled unless ``max_eval_starts`` is
-set), driven by the measured heat and weather:
+Folds: 12 calendar months (UTC) of the data (the 12 consecutive months with the most data where
+there are more; 12 folds of equal length where there are fewer: ``Folds.kind``). Each repeat
+draws 3 validation folds at random, the same draw for every network, and trains on the other 9,
+every form as ``forms`` trains it. For every network and repeat: the MSE in K^2 of the room
+temperature at the end of the horizon over every rollout of the validation folds, driven by the
+measured heat and weather.
 
 =========  ===========================================  =========================================
 metric     paper's networks (picnn/ficnn, mpc/amos)      leak forms, armax
@@ -19,12 +17,8 @@ metric     paper's networks (picnn/ficnn, mpc/amos)      leak forms, armax
 24h_180    180-minute model, 8 steps                     --
 =========  ===========================================  =========================================
 
-The 24-hour figures use one model alone: the horizon the leak forms are made for, where the
-paper's 20-minute networks drift. Training samples lie wholly inside training folds and
-validation rollouts wholly inside validation folds; every form is trained as ``forms`` trains it
-(one-step loss for the paper's, K-step rollouts for the leak forms, least squares for armax).
-
-Speed: the repeats of one network and sampling time are one ensemble, trained in one loop; the
+Training samples lie wholly inside training folds, validation rollouts wholly inside validation
+folds. The repeats of one network and sampling time are one ensemble, trained in one loop; the
 ensembles are spread over ``workers`` processes.
 """
 
@@ -46,10 +40,9 @@ from numpy.typing import NDArray
 from models.icnn import forms
 from models.icnn import torch_icnn as icnn
 from models.icnn.features import BaseGrid
+from models.icnn.fit_loop import EpochReport, ProgressCallback
 from models.icnn.training import (
     BoolArray,
-    EpochReport,
-    ProgressCallback,
     multi_step_metric,
     one_step_metric,
     one_step_samples,
@@ -142,14 +135,14 @@ def make_folds(grid: BaseGrid, n_folds: int = 12) -> Folds:
 
 @dataclass(frozen=True)
 class CvSettings:
-    """Settings of the study (paper: 12 folds, 3 for validation, 100 repeats).
+    """Settings of the study (paper: 12 folds, 3 for validation, 100 repeats); results do not depend
+    on ``workers``.
 
-    epochs_scale multiplies the Table 1 epochs (at least 1 epoch); workers is the number of
-    processes that train ensembles side by side (started with "spawn": a script that calls
-    ``cross_validate`` with workers > 1 needs the ``if __name__ == "__main__":`` guard);
-    max_eval_starts caps the validation rollouts per model (evenly spaced), None for all;
-    rollout_steps overrides K of the leak forms' training loss. Results do not depend on
-    workers.
+    epochs_scale : multiplies the Table 1 epochs (at least 1 epoch)
+    workers : processes that train ensembles side by side ("spawn": a script that calls
+        ``cross_validate`` with workers > 1 needs the ``if __name__ == "__main__":`` guard)
+    max_eval_starts : caps the validation rollouts per model (evenly spaced), None for all
+    rollout_steps : overrides K of the leak forms' training loss
     """
 
     repeats: int = 10
@@ -300,7 +293,8 @@ class CvResult:
     durations_s: dict[str, float]
 
     def to_json(self) -> dict[str, Any]:
-        """The ``cv.json`` document of the design notes, with folds, splits and durations."""
+        """The ``cv.json`` document of ``icnn-mpc cv`` (README.md, Usage), with folds, splits and
+        durations."""
         s = self.settings
         labels = self.folds["labels"]
         steps_used = sorted({st for n in self.runs for _, st in metrics_of(n).values()})

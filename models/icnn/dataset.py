@@ -1,36 +1,23 @@
 """Reading the measurement table and resampling it to the 20-minute base grid.
 
-The measurement table is a CSV file with a header and the columns
+The measurement table is a CSV file with a header and the columns ``timestamp`` (ISO 8601, UTC,
+the *end* of the row's interval), ``room_temperature``, ``neighbor_temperature``,
+``ambient_temperature`` (C, at the timestamp), ``solar_irradiance`` (W/m2, global horizontal,
+mean over the interval) and ``heat_energy`` (kWh delivered by the panels in the interval, < 0
+cooling), one row per interval of 1 minute or more. Other columns are ignored; an empty cell,
+``nan`` or ``NA`` is missing. Every error names the file, the column and the line (header: 1).
 
-==========================  =====================================================
-``timestamp``               ISO 8601, UTC, the *end* of the row's interval
-``room_temperature``        C, at the timestamp
-``neighbor_temperature``    C, at the timestamp
-``ambient_temperature``     C, at the timestamp
-``solar_irradiance``        W/m2, global horizontal, mean over the interval
-``heat_energy``             kWh delivered by the panels in the interval (< 0 cooling)
-==========================  =====================================================
+Row i covers ``(t_i - d_i, t_i]``, ``d_i`` the spacing to the previous row; a spacing above 1.5
+nominal (median) intervals is a gap, and the row then covers one nominal interval (heat is never
+spread over time that was not metered); the first row covers one nominal interval.
 
-with one row per interval of 1 minute or more. Other columns are ignored; an empty cell, ``nan``
-or ``NA`` is a missing value. Every error names the file, the column and the line (the header is
-line 1).
-
-Row intervals. Row i covers ``(t_i - d_i, t_i]`` with ``d_i`` the spacing to the previous row;
-the nominal interval is the median spacing. A spacing longer than 1.5 nominal intervals is a gap:
-the row then covers one nominal interval and the rest is missing (so heat is never spread over
-time that was not metered). The first row covers one nominal interval.
-
-Resampling (``BaseGrid``, see ``models.icnn.features``):
-
-* temperatures at the grid instants ``t_j``: the row value when a row ends at ``t_j``, else the
-  linear interpolation between the neighbouring rows. Across a gap the interpolation is used up
-  to ``max_gap_minutes`` (60 by default) and counted as filled; longer gaps give NaN.
-* irradiance: the mean over ``(t_j, t_{j+1}]`` of the rows' interval means, weighted by overlap;
-  grid intervals covered less than half are missing; runs of missing grid values up to
-  ``max_gap_minutes`` are filled by linear interpolation between grid values (counted).
-* heat: the sum over ``(t_j, t_{j+1}]``, each row's energy spread uniformly over its interval;
-  any uncovered part of the grid interval gives NaN. Heat is never filled: samples that need it
-  are dropped by ``models.icnn.features.training_samples``, not invented.
+Resampling (``BaseGrid``, ``models.icnn.features``): temperatures at the grid instants, linear
+between neighbouring rows and across gaps up to ``max_gap_minutes`` (counted as filled), NaN
+beyond; irradiance the overlap-weighted mean over ``(t_j, t_{j+1}]`` (missing where less than
+half covered; interior runs up to ``max_gap_minutes`` filled by
+:func:`models.gaps.fill_short_gaps`, edges ``"leave"``, counted); heat the sum over
+``(t_j, t_{j+1}]``, each row's energy spread uniformly over its interval, NaN where any part is
+uncovered, never filled (``models.icnn.features.training_samples`` drops what needs it).
 """
 
 from __future__ import annotations
@@ -47,7 +34,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from models.errors import DataError
+from models.errors import DataError, quoted
+from models.files import MAX_TABLE_BYTES, FileTooLarge, check_regular
+from models.gaps import fill_short_gaps
 from models.icnn.features import BaseGrid
 from models.signals import SENSOR_NAMES, TIMESTAMP
 from models.timebase import BASE_PERIOD_S, format_utc, parse_iso, warn_naive
@@ -78,18 +67,14 @@ GAP_FACTOR = 1.5
 
 @dataclass(frozen=True)
 class MeasurementTable:
-    """The rows of a measurement table, validated when constructed.
+    """The rows of a measurement table, validated when constructed; NaN marks a missing value.
 
-    Attributes
-    ----------
     time_s : shape (n,), UTC epoch seconds of the end of each row's interval, increasing
     room_temperature_c, neighbor_temperature_c, ambient_temperature_c : shape (n,), C
     solar_irradiance_w_m2 : shape (n,), W/m2, mean over the row's interval
     heat_energy_kwh : shape (n,), kWh in the row's interval (< 0 cooling)
     line : shape (n,), line number of each row in the source (for messages)
     source : name of the source (file path) used in messages
-
-    NaN marks a missing value.
     """
 
     time_s: Array
@@ -234,15 +219,6 @@ class GridData:
     summary: DatasetSummary
 
 
-def parse_timestamp(text: str) -> float:
-    """UTC epoch seconds of an ISO 8601 timestamp; without an offset it is read as UTC.
-
-    Raises ValueError when ``text`` is not ISO 8601. ``read_measurement_table`` logs how many
-    timestamps of a file had no offset (``models.timebase``).
-    """
-    return parse_iso(text)[0]
-
-
 def _match_columns(header: Sequence[str], source: str) -> dict[str, int]:
     names = [h.strip() for h in header]
     position: dict[str, int] = {}
@@ -276,10 +252,11 @@ def _numbers(cells: list[str], column: str, lines: list[int], source: str) -> Ar
             value = float(text)
         except ValueError:
             raise DataError(
-                f"{source}, line {lines[k]}, column {column!r}: {cell!r} is not a number"
+                f"{source}, line {lines[k]}, column {column!r}: {quoted(cell)} is not a number"
             ) from None
         if math.isinf(value):
-            raise DataError(f"{source}, line {lines[k]}, column {column!r}: {cell!r} is infinite")
+            raise DataError(
+                f"{source}, line {lines[k]}, column {column!r}: {quoted(cell)} is infinite")
         out[k] = value
     return out
 
@@ -311,20 +288,19 @@ def _read_cells(reader: _Reader, source: str) -> tuple[dict[str, list[str]], lis
 def read_measurement_table(path: str | Path) -> MeasurementTable:
     """Read and validate a measurement table CSV (see the module docstring).
 
-    Raises
-    ------
-    DataError
-        naming the file, line and column: missing or misnamed columns, a short row, an
-        unparseable, repeated or decreasing timestamp, a non-numeric cell, an implausible value;
-        a file that is not UTF-8 text (a binary file) or not CSV.
-
-    Timestamps without a UTC offset are read as UTC, and their count is logged as a warning.
+    Raises DataError naming the file, line and column: missing or misnamed columns, a short row, an
+    unparseable, repeated or decreasing timestamp, a non-numeric cell, an implausible value; a file
+    that is not UTF-8 text (a binary file) or not CSV. Timestamps without a UTC offset are read as
+    UTC, and their count is logged as a warning.
     """
     source = str(path)
     try:
+        check_regular(path, MAX_TABLE_BYTES)
         handle = open(path, newline="", encoding="utf-8-sig")
     except OSError as exc:
         raise DataError(f"{source}: cannot open ({exc.strerror})") from exc
+    except FileTooLarge as exc:
+        raise DataError(f"{source}: cannot open ({exc})") from None
     with handle:
         reader = csv.reader(handle)
         try:
@@ -345,8 +321,8 @@ def read_measurement_table(path: str | Path) -> MeasurementTable:
             times[k], without_offset = parse_iso(text)
         except DataError:
             raise DataError(
-                f"{source}, line {lines[k]}, column {TIMESTAMP!r}: {text!r} is not an ISO 8601 "
-                "timestamp (e.g. 2026-07-01T12:00:00Z)"
+                f"{source}, line {lines[k]}, column {TIMESTAMP!r}: {quoted(text)} is not an "
+                "ISO 8601 timestamp (e.g. 2026-07-01T12:00:00Z)"
             ) from None
         if without_offset:
             naive.append(k)
@@ -420,25 +396,6 @@ def _interval_integrals(
     return np.diff(fq), np.diff(fc)
 
 
-def _fill_short_runs(values: Array, max_points: int) -> tuple[Array, int]:
-    """Linear interpolation over interior NaN runs of at most ``max_points``; count filled."""
-    out = values.copy()
-    bad = ~np.isfinite(out)
-    if not bad.any() or max_points <= 0:
-        return out, 0
-    idx = np.arange(out.size)
-    edges = np.diff(np.concatenate([[0], bad.astype(np.int8), [0]]))
-    run_starts, run_ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
-    good = ~bad
-    filled = 0
-    for s, e in zip(run_starts, run_ends, strict=True):
-        if s == 0 or e == out.size or e - s > max_points:
-            continue
-        out[s:e] = np.interp(idx[s:e], idx[good], out[good])
-        filled += int(e - s)
-    return out, filled
-
-
 def to_base_grid(table: MeasurementTable, max_gap_minutes: float = 60.0) -> GridData:
     """Resample a measurement table to the 20-minute base grid (see the module docstring)."""
     if not (max_gap_minutes >= 0):
@@ -471,7 +428,9 @@ def to_base_grid(table: MeasurementTable, max_gap_minutes: float = 60.0) -> Grid
     )
     with np.errstate(invalid="ignore", divide="ignore"):
         solar = np.where(solar_cov >= 0.5 * BASE_PERIOD_S, solar_int / solar_cov, np.nan)
-    solar, filled["solar_irradiance"] = _fill_short_runs(solar, int(max_gap_s // BASE_PERIOD_S))
+    solar, filled["solar_irradiance"] = fill_short_gaps(
+        solar, int(max_gap_s // BASE_PERIOD_S), edges="leave"
+    )
     heat_int, heat_cov = _interval_integrals(starts, table.time_s, table.heat_energy_kwh, edges)
     heat = np.where(heat_cov >= full, heat_int, np.nan)
     filled["heat_energy"] = 0

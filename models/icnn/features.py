@@ -1,9 +1,9 @@
 """The paper's feature set (eq. 9) on a 20-minute base grid, for training and for rollouts.
 
-Every signal lives on one base grid of period ``BASE_PERIOD_S`` (20 min). Point signals
-(temperatures) are values at the grid instants ``t_j``; interval signals (irradiance, heat) belong
-to the interval ``(t_j, t_{j+1}]`` that *follows* ``t_j``. A model of sampling time ``m`` base
-periods (m = 1 for 20 min, m = 9 for 180 min) predicts ``dT = T(t_{j+m}) - T(t_j)`` from
+Point signals (temperatures) are values at the grid instants ``t_j``; interval signals
+(irradiance, heat) belong to the interval ``(t_j, t_{j+1}]`` that *follows* ``t_j``. A model of
+sampling time ``m`` base periods (1 for 20 min, 9 for 180 min) predicts
+``dT = T(t_{j+m}) - T(t_j)`` from
 
 ==  =======================  ===================================================  ========
  #  name                     definition at step start t_j                         convex
@@ -21,14 +21,9 @@ periods (m = 1 for 20 min, m = 9 for 180 min) predicts ``dT = T(t_{j+m}) - T(t_j
 10  heat_energy              heat delivered over (t_j, t_{j+m}], kWh (< 0 cooling)  yes
 ==  =======================  ===================================================  ========
 
-"convex" marks the PICNN's convex inputs y; the others are its context. The time of day is taken
-in UTC: a fixed offset only shifts the phase the network learns.
-
-Along a rollout the features are affine expressions in the predicted step changes and the step
-energies (``feature_expressions`` works on a trailing "basis" axis for exactly that reason): each
-convex feature is a constant plus a *non-negative* combination of earlier predictions, which is
-what keeps the "mpc" networks convex over several steps. ``room_minus_neighbor`` is held at its
-value at the start of the horizon (paper footnote 1), as the neighbour's future is not predicted.
+"convex" marks the PICNN's convex inputs y. Along a rollout every convex feature is a constant
+plus a non-negative combination of earlier predictions (``feature_expressions``), and
+``room_minus_neighbor`` is held at the start of the horizon (paper footnote 1).
 """
 
 from __future__ import annotations
@@ -143,22 +138,12 @@ def feature_expressions(
 ) -> Array:
     """The 11 features at step starts as affine expressions over a basis of size K.
 
-    Column 0 of the basis is the constant 1; the other K - 1 columns are whatever unknowns the
-    caller uses (predicted step changes, step energies). With K = 1 this is a plain evaluation.
-
-    Parameters
-    ----------
-    time_s : shape (...,), UTC epoch seconds of the step start t_j
-    temperature : shape (..., 4, K), room temperature T(t_j), T(t_{j-m}), T(t_{j-2m}),
-        T(t_{j-3m}) in C, as expressions
-    ambient_c : shape (...,), ambient temperature at t_j, C (known)
-    solar_w_m2 : shape (..., 3), mean irradiance over the step and the two before, W/m2 (known)
-    room_minus_neighbor : shape (..., K), K, as an expression
-    heat_energy : shape (..., K), heat over the step, kWh, as an expression
-
-    Returns
-    -------
-    shape (..., 11, K): feature expressions in the order of FEATURE_NAMES
+    Column 0 of the basis is the constant 1, the other K - 1 the caller's unknowns (predicted
+    step changes, step energies); K = 1 is a plain evaluation. Shapes: ``time_s`` (...,), UTC
+    epoch seconds of t_j; ``temperature`` (..., 4, K), T(t_j), T(t_{j-m}), T(t_{j-2m}),
+    T(t_{j-3m}) in C; ``ambient_c`` (...,), C; ``solar_w_m2`` (..., 3), the step's and the two
+    earlier mean irradiances, W/m2; ``room_minus_neighbor`` (..., K), K; ``heat_energy``
+    (..., K), kWh. Returns shape (..., 11, K) in the order of FEATURE_NAMES.
     """
     k = temperature.shape[-1]
     out = np.zeros((*temperature.shape[:-2], N_FEATURES, k))

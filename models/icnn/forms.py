@@ -32,10 +32,11 @@ from models.icnn import features as ft
 from models.icnn import torch_icnn as icnn
 from models.icnn.armax import ArxModel
 from models.icnn.features import BaseGrid
+from models.icnn.fit_loop import ProgressCallback
 from models.icnn.leak import DEFAULT_SLOPE_CAP
 from models.icnn.network import ICNN, LEAK_VARIANTS, Arch, Variant
 from models.icnn.schema import FeatureSchema, levels_mass
-from models.icnn.training import BoolArray, ProgressCallback
+from models.icnn.training import BoolArray
 
 Array = NDArray[np.float64]
 Model = ICNN | ArxModel
@@ -54,13 +55,10 @@ FORMS: dict[str, tuple[str, str]] = {
 PAPER_FORMS: tuple[str, ...] = ("picnn-mpc", "picnn-amos", "ficnn-mpc", "ficnn-amos")
 LEAK_FORMS: tuple[str, ...] = ("picnn-leak", "picnn-stable", "picnn-mass")
 
-#: multi-step training defaults (measured on a simulated year: 20-minute "mass" models in
-#: about 25 s on one core; batches of 64 at lr 3e-3 take four times as long for the same error)
+#: multi-step training defaults: batch size and Adam learning rate (docs/decisions.md)
 ROLLOUT_BATCH_SIZE = 256
 ROLLOUT_LR = 1e-2
-#: rollout training takes at least this many Adam steps: with a week of data (500 windows, two
-#: batches) Table 1's 20 epochs would be 40 steps, far from converged; on a year 20 epochs are
-#: already about 1,500 steps, so this only adds epochs where data are scarce
+#: rollout training takes at least this many Adam steps (more epochs where data are scarce)
 MIN_ROLLOUT_OPTIMISER_STEPS = 1500
 
 

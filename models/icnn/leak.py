@@ -1,40 +1,21 @@
 """The leak forms: convex along rollouts, with a restoring force, and stable by construction.
 
-The paper's "mpc" networks are non-decreasing in every convex input, so along a rollout
-``dT_{k+1}/dT_k >= 1``: there is no restoring force, a perturbation never decays and errors only
-grow. The forms here add linear leak terms towards known temperatures,
+One step is
 
     T_{k+1} = T_k - a (T_k - T_amb,k) - b (T_k - T_nb,0) - sum_tau c_tau (T_k - M_tau,k)
               + f(y_k, context_k),
 
-with ``a, b, c_tau >= 0`` and ``a + b + sum c_tau < 1`` (a softmax over these and a "stay"
-weight in training), ``T_nb,0`` the neighbour at the start of the horizon, ``M_tau,k`` the mass
-temperatures of the ``levels-mass`` schema (normalised non-negative means of past room
-temperatures), and ``f`` a PICNN with non-negative ``Wz``, ``Wy`` and non-negative gates over the
-*lagged-level* convex inputs of ``models.icnn.schema``. Then:
-
-* **Convex and non-decreasing along rollouts.** The linear part is
-  ``(1 - a - b - sum c) T_k + sum c_tau M_tau,k + known``: a non-negative combination of room
-  temperatures. ``f`` is convex and non-decreasing in inputs that are non-negative
-  combinations of room temperatures and the heat. By induction every T_{k+1} is a convex,
-  non-decreasing function of the heat sequence and the initial temperatures (Propositions 1 and
-  2 carry over), and every ReLU output reaches later steps only through non-negative
-  coefficients, so the MPC's epigraph QP stays exact.
-* **Stable by construction** (variants "stable", "mass"). The gates are sigmoids (in (0, 1))
-  and the temperature slope of ``f`` is capped: ``S(f) = sigma * v_{L+1}`` with
-  ``v_{i+1} = Wz_i v_i + Wy_i d`` and ``d_p = 1 / std_p`` on the temperature features (0 on the
-  heat) bounds ``sum_j df/dT_{k-j}`` everywhere, since the ReLU derivatives and the gates are at
-  most 1 and each temperature feature's coefficients on the room temperatures sum to 1.
-  Training keeps ``S(f) <= slope_cap * (a + b)`` by scaling the temperature columns of every
-  ``Wy`` after each optimiser step (``S`` is homogeneous of degree one in them jointly, so one
-  scaling lands exactly on the cap). Two trajectories with the same inputs then satisfy
-  ``|T_{k+1} - T'_{k+1}| <= (1 - (1 - slope_cap)(a + b)) max_j |T_{k-j} - T'_{k-j}|``: the
-  free response contracts, whatever the state, and the linearisation is a non-negative companion
-  matrix whose first row sums below 1, so its spectral radius is below 1 at every state.
-  Variant "leak" has ReLU gates and no cap: convex, but stable only where training made it so.
-
-The leak lives in the step model as a fixed linear row over the features (``linear_row``): the
-``dT`` of a step is ``linear_row @ x + f(x)``.
+with ``a, b, c_tau >= 0``, ``a + b + sum c_tau < 1``, ``T_nb,0`` the neighbour at the start of
+the horizon, ``M_tau,k`` the mass temperatures of ``levels-mass`` and ``f`` a PICNN with
+``Wz, Wy >= 0`` and non-negative gates over the lagged-level convex inputs. Guarantees: every
+T_{k+1} is convex and non-decreasing in the heat sequence and the initial temperatures, and
+every ReLU output reaches later steps through non-negative coefficients only, so the MPC's
+epigraph QP stays exact. Variants "stable" and "mass" have sigmoid gates and keep
+``S(f) <= slope_cap * (a + b)``, where ``S(f) = sigma * v_{L+1}``, ``v_{i+1} = Wz_i v_i + Wy_i d``
+and ``d_p = 1 / std_p`` on the temperature features (0 on the heat) bounds
+``sum_j df/dT_{k-j}``; their free response contracts by ``1 - (1 - slope_cap)(a + b)`` per step
+from every state. "leak" has ReLU gates and no cap. The leak is a fixed linear row over the
+features (``linear_row``): ``dT = linear_row @ x + f(x)``.
 """
 
 from __future__ import annotations

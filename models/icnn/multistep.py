@@ -1,17 +1,12 @@
 """Rollout samples of one model, their numeric rollouts, and multi-step (K-step) training.
 
-A rollout sample is a window of the measured data from which one model of sampling time ``m``
-rolls out K steps: the room temperature history its schema needs, the known columns of every
-step (weather, time, the neighbour at the start), the measured heat of every step and the
-measured room temperature at every step end. Validation metrics roll the models out on these
-samples; multi-step training minimises the mean squared error of the K predicted temperatures,
-in torch, through ``stepping.run_steps``: the same loop, the same feature code as the MPC.
-
-The loss is ``mean_k ((T_hat_k - T_k) / sigma)^2`` over the K steps, with ``sigma`` the member's
-``output_scale_k`` (the std of one-step changes), so that learning rates do not depend on the
-step length; losses are reported in K^2. The gradient flows back through the whole rollout
-(backpropagation through time), which is what teaches a model to stay right as its own
-predictions feed back.
+A rollout sample is a window of the measured data from which one model rolls out K steps: the
+room temperature history its schema needs, the known columns of every step (weather, time, the
+neighbour at the start), the measured heat of every step and the measured room temperature at
+every step end. Validation metrics roll the models out on them; multi-step training minimises
+``mean_k ((T_hat_k - T_k) / sigma)^2`` (``sigma`` the member's ``output_scale_k``; reported in
+K^2) in torch through ``stepping.run_steps``, the MPC's own loop and feature code, with the
+gradient back through the whole rollout.
 """
 
 from __future__ import annotations
@@ -25,18 +20,13 @@ import torch
 from numpy.typing import NDArray
 
 from models.icnn import features as ft
-from models.icnn import stepping
+from models.icnn import stepping, torch_factory
 from models.icnn import torch_icnn as icnn
 from models.icnn.features import BaseGrid
+from models.icnn.fit_loop import ProgressCallback, calibration_rows, run_epochs
+from models.icnn.masks import window_inside
 from models.icnn.schema import FeatureSchema
 from models.icnn.schema import known_columns as schema_known_columns
-from models.icnn.training import (
-    CALIBRATION_ROWS,
-    EpochReport,
-    ProgressCallback,
-    padded_permutation,
-    window_inside,
-)
 
 Array = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -252,14 +242,15 @@ def train_rollout_ensemble(
 
     ``scalings`` are each member's (input_mean, input_std, output_scale_k). An epoch is
     ``ceil(n_max / batch_size)`` Adam steps (rows drawn again where a member has fewer);
-    constrained weights are projected after every step; ``progress`` hears of every epoch.
+    constrained weights are projected after every step; ``progress`` hears of every epoch
+    (``fit_loop.run_epochs``).
     """
     start = time.perf_counter()
     rows = [np.asarray(r, dtype=np.int64) for r in member_rows]
     if not rows or any(r.size == 0 for r in rows):
         raise ValueError("every ensemble member needs at least one training row")
     members = len(rows)
-    module = icnn.build(
+    module = torch_factory.build(
         architecture,
         members=members,
         input_mean=np.stack([s[0] for s in scalings]),
@@ -269,9 +260,7 @@ def train_rollout_ensemble(
     )
     rng = np.random.default_rng(seed)
     x1, t1 = samples.first_step()
-    calib = np.stack(
-        [padded_permutation(rng, r, CALIBRATION_ROWS)[:CALIBRATION_ROWS] for r in rows]
-    )
+    calib = calibration_rows(rng, rows)
     module.calibrate_output_(torch.from_numpy(x1[calib]), torch.from_numpy(t1[calib]))
     module.project_()
     known = torch.from_numpy(samples.known)
@@ -279,28 +268,22 @@ def train_rollout_ensemble(
     heat = torch.from_numpy(samples.heat_kwh)
     target = torch.from_numpy(samples.target_c)
     specs = samples.specs
-    inv_scale = 1.0 / module.output_scale_k.detach().clone()
-    optimiser = torch.optim.Adam(module.parameters(), lr=lr)
-    n_max = max(r.size for r in rows)
-    bs = int(batch_size)
-    n_batches = -(-n_max // bs)
-    epochs = int(architecture.epochs)
-    loss_history = np.zeros((epochs, members))
-    for epoch in range(epochs):
-        order = torch.from_numpy(np.stack([padded_permutation(rng, r, n_max) for r in rows]))
-        running = torch.zeros(members, dtype=icnn.DTYPE)
-        for k in range(n_batches):
-            idx = order[:, k * bs : (k + 1) * bs]
-            loss_e = rollout_loss(
-                module, specs, known[idx], history[idx], heat[idx], target[idx], inv_scale
-            )
-            optimiser.zero_grad(set_to_none=True)
-            torch.autograd.backward(loss_e.sum())
-            optimiser.step()
-            module.project_()
-            running += loss_e.detach()
-        loss_history[epoch] = (running / n_batches).numpy() / inv_scale.numpy() ** 2
-        if progress is not None:
-            elapsed = time.perf_counter() - start
-            progress(EpochReport(label, epoch + 1, epochs, loss_history[epoch].copy(), elapsed))
+
+    def batch_loss(idx: torch.Tensor, inv_scale: torch.Tensor) -> torch.Tensor:
+        return rollout_loss(
+            module, specs, known[idx], history[idx], heat[idx], target[idx], inv_scale
+        )
+
+    loss_history = run_epochs(
+        module,
+        rows,
+        rng,
+        batch_loss,
+        lr=lr,
+        batch_size=batch_size,
+        epochs=int(architecture.epochs),
+        started_s=start,
+        progress=progress,
+        label=label,
+    )
     return RolloutFit(module, loss_history, time.perf_counter() - start)

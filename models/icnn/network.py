@@ -1,13 +1,9 @@
 """Input convex networks evaluated with numpy: parameters, forward pass and their affine form.
 
-Training happens in torch (``torch_icnn``); everything downstream (validation rollouts, the MPC,
-the controller process) evaluates the numpy parameters here, so a controller never imports torch.
-
-Notation follows the paper. A network has ``L`` hidden layers of widths ``n_1 .. n_L`` and an
-output layer of width 1; layer ``i = 0 .. L`` maps ``(z_i, y)`` to ``z_{i+1}`` (``z_0`` is empty).
-Hidden activations are ReLU; the output is the shifted ReLU of the paper scaled to kelvin:
-
-    dT = output_scale_k * max(a_L, 0) - beta_k
+Training is in torch (``torch_icnn``); everything downstream evaluates the numpy parameters here,
+so a controller never imports torch. In the paper's notation a network has ``L`` hidden ReLU
+layers and an output of width 1, ``dT = output_scale_k * max(a_L, 0) - beta_k`` in K, on inputs
+scaled by ``(x - input_mean) / input_std`` (``input_std > 0`` keeps convexity and monotonicity).
 
 FICNN (paper eq. 2):  ``z_{i+1} = relu(Wz_i z_i + Wy_i y + b_i)``.
 
@@ -16,21 +12,10 @@ PICNN (paper eq. 3 and 6), with context path ``v_0 = y~``, ``v_{i+1} = relu(Wt_i
     z_{i+1} = relu( Wz_i (z_i * gz(Wzv_i v_i + bz_i)) + Wy_i (y * gy(Wyv_i v_i + by_i))
                     + Wv_i v_i + b_i )
 
-Variants:
-  "mpc"  (paper Propositions 1 and 2): every Wz and Wy non-negative, gates gz = gy = relu.
-         The prediction is convex and non-decreasing in y, so it stays convex along rollouts.
-  "amos" (Amos et al. 2017): only Wz non-negative; gz = relu, gy = identity (linear y gate);
-         Wy of any sign. Convex in y for one step only.
-
-Inputs are scaled before the network: ``x_scaled = (x - input_mean) / input_std`` with
-``input_std > 0``; a positive scaling keeps convexity and monotonicity.
-
-The leak forms (``models.icnn.leak``) are PICNNs over a levels schema (``models.icnn.schema``)
-with a linear leak added to the prediction, ``dT = leak_row @ x + f(x)``:
-  "leak"   Wz, Wy >= 0 and ReLU gates as "mpc"; leak to ambient and neighbour.
-  "stable" as "leak" with sigmoid gates and f's temperature slope capped below the leak:
-           the free response decays from every state, by construction.
-  "mass"   "stable" over the ``levels-mass`` schema, with a leak to the mass temperatures too.
+Variants: "mpc" (Propositions 1 and 2: Wz, Wy >= 0, relu gates; convex and non-decreasing in y,
+hence convex along rollouts); "amos" (Amos et al. 2017: Wz >= 0, gz = relu, gy = identity;
+convex for one step only); "leak", "stable" and "mass" are PICNNs over a levels schema with a
+linear leak added, ``dT = leak_row @ x + f(x)`` (``models.icnn.leak``).
 """
 
 from __future__ import annotations
@@ -100,11 +85,10 @@ class AffineStack:
     """The network with its context fixed: a max-affine composition in the raw feature vector x.
 
     ``z_{i+1} = relu(a[i] @ z_i + b[i] @ x + c[i])`` for i = 0 .. L, ``dT = linear @ x +
-    output_scale_k * z_{L+1} - beta_k``. ``a[0]`` has shape (n_1, 0), ``b[i]`` (n_{i+1},
-    n_features) acts on the *unscaled* feature vector (scaling folded in; zero columns for
-    context features of a PICNN). For the variants convex along rollouts every ``a[i]`` and
-    ``b[i]`` is non-negative. ``linear`` (n_features,) is the leak row of the leak forms, or the
-    whole model of a linear one (then there are no layers: ``dT = linear @ x - beta_k``); None
+    output_scale_k * z_{L+1} - beta_k``. ``a[0]`` has shape (n_1, 0); ``b[i]`` (n_{i+1},
+    n_features) acts on the *unscaled* features (scaling folded in, zero columns for a PICNN's
+    context). For the variants convex along rollouts every ``a[i]`` and ``b[i]`` is non-negative.
+    ``linear`` (n_features,) is the leak row, or the whole of a linear model (no layers); None
     means zero.
     """
 

@@ -1,17 +1,11 @@
 """Multi-step rollouts of one or several ICNNs over a horizon, numeric and as affine expressions.
 
-A horizon is a list of steps, each predicted by one network (move blocking: three 20-minute steps
-and then two 180-minute steps by default). From the initial state (the room temperature history
-on the 20-minute base grid), the disturbance forecast and the heat delivered in each step, the
-rollout predicts the room temperature at the end of every step.
-
-The features of step s are affine in the earlier predictions dT_0 .. dT_{s-1} and in the step
-energies q_0 .. q_{S-1}. ``feature_expressions`` returns exactly those affine maps; the numeric
-rollout evaluates them, and the MPC's exact solver builds its constraints from the same maps, so
-training validation, the controller and the optimiser share one code path
-(``models.icnn.stepping``, whose loop and the schemas' feature code also run the multi-step
-training in torch). The features of a step are those of its model's schema
-(``models.icnn.schema``); the steps of one horizon share one feature set.
+A horizon is a list of steps, each predicted by one network (by default three 20-minute steps,
+then two 180-minute ones). From the room temperature history on the base grid, the disturbance
+forecast and the heat of each step, a rollout predicts the room temperature at the end of every
+step. The features of step s are affine in the earlier predictions and the step energies;
+``feature_expressions`` returns those maps, the numeric rollout evaluates them, and the exact
+solver builds its constraints from them, all through ``models.icnn.stepping``.
 """
 
 from __future__ import annotations
@@ -111,18 +105,16 @@ class Horizon:
 class RolloutWindow:
     """Initial conditions and disturbances of a batch of B rollouts, on the base grid.
 
-    With H = horizon.history_periods and F = horizon.forecast_periods, index ``H + j`` of the
-    arrays below is grid instant (or the interval following instant) ``t0 + j * 20 min``.
+    With H = horizon.history_periods and F = horizon.forecast_periods, index ``H + j`` is grid
+    instant ``t0 + j * 20 min`` (or the interval that follows it).
 
-    Attributes
-    ----------
     start_s : shape (B,), UTC epoch seconds of t0
     room_history_c : shape (B, H + 1), room temperature at t0 - H .. t0, C
     neighbor_c : shape (B,), neighbouring room temperature at t0, C
     ambient_c : shape (B, H + F + 1), ambient temperature at t0 - H .. t0 + F (measured, then
         forecast), C
-    solar_w_m2 : shape (B, H + F), mean irradiance over the intervals following t0 - H ..
-        t0 + F - 1, W/m2
+    solar_w_m2 : shape (B, H + F), mean irradiance over the intervals after t0 - H .. t0 + F - 1,
+        W/m2
     """
 
     start_s: NDArray[np.int64]
@@ -177,14 +169,11 @@ MAX_EXPRESSION_BYTES = 1 << 30
 def feature_expressions(horizon: Horizon, window: RolloutWindow) -> Array:
     """Features of every step as affine expressions; shape (B, S, F, 1 + 2 S).
 
-    Basis columns: 0 is the constant, ``1 + r`` the predicted change dT_r of step r (K),
-    ``1 + S + r`` the heat q_r delivered in step r (kWh). Step s depends on dT_r only for r < s.
-    Every convex feature of the paper's schema has non-negative coefficients on the dT_r; those
-    of the levels schemas are non-negative in the temperatures (see ``models.icnn.schema``).
-
-    The array grows as B * S^2: it is meant for the MPC's short horizons. Numeric rollouts of
-    any length go through ``rollout``, which needs memory linear in S. Raises ValueError when the
-    array would exceed MAX_EXPRESSION_BYTES.
+    Basis columns: 0 the constant, ``1 + r`` the predicted change dT_r of step r (K),
+    ``1 + S + r`` the heat q_r of step r (kWh); step s depends on dT_r only for r < s. The
+    convex features have non-negative coefficients on the dT_r (paper schema) or the
+    temperatures (levels schemas). The array grows as B * S^2 (for the MPC's short horizons;
+    ``rollout`` is linear in S); ValueError beyond MAX_EXPRESSION_BYTES.
     """
     window.check(horizon)
     n_steps = horizon.n_steps

@@ -1,34 +1,21 @@
 """Feature schemas: which inputs a step model reads, and how they follow from the room's history.
 
-A schema turns, at the start t_j of a step of ``m`` base periods, the known quantities (weather,
-time, the neighbour's temperature at the start of the horizon) and the room temperatures
-``T(t_j), T(t_{j-m}), ..., T(t_{j-(lags-1) m})`` into the feature vector of a step model. The
-temperatures, the heat of the step and ``T(t_0)`` may be affine *expressions* over a trailing
-basis axis of size K (column 0 the constant): the numeric rollout uses K = 1, the MPC's exact
-solver the basis of its unknowns. The functions use arithmetic, indexing and ``stack`` only, so
-they take numpy arrays and torch tensors alike: multi-step training, validation rollouts and the
-MPC compute features with the same code.
+At the start t_j of a step of ``m`` base periods a schema turns the known quantities and the room
+temperatures ``T(t_j), T(t_{j-m}), ..`` into the feature vector of a step model. Temperatures,
+the step's heat and ``T(t_0)`` may be affine expressions over a trailing basis axis of size K
+(column 0 the constant; K = 1 is a plain evaluation), and the code takes numpy arrays and torch
+tensors alike (arithmetic, indexing and ``stack`` only).
 
-Two schemas:
+``paper`` (eq. 9, ``models.icnn.features``): lagged *differences*, each convex feature
+non-decreasing in the predicted changes. ``levels`` and ``levels-mass`` (the leak forms): lagged
+*levels* ``T_{k-j} - T_amb,k`` and ``T_k - T_nb,0``; ``levels-mass`` adds mass temperatures
+``M_tau,k - T_amb,k``, each ``M_tau,k`` a normalised exponentially weighted mean of past room
+temperatures (``kappa >= 0``, ``sum kappa = 1``). Every convex feature is a constant plus a
+non-negative combination of room temperatures; the ambient temperature is context.
 
-``paper`` (paper eq. 9, ``models.icnn.features``): lagged *differences* ``T_k - T_{k-1}`` and the
-room-minus-neighbour difference frozen at the start of the horizon (paper footnote 1). Every
-convex feature is non-decreasing in the predicted *changes* dT, which is what the paper's "mpc"
-networks need.
-
-``levels`` and ``levels-mass`` (the stable forms, ``models.icnn.leak``): lagged *levels*
-``T_{k-j} - T_amb,k`` and ``T_k - T_nb,0``; ``levels-mass`` adds mass temperatures
-``M_tau,k - T_amb,k``, each ``M_tau,k = sum_j kappa_tau,j T_{k-j}`` a normalised exponentially
-weighted mean of past room temperatures (time constant tau, ``kappa >= 0``, ``sum kappa = 1``).
-Every convex feature is a constant plus a non-negative combination of room temperatures, so it is
-non-decreasing in each of them; a difference ``T_k - T_{k-1}`` would put a negative coefficient on
-``T_{k-1}`` once a leak term feeds ``T_k`` back with a gain below one. The ambient temperature is
-a context input here: it is known along the horizon (forecast), so the network may use it in any
-way.
-
-Known quantities, the columns of ``known`` (shape (..., 7), computed by :func:`known_columns`):
-solar_k, solar_k1, solar_k2 (W/m2, mean over the step and the two before), time_sin, time_cos
-(UTC time of day), ambient_c (T_amb at t_j, C), neighbor0_c (the neighbour at t_0, C).
+Known quantities, the columns of ``known`` (shape (..., 7), :func:`known_columns`): solar_k,
+solar_k1, solar_k2 (W/m2, mean over the step and the two before), time_sin, time_cos (UTC time
+of day), ambient_c (T_amb at t_j, C), neighbor0_c (the neighbour at t_0, C).
 """
 
 from __future__ import annotations

@@ -1,16 +1,10 @@
 """Does the free response decay? The linearisation's spectral radius and a perturbed rollout.
 
-One step maps the window of room temperatures ``(T_k, .., T_{k-lags+1})`` to ``T_{k+1}``; with
-the inputs (weather, heat, the neighbour) held, its Jacobian is a companion matrix whose first
-row is ``dT_{k+1} / dT_{k-j}`` (the exact subgradient of the max-affine model at the state).
-Its spectral radius below one means a small perturbation of that state decays. The paper's
-"mpc" networks have a first row that sums to at least one (no restoring force); the stable
-forms one that sums below one at every state, by construction.
-
-The perturbed rollout is the large-signal check: from measured states, the rollout driven by the
-measured inputs is repeated with the whole temperature history raised by ``delta_k``; the
-difference is the free response to that perturbation, and the halving time is the first time it
-stays at or below half of ``delta_k``.
+With the inputs held, one step's Jacobian in the window ``(T_k, .., T_{k-lags+1})`` is a companion
+matrix whose first row is ``dT_{k+1} / dT_{k-j}``; a spectral radius below one means a small
+perturbation decays. The perturbed rollout repeats the measured-input rollout from measured states
+with the whole history raised by ``delta_k``: the difference is the free response, and the halving
+time the first time it stays at or below ``delta_k / 2``.
 """
 
 from __future__ import annotations

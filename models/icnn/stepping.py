@@ -1,24 +1,15 @@
 """The one loop every rollout runs: features of a step from the room's history, then the step.
 
-A horizon is a sequence of contiguous steps (``StepSpec``: start, length in base periods, the
-feature schema of its model). :func:`run_steps` walks them: for step s it reads the room
-temperatures its schema needs, ``T(t_j), T(t_{j-m}), ..``, builds the features with
-``FeatureSchema.expressions`` and asks ``advance`` for the temperature change of the step. The
-temperatures are affine expressions over a trailing basis axis of size K:
+:func:`run_steps` walks a horizon of contiguous steps (``StepSpec``: start, length in base
+periods, feature schema): for each it reads the room temperatures its schema needs, builds the
+features (``FeatureSchema.expressions``) and asks ``advance`` for the step's temperature change.
+Temperatures are affine expressions over a trailing basis axis of size K: K = 1 for numeric
+rollouts (validation, torch training, the MPC's true rollout), the basis of the unknowns for the
+exact solver. numpy arrays and torch tensors go through the same code; memory is O(B (H + F) K).
 
-* numeric rollouts (validation, multi-step training in torch, the MPC's true rollout) use K = 1
-  and an ``advance`` that evaluates the network;
-* the MPC's exact solver uses the basis of its unknowns and an ``advance`` that returns the
-  unknown of the step (``models.icnn.rollout.feature_expressions``).
-
-Only arithmetic, slicing and concatenation are used, so numpy arrays and torch tensors (with
-autograd) go through the same code; memory is O(B (H + F) K) for B rollouts, H periods of
-history and F of forecast.
-
-The temperatures live in a buffer indexed by base periods *back in time* from the end of the last
-step: ``buffer[..., p, :]`` is T at that end minus p periods. The periods inside a step of several
-base periods are never predicted; they hold copies of the step's end value and are never read (a
-``Horizon`` refuses an order of steps that would read them).
+The temperatures live in a buffer indexed by base periods back from the end of the last step;
+the periods inside a step of several base periods hold copies of its end value and are never
+read (a ``Horizon`` refuses an order of steps that would read them).
 """
 
 from __future__ import annotations
@@ -95,13 +86,9 @@ def known_columns(
 ) -> Array:
     """The known columns of every step, shape (B, S, 7) (``models.icnn.schema``).
 
-    Parameters
-    ----------
-    start_s : shape (B,), UTC epoch seconds of t0
-    ambient_c : shape (B, H + F + 1), ambient temperature at t0 - H .. t0 + F, C
-    solar_w_m2 : shape (B, H + F), mean irradiance over the periods after t0 - H .. t0 + F - 1
-    neighbor_c : shape (B,), the neighbouring room at t0, C
-    with H = ``history_periods(specs)``.
+    start_s : shape (B,), UTC epoch seconds of t0; ambient_c : shape (B, H + F + 1), C, at
+    t0 - H .. t0 + F; solar_w_m2 : shape (B, H + F), W/m2, mean over the periods after
+    t0 - H .. t0 + F - 1; neighbor_c : shape (B,), C, at t0; H = ``history_periods(specs)``.
     """
     h = history_periods(specs)
     cols = []
@@ -147,12 +134,9 @@ def run_steps(
 ) -> list[Any]:
     """Walk the steps; return T at the end of each step as expressions (..., K), C.
 
-    Parameters
-    ----------
-    known : shape (..., S, 7), the known columns of every step
-    history : shape (..., H + 1, K), room temperature at t0 - H .. t0 as expressions, C
-    heat : shape (..., S, K), heat of every step as expressions, kWh
-    advance : returns the temperature change of step s from its features (..., F, K)
+    known : shape (..., S, 7); history : shape (..., H + 1, K), room temperature at
+    t0 - H .. t0, C; heat : shape (..., S, K), kWh; advance : the temperature change of step s
+    from its features (..., F, K).
     """
     h = history_periods(specs)
     if history.shape[-2] < h + 1:

@@ -1,34 +1,19 @@
 """Torch FICNN (paper eq. 2) and PICNN (paper eq. 3 / eq. 6) in the "amos" and "mpc" variants.
 
-The equations are exactly those of ``models.icnn.network`` (read its docstring): hidden ReLU, output
-``dT = output_scale_k * max(a_L, 0) - beta_k`` in K, inputs scaled ``(x - input_mean) /
-input_std``, PICNN gates ``gz = relu`` and ``gy = relu`` ("mpc") or identity ("amos"), ``Wz >= 0``
-always and ``Wy >= 0`` for "mpc". ``to_numpy`` returns that ``network.ICNN``; ``from_numpy`` is
-the inverse. The leak forms ("leak", "stable", "mass") are PICNNs with ``Wy >= 0`` too, sigmoid
-gates for "stable" and "mass", and a leak term: ``models.icnn.torch_leak``.
+The equations are those of ``models.icnn.network``: hidden ReLU layers (the paper's "layers 4":
+4 hidden layers of the given width, then the output layer of width 1; the PICNN's context path
+has 4 layers of the same widths), output ``dT = output_scale_k * max(a_L, 0) - beta_k`` in K,
+inputs scaled ``(x - input_mean) / input_std``, PICNN gates ``gz = relu`` and ``gy = relu``
+("mpc") or identity ("amos"), ``Wz >= 0`` always and ``Wy >= 0`` for "mpc". ``to_numpy``
+returns that ``network.ICNN``; ``from_numpy`` is the inverse. The leak forms live in
+``models.icnn.torch_leak``; ``models.icnn.torch_factory`` picks the class of a form.
 
-Every module is an *ensemble* of E independent members: each weight has a leading member axis
-and the layers are batched matrix products, so the repeats of the cross-validation study train
-together in one loop. A single model is an ensemble of one. Members share nothing: the summed loss
-gives each member exactly the gradient of its own loss, and Adam acts element-wise.
-
-"Layers 4" in the paper's Table 1 is read as 4 hidden layers of the given width, followed by the
-output layer of width 1 (the shifted ReLU); the PICNN context path then has 4 layers, of the same
-widths as the hidden layers.
-
-Non-negative weights are kept by *projection*: after every optimiser step the constrained weights
-are clamped at 0 (``project_``), as in Amos et al. (2017). We prefer it to a reparametrisation
-(``W = softplus(V)`` or ``exp(V)``) because (1) the stored weights are the weights, so the numpy
-network, the artifact and the MPC's exact solver read them directly with no transform to mirror;
-(2) projection reaches exact zeros, which lets training switch an input path off completely,
-whereas a softplus weight can only approach 0 with a vanishing gradient; (3) the network stays
-the plain ReLU network of ``models.icnn.network`` (max-affine layers with non-negative weights),
-which the MPC's exact solver relies on; a reparametrisation would only change how training
-reaches such weights, at the cost of (1) and (2).
-
-Computation is in float64: the shifted output ``s * a - beta`` subtracts numbers of order beta,
-and float64 keeps torch and numpy predictions equal to ~1e-12 K. The layers are so small that
-float64 costs next to nothing over float32 on a CPU.
+Every module is an *ensemble* of E independent members (a leading member axis on every weight,
+batched matrix products); a single model is an ensemble of one. Members share nothing: the
+summed loss gives each member exactly the gradient of its own loss, and Adam acts
+element-wise. Non-negative weights are kept by projection, clamped at 0 after every optimiser
+step (``project_``). Computation is in float64, so torch and numpy predictions agree to
+rounding. ``docs/decisions.md`` says why.
 """
 
 from __future__ import annotations
@@ -161,12 +146,9 @@ def _as_member_array(value: Array | float, members: int, width: int | None, name
 class IcnnEnsemble(nn.Module):
     """Common part of the torch FICNN and PICNN: scaling, output, projection, conversion.
 
-    Weights are stored fused, one matrix per layer and path (see the subclasses), because the
-    cost of these tiny networks is the per-operation overhead of torch, not arithmetic: fewer,
-    larger operations train about twice as fast. ``to_numpy`` slices them apart.
+    Weights are stored fused, one matrix per layer and path (see the subclasses); ``to_numpy``
+    slices them apart.
 
-    Parameters
-    ----------
     architecture : what to build (``architecture.arch`` must match the subclass)
     members : ensemble size E
     input_mean, input_std : shape (11,) or (E, 11), feature units; ``input_std > 0``
@@ -609,40 +591,3 @@ def _check_same(icnns: Sequence[ICNN], arch: Arch) -> ICNN:
             raise ValueError(f"network {k}: architecture differs from network 0")
     return icnns[0]
 
-
-def build(
-    architecture: Architecture,
-    *,
-    members: int = 1,
-    input_mean: Array | None = None,
-    input_std: Array | None = None,
-    output_scale_k: Array | float = 0.1,
-    seed: int = 0,
-) -> FICNN | PICNN:
-    """A freshly initialised FICNN or PICNN ensemble of ``members`` for ``architecture``
-    (a ``torch_leak.LeakPICNN`` for the leak forms)."""
-    cls: type[FICNN] | type[PICNN] = FICNN if architecture.arch == "ficnn" else PICNN
-    if architecture.variant in LEAK_VARIANTS:
-        from models.icnn.torch_leak import LeakPICNN  # it builds on this module
-
-        cls = LeakPICNN
-    return cls(
-        architecture,
-        members=members,
-        input_mean=input_mean,
-        input_std=input_std,
-        output_scale_k=output_scale_k,
-        seed=seed,
-    )
-
-
-def from_numpy(icnns: ICNN | Sequence[ICNN]) -> FICNN | PICNN:
-    """The torch ensemble of one or several numpy networks of one architecture."""
-    models = [icnns] if isinstance(icnns, ICNN) else list(icnns)
-    if not models:
-        raise ValueError("from_numpy needs at least one network")
-    if models[0].variant in LEAK_VARIANTS:
-        from models.icnn.torch_leak import LeakPICNN  # it builds on this module
-
-        return LeakPICNN.from_numpy(models)
-    return FICNN.from_numpy(models) if models[0].arch == "ficnn" else PICNN.from_numpy(models)

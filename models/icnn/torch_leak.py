@@ -2,15 +2,11 @@
 
 ``dT = leak_row(softmax) @ x + sigma * relu(a_L) - beta``. The leak coefficients are the last
 entries of a softmax over ``1 + n_targets`` logits per member (the first is the weight of
-"stay"), so ``a, b, c >= 0`` and ``a + b + sum c < 1`` hold for every value of the logits: a
-reparametrisation, not a projection, because the constraint is a simplex (projection onto it
-would couple the coefficients) and the coefficients are read through the softmax in one place
-only (``to_numpy``).
-
-The stable variants cap f's temperature slope by *projection*: after every optimiser step the
-temperature columns of every ``Wy`` are scaled by ``min(1, cap / S)`` with ``S`` the slope bound
-and ``cap = slope_cap * (a + b)``; ``S`` is homogeneous of degree one in those columns, so the
-scaled network meets the cap exactly and a network inside it is left alone.
+"stay"), so ``a, b, c >= 0`` and ``a + b + sum c < 1`` hold for every value of the logits; they
+are read through the softmax in one place only (``to_numpy``). The stable variants cap f's
+temperature slope by projection: after every optimiser step the temperature columns of every
+``Wy`` are scaled by ``min(1, cap / S)``, ``S`` the slope bound and ``cap = slope_cap * (a + b)``,
+which meets the cap exactly and leaves a network inside it alone.
 """
 
 from __future__ import annotations

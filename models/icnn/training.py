@@ -1,39 +1,33 @@
 """Fitting ICNNs (one model, or an ensemble of independent members) and validating them.
 
-Training minimises the one-step MSE of dT with Adam, in mini-batches; each member of an
-ensemble sees only its own training rows (see ``train_ensemble``). The loss is computed on the
-target scaled by the member's ``output_scale_k`` (the target's std), so learning rates do not
-depend on the step length; losses are *reported* in K^2.
-
-Validation metrics (``evaluate``), all MSE in K^2 of the room temperature, driven by the
-measured heat and weather (a perfect forecast):
-
-* ``one_step``: over one step of the model (its own sampling time);
-* ``1h``: at the end of a 1-hour rollout, 3 steps of a 20-minute model;
-* ``6h``: at the end of a 6-hour rollout, 2 steps of a 180-minute model (or 18 of a
-  20-minute one);
-* ``24h``: at the end of a 24-hour rollout, 72 steps of a 20-minute model (or 8 of a
-  180-minute one).
-
-A metric is defined for a model when its step divides the horizon. Only samples and rollouts
-whose whole window (history, horizon and target) lies inside the evaluation mask count, and
-training samples must lie inside the training mask, so no measurement is on both sides.
+Training minimises the one-step MSE of dT with Adam in mini-batches, each member on its own
+rows only (``train_ensemble``), on the target scaled by the member's ``output_scale_k``; losses
+are reported in K^2. Validation metrics (``evaluate``) are MSEs in K^2 of the room temperature,
+driven by the measured heat and weather: ``one_step`` (one step of the model), and at the end of
+a rollout of ``1h``, ``6h`` and ``24h`` (:data:`HORIZONS_MIN`) where the model's step divides
+the horizon. Only samples and rollouts whose whole window (history, horizon, target) lies inside
+the evaluation mask count, and training samples lie inside the training mask, so no measurement
+is on both sides.
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 from numpy.typing import NDArray
+from torch import Tensor
 
 from models.icnn import features as ft
+from models.icnn import multistep, torch_factory
 from models.icnn import torch_icnn as icnn
 from models.icnn.features import BaseGrid, TrainingSamples
+from models.icnn.fit_loop import ProgressCallback, calibration_rows, run_epochs
+from models.icnn.masks import window_inside
 from models.icnn.model import StepModel
 from models.icnn.network import ICNN, Arch, Variant
 from models.icnn.schema import FeatureSchema
@@ -45,18 +39,11 @@ BoolArray = NDArray[np.bool_]
 
 #: Multi-step metrics: label -> horizon in minutes.
 HORIZONS_MIN: dict[str, int] = {"1h": 60, "6h": 360, "24h": 1440}
-#: Rows used to calibrate the output bias before training.
-CALIBRATION_ROWS = 4096
 
 
 @dataclass(frozen=True)
 class TrainingConfig:
-    """Optimiser settings: Adam learning rate, mini-batch size, seed of init and shuffling.
-
-    The paper gives the optimiser (Adam) and the epochs only. Batches of 64 at lr 3e-3 reach
-    the validation errors of batches of 32 at lr 1e-3 (the Keras defaults) in half the time
-    on a year of 20-minute data.
-    """
+    """Optimiser settings: Adam learning rate, mini-batch size, seed of init and shuffling."""
 
     lr: float = 3e-3
     batch_size: int = 64
@@ -67,20 +54,6 @@ class TrainingConfig:
             raise ValueError(f"lr must be positive, got {self.lr}")
         if int(self.batch_size) < 1:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
-
-
-@dataclass(frozen=True)
-class EpochReport:
-    """Progress after one epoch: mean training loss of every member in K^2, shape (E,)."""
-
-    label: str
-    epoch: int
-    epochs: int
-    loss_k2: Array
-    elapsed_s: float
-
-
-ProgressCallback = Callable[[EpochReport], None]
 
 
 @dataclass(frozen=True)
@@ -125,16 +98,6 @@ def scaling_of(features: Array, target_k: Array) -> tuple[Array, Array, float]:
     return mean, std, scale if scale > 1e-9 else 1.0
 
 
-def padded_permutation(
-    rng: np.random.Generator, rows: NDArray[np.int64], n: int
-) -> NDArray[np.int64]:
-    """A random order of ``rows`` extended to length ``n`` by rows drawn again at random."""
-    perm = rng.permutation(rows)
-    if perm.size < n:
-        perm = np.concatenate([perm, rng.choice(rows, size=n - perm.size)])
-    return perm
-
-
 def train_ensemble(
     architecture: icnn.Architecture,
     features: Array,
@@ -147,16 +110,12 @@ def train_ensemble(
 ) -> EnsembleFit:
     """Train E = len(member_rows) independent networks, member e on ``features[member_rows[e]]``.
 
-    Parameters
-    ----------
     features : shape (N, F), raw features in the order of ``architecture.schema``
     target_k : shape (N,), dT over one step, K
     member_rows : E integer arrays of row indices into ``features``
 
-    Every member gets its own scaling (from its rows), initialisation and shuffling. An epoch is
-    ``ceil(n_max / batch_size)`` steps, with ``n_max`` the most rows of any member; a member
-    with fewer rows draws the difference again at random (months differ by a few days, so this
-    is a few percent). Constrained weights are projected after every Adam step.
+    Every member gets its own scaling (from its rows), initialisation and shuffling; the epochs are
+    those of ``fit_loop.run_epochs``.
     """
     cfg = config or TrainingConfig()
     x = np.asarray(features, dtype=np.float64)
@@ -174,7 +133,7 @@ def train_ensemble(
     start = time.perf_counter()
     members = len(rows)
     scalings = [scaling_of(x[r], t[r]) for r in rows]
-    module = icnn.build(
+    module = torch_factory.build(
         architecture,
         members=members,
         input_mean=np.stack([s[0] for s in scalings]),
@@ -184,36 +143,26 @@ def train_ensemble(
     )
     rng = np.random.default_rng(cfg.seed)
     x_t, t_t = torch.from_numpy(x), torch.from_numpy(t)
-    calib = np.stack(
-        [padded_permutation(rng, r, CALIBRATION_ROWS)[:CALIBRATION_ROWS] for r in rows]
-    )
+    calib = calibration_rows(rng, rows)
     module.calibrate_output_(x_t[calib], t_t[calib])
-    inv_scale = 1.0 / module.output_scale_k.detach().clone()
-    optimiser = torch.optim.Adam(module.parameters(), lr=cfg.lr)
-    n_max = max(r.size for r in rows)
-    bs = int(cfg.batch_size)
-    steps = -(-n_max // bs)
-    epochs = int(architecture.epochs)
-    history = np.zeros((epochs, members))
-    for epoch in range(epochs):
-        order = torch.from_numpy(np.stack([padded_permutation(rng, r, n_max) for r in rows]))
-        running = torch.zeros(members, dtype=icnn.DTYPE)
-        for k in range(steps):
-            idx = order[:, k * bs : (k + 1) * bs]
-            err = (module(x_t[idx]) - t_t[idx]) * inv_scale[:, None]
-            loss_e = (err * err).mean(dim=1)
-            optimiser.zero_grad(set_to_none=True)
-            loss_e.sum().backward()
-            optimiser.step()
-            module.project_()
-            running += loss_e.detach()
-        history[epoch] = (running / steps).numpy() / inv_scale.numpy() ** 2
-        if progress is not None:
-            progress(
-                EpochReport(
-                    label, epoch + 1, epochs, history[epoch].copy(), time.perf_counter() - start
-                )
-            )
+
+    def batch_loss(idx: Tensor, inv_scale: Tensor) -> Tensor:
+        err = (module(x_t[idx]) - t_t[idx]) * inv_scale[:, None]
+        loss: Tensor = (err * err).mean(dim=1)
+        return loss
+
+    history = run_epochs(
+        module,
+        rows,
+        rng,
+        batch_loss,
+        lr=cfg.lr,
+        batch_size=cfg.batch_size,
+        epochs=int(architecture.epochs),
+        started_s=start,
+        progress=progress,
+        label=label,
+    )
     nets = tuple(module.to_numpy(e) for e in range(members))
     train_mse = np.array(
         [float(np.mean((n.predict(x[r]) - t[r]) ** 2)) for n, r in zip(nets, rows, strict=True)]
@@ -230,18 +179,6 @@ def train_ensemble(
 
 
 # -- masks and windows -----------------------------------------------------------------------------
-def window_inside(mask: BoolArray, starts: NDArray[np.int64], before: int, after: int) -> BoolArray:
-    """True where ``mask[s - before : s + after + 1]`` is all True (False if out of range)."""
-    m = np.asarray(mask, dtype=bool)
-    s = np.asarray(starts, dtype=np.int64)
-    cum = np.concatenate([[0], np.cumsum(m, dtype=np.int64)])
-    lo, hi = s - before, s + after + 1
-    ok = (lo >= 0) & (hi <= m.size)
-    out = np.zeros(s.shape, dtype=bool)
-    out[ok] = (cum[hi[ok]] - cum[lo[ok]]) == (before + after + 1)
-    return out
-
-
 def sample_window(step_minutes: int) -> tuple[int, int]:
     """(before, after) base periods that a training sample at index j reads: j-3m .. j+m."""
     m = ft.periods_of(step_minutes)
@@ -294,8 +231,6 @@ def multi_step_metric(
     and lies inside ``mask``; with ``max_starts``, at most that many, evenly spaced. None when
     there is none or the model's step does not divide the horizon.
     """
-    from models.icnn import multistep  # it builds on this module
-
     steps = horizon_steps(model.step_minutes, horizon_minutes)
     if steps is None:
         return None, 0
@@ -329,8 +264,6 @@ def samples_of(grid: BaseGrid, step_minutes: int, schema: FeatureSchema) -> Trai
     """One-step samples of ``schema`` at every grid index where all values exist."""
     if schema.name == "paper":
         return ft.training_samples(grid, step_minutes)
-    from models.icnn import multistep  # it builds on this module
-
     one = multistep.rollout_samples(grid, step_minutes, schema, 1)
     x, t = one.first_step()
     return TrainingSamples(
@@ -392,17 +325,13 @@ def fit(
 ) -> FitResult:
     """Train one network on one-step samples (Table 1 defaults for what is not given).
 
-    Parameters
-    ----------
     samples : training pairs of one sampling time (``models.icnn.features.training_samples``)
     arch, variant : "ficnn" / "picnn" and "mpc" / "amos"
     step_minutes : must equal ``samples.step_minutes`` when given
     rows : the sample rows to train on (default: all)
     validation : (grid, mask) to compute ``evaluate`` metrics on after training
 
-    Returns
-    -------
-    FitResult with metrics ``train_one_step`` (K^2), ``n_train`` and the validation metrics.
+    Returns a FitResult, metrics ``train_one_step`` (K^2), ``n_train`` and the validation metrics.
     """
     if step_minutes is not None and int(step_minutes) != samples.step_minutes:
         raise ValueError(

@@ -1,42 +1,25 @@
 """The simulated UMAR bedroom (the plant); its thermostat and valve live in their own modules.
 
-The room is a resistance-capacitance network stepped at one minute:
+A resistance-capacitance network stepped at one minute: nodes ``air`` and ``mass`` (the building
+mass with the ceiling slab that carries the panels) are the bedroom; ``neighbor`` is the living
+room next door, held near its setpoint by its own ideal proportional panels, a boundary of the
+bedroom. Heat flows into the bedroom, W:
 
-- node "air" (air and furniture) and node "mass" (the building mass, including the ceiling slab
-  that carries the panels) form the bedroom, the control volume of the energy balance;
-- node "neighbor" is the living room next door: one lumped node coupled to the bedroom air, to the
-  outside and to the sun, held near its own setpoint by its own (ideal, proportional) panels. It is
-  a boundary of the bedroom, so the heat exchanged with it counts as lost or gained by the bedroom.
+- outside: ``air_to_outside_w_k * (T_amb - T_air) + mass_to_outside_w_k * (T_amb - T_mass)``;
+- neighbour: ``air_to_neighbor_w_k * (T_neighbor - T_air)``;
+- sun: ``solar_aperture_m2 * GHI * blinds_factor``, ``solar_to_air_fraction`` to the air, the
+  rest to the mass;
+- people and appliances: ``internal_gain_w``, plus ``occupied_extra_gain_w`` from
+  ``occupied_start_h`` to ``occupied_end_h`` local time, to the air;
+- panels: ``open_fraction * panel_conductance_w_k * (T_supply - T_air)`` (negative when
+  cooling), ``panel_to_air_fraction`` to the air; ``T_supply`` is ``supply_cooling_c`` or
+  ``supply_heating_c`` by the supply mode.
 
-Heat flows into the bedroom, in W (positive into the room):
-
-- outside: ``air_to_outside_w_k * (T_amb - T_air) + mass_to_outside_w_k * (T_amb - T_mass)``
-- neighbour: ``air_to_neighbor_w_k * (T_neighbor - T_air)``
-- sun: ``solar_aperture_m2 * GHI * blinds_factor``, ``solar_to_air_fraction`` of it to the air, the
-  rest to the mass (the design gives the aperture on global horizontal irradiance; the facade's
-  east-south-east orientation is folded into that aperture)
-- people and appliances: ``internal_gain_w``, plus ``occupied_extra_gain_w`` while occupied (a
-  bedroom: from ``occupied_start_h`` to ``occupied_end_h`` local time), all to the air
-- ceiling panels: ``open_fraction * panel_conductance_w_k * (T_supply - T_air)``, negative when
-  cooling; ``panel_to_air_fraction`` of it to the air, the rest to the mass. ``T_supply`` is
-  ``supply_cooling_c`` in the cooling season and ``supply_heating_c`` in the heating season.
-
-Integration: explicit Euler with ``substeps`` per minute. Every flow is evaluated once per sub-step
-and both added to the nodes and booked in the :class:`EnergyLedger`, so the energy balance
-``stored change = panel + solar + internal - to_outside - to_neighbor`` holds to rounding.
-Explicit Euler is only stable while no node's sub-step is longer than its time constant (its
-capacity over the sum of the conductances acting on it, with the valve fully open and the
-neighbour's conditioning unsaturated); :class:`RoomParameters` refuses fewer ``substeps``.
-
-Supply mode (``mode = "auto"``): a central change-over on the running mean of the ambient
-temperature (first-order filter, ``changeover_time_constant_h``): to cooling when the mean rises
-above ``changeover_cooling_above_c``, to heating when it falls below
-``changeover_heating_below_c``, unchanged in between. The mean starts at the first step's ambient
-temperature; the mode before the first step (and while the mean starts between the thresholds)
-is the calendar's: cooling from ``cooling_season_start`` to ``cooling_season_end`` (month-day,
-inclusive, local date). ``mode = "cooling"`` or ``"heating"`` fixes it.
-
-
+Explicit Euler with ``substeps`` per minute (:class:`RoomParameters` refuses fewer than
+stability needs); every flow is booked in the :class:`EnergyLedger`, so ``stored change = panel +
+solar + internal - to_outside - to_neighbor`` holds to rounding. The supply mode is ``mode``, or
+with ``"auto"`` the ambient running-mean change-over of :mod:`models.room.changeover`, its mean
+started at the first step's ambient temperature and its mode at the calendar's season.
 """
 
 from __future__ import annotations
@@ -52,7 +35,13 @@ from typing import Any, Literal, NamedTuple, Protocol
 from zoneinfo import ZoneInfo
 
 from models.errors import ConfigError
-from models.room.changeover import mode_for_mean, running_mean_c
+from models.files import MAX_PARAMETER_BYTES, FileTooLarge, read_bounded
+from models.room.changeover import (
+    calendar_mode,
+    mode_for_mean,
+    parse_month_day,
+    running_mean_c,
+)
 
 log = logging.getLogger(__name__)
 
@@ -126,7 +115,7 @@ class RoomParameters:
             raise ConfigError(f"room parameter 'mode' must be cooling, heating or auto, got "
                               f"{self.mode!r}")
         for key in ("cooling_season_start", "cooling_season_end"):
-            _month_day(key, getattr(self, key))
+            parse_month_day(key, getattr(self, key))
         try:
             ZoneInfo(self.timezone)
         except Exception as exc:
@@ -183,9 +172,11 @@ class RoomParameters:
         """Parameters from a TOML or JSON file of flat keys (the names of this class)."""
         path = Path(path)
         try:
-            text = path.read_text(encoding="utf-8")
+            text = read_bounded(path, MAX_PARAMETER_BYTES).decode("utf-8")
         except OSError as exc:
             raise ConfigError(f"room file {path}: cannot read: {exc.strerror}") from exc
+        except (FileTooLarge, UnicodeDecodeError) as exc:
+            raise ConfigError(f"room file {path}: cannot read: {exc}") from None
         try:
             if path.suffix.lower() == ".toml":
                 data = tomllib.loads(text)
@@ -208,15 +199,6 @@ class RoomParameters:
         """Panel power in W with the valve fully open (negative when cooling)."""
         supply = self.supply_cooling_c if supply_mode == "cooling" else self.supply_heating_c
         return self.panel_conductance_w_k * (supply - room_temperature_c)
-
-
-def _month_day(key: str, text: str) -> tuple[int, int]:
-    try:
-        month, day = (int(x) for x in text.split("-"))
-        datetime(2001, month, day)
-    except (ValueError, AttributeError) as exc:
-        raise ConfigError(f"room parameter {key!r}: expected 'MM-DD', got {text!r}") from exc
-    return month, day
 
 
 class WeatherSample(NamedTuple):
@@ -281,14 +263,6 @@ class SolarGainModifier(Protocol):
         ...
 
 
-class Plant(Protocol):
-    """The role of the room: one step per minute, keeps its own state."""
-
-    def step(
-        self, valve_open_fraction: float, weather: WeatherSample, time_s: int
-    ) -> RoomMeasurement: ...
-
-
 class _LocalTime:
     """Local hour and month-day of UTC epoch seconds, the UTC offset looked up once an hour."""
 
@@ -324,13 +298,9 @@ class _LocalTime:
 class Room:
     """The simulated bedroom. ``step`` advances it by one minute and returns the meters' values.
 
-    Parameters
-    ----------
-    params : RoomParameters
-    initial : RoomState, optional
-        Node temperatures at the start; all at ``params.initial_temperature_c`` by default.
-    blinds : SolarGainModifier, optional
-        Disturbance of the solar gains (e.g. blinds opened by wind); none: factor 1.
+    params : the room
+    initial : node temperatures at the start (default: all at ``params.initial_temperature_c``)
+    blinds : disturbance of the solar gains, e.g. blinds opened by wind (default: factor 1)
     """
 
     step_s = STEP_S
@@ -351,8 +321,8 @@ class Room:
         self._mode: SupplyMode | None = start.supply_mode
         self._blinds = blinds
         self._local = _LocalTime(self.params.timezone)
-        self._season = (_month_day("cooling_season_start", self.params.cooling_season_start),
-                        _month_day("cooling_season_end", self.params.cooling_season_end))
+        self._season = (parse_month_day("cooling_season_start", self.params.cooling_season_start),
+                        parse_month_day("cooling_season_end", self.params.cooling_season_end))
         self._ledger = [0.0, 0.0, 0.0, 0.0, 0.0]
 
     @property
@@ -379,11 +349,7 @@ class Room:
         return self._calendar_mode(time_s)
 
     def _calendar_mode(self, time_s: float) -> SupplyMode:
-        month_day = self._local.month_day(time_s)
-        first, last = self._season
-        if first <= last:
-            return "cooling" if first <= month_day <= last else "heating"
-        return "cooling" if (month_day >= first or month_day <= last) else "heating"
+        return calendar_mode(self._local.month_day(time_s), *self._season)
 
     def occupied(self, time_s: float) -> bool:
         """Whether the bedroom is occupied at ``time_s`` (local-time profile)."""
@@ -398,14 +364,8 @@ class Room:
     ) -> RoomMeasurement:
         """Advance one minute from ``time_s`` (UTC epoch seconds, a whole minute).
 
-        Parameters
-        ----------
-        valve_open_fraction : float
-            Share of the minute the panel valve is open, in [0, 1].
-        weather : WeatherSample
-            Ambient temperature (C) and global horizontal irradiance (W/m2) during the minute.
-        time_s : int
-            Start of the minute.
+        valve_open_fraction : share of the minute the panel valve is open, in [0, 1]
+        weather : ambient temperature (C) and global horizontal irradiance (W/m2) during the minute
         """
         f = float(valve_open_fraction)
         if not 0.0 <= f <= 1.0:  # also refuses NaN

@@ -1,35 +1,13 @@
 """A population of rooms across the documented parameter ranges and several climates.
 
-Anything that claims to hold in general (the exact solver's optimality, its speed) is shown on
-rooms like these, not on the one default room. ``draw_rooms(n, seed)`` gives ``n`` rooms whose
-factors are spread over the ranges below by a Latin hypercube: each factor's range is cut into
-``n`` equal strata (on a log scale where the range spans decades), every stratum is used by
-exactly one room, and the strata are paired at random. So the extremes of every factor occur
-(heavy and light, large and small windows, weak and strong neighbour coupling, undersized and
-oversized panels), in varied combinations.
-
-==========================  ==================  ============  ============================
-factor                      population range    scale         documented range (plant.py)
-==========================  ==================  ============  ============================
-air_capacity_j_k            6e4 .. 1e6 J/K      log           1e3 .. 1e8
-mass_capacity_j_k           5e5 .. 2e7 J/K      log           1e4 .. 1e9
-air_to_mass_w_k             40 .. 400 W/K       log           0 .. 1e4
-mass_to_outside_w_k         0.3 .. 10 W/K       log           0 .. 1e4
-air_to_outside_w_k          4 .. 60 W/K         log           0 .. 1e4
-solar_aperture_m2           0.2 .. 3 m2         linear        0 .. 100
-air_to_neighbor_w_k         2 .. 250 W/K        log           0 .. 1e4
-panel_conductance_w_k       25 .. 400 W/K       log           0 .. 1e4
-internal_gain_w             30 .. 250 W         linear        0 .. 1e4
-==========================  ==================  ============  ============================
-
-The population ranges sit inside the documented ones and span the rooms a supervisory controller
-meets (a 15 m2 bedroom to a glazed office); the documented ranges are plausibility limits for
-configuration files, far wider than any one room. Every fourth room, and every room of the
-Payerne climate (whose data are one June), has panels that only cool (``mode = "cooling"``, all
-year); the others change over by season (``"auto"``). Climates rotate
-over the synthetic generator, the Basel typical year (a year of data from 1 January) and the
-Payerne measurements (June 2016 only: 29 days of cooling). ``substeps`` is the fewest that keep
-the explicit integration stable (``RoomParameters`` refuses fewer).
+Claims that must hold in general (the exact solver's optimality, its speed) are shown on rooms
+like these. ``draw_rooms(n, seed)`` spreads each factor of :data:`FACTORS` (ranges inside those
+``RoomParameters`` accepts; log scale where a range spans decades) over ``n`` rooms by a Latin
+hypercube: each range is cut into ``n`` strata, each stratum is used by one room, and the strata
+are paired at random. Every fourth room, and every room of the Payerne climate (one June of
+data), has panels that only cool (``mode = "cooling"``); the others change over by season
+(``"auto"``). Climates rotate over the synthetic generator, the Basel typical year and Payerne
+June 2016. ``substeps`` is the fewest that keep the explicit integration stable.
 """
 
 from __future__ import annotations

@@ -1,31 +1,19 @@
 """Simulated measurement data: the room under its thermostat, exploratory excitation, disturbances.
 
 :func:`simulate` steps the :class:`~plant.Room` minute by minute and writes the measurement
-table of the design notes at a chosen resolution. A row's ``time_s`` is the **end** of its interval;
-its columns are:
+table (:data:`models.signals.TABLE_COLUMNS`) at a chosen resolution, each row stamped with the
+**end** of its interval: the three temperatures at that instant (C), ``solar_irradiance`` the
+mean over the interval (W/m2; ambient and irradiance as
+:func:`models.weather.forecast.perfect_forecast` gives them), ``heat_energy`` the panels' kWh in
+the interval (negative when cooling).
 
-- ``room_temperature``, ``neighbor_temperature``, ``ambient_temperature``: readings at the end of
-  the interval, C (ambient: the weather's temperature at that instant, linear between minutes);
-- ``solar_irradiance``: mean over the interval, W/m2 global horizontal (ambient and irradiance as
-  :func:`models.weather.forecast.perfect_forecast` forecasts them);
-- ``heat_energy``: kWh delivered by the panels in the interval, negative when cooling.
-
-Valve operation, minute by minute: the thermostat (the room's standard operation) unless an
-excitation segment holds a random pulse-width duty (so that the data carry information about the
-input); a lost connection hands the valve back to the thermostat, and so does a room more than
-``safety_margin_k`` outside the comfort band (excitation explores, it does not let the room run
-away).
-
-Before the first row the room is warmed up on the first ``warmup_days`` of the period under its
-thermostat, so the data start from a plausible state rather than a uniform one.
-
-Disturbances (each off by default, each with its own random stream derived from the seed):
-blinds opened by wind (solar gains ``blinds_gain_factor`` times higher for hours), lost connection
-to the actuators, sensor noise, dropouts (empty fields in the table, missing messages over MQTT)
-and stuck sensors (the last value repeated for hours).
-
-Everything random comes from ``numpy.random.default_rng([seed, stream])``: the same seed gives the
-same table, byte for byte.
+The valve follows the thermostat unless an excitation segment holds a random duty; a lost
+connection, or a room more than ``safety_margin_k`` outside the band, hands it back to the
+thermostat. The room first warms up on ``warmup_days`` under its thermostat. Disturbances (each
+off by default): blinds opened by wind, lost connection to the actuators, sensor noise, dropouts
+(empty fields) and stuck sensors. Everything random comes from
+``numpy.random.default_rng([seed, stream])``, one stream per kind: the same seed gives the same
+table, byte for byte.
 """
 
 from __future__ import annotations
@@ -169,13 +157,8 @@ def simulate(
 ) -> SimulatedTable:
     """Run the room over ``config``'s period and return the measurement table.
 
-    Parameters
-    ----------
-    weather : WeatherSeries
-        1-minute weather covering [config.start_s, config.end_s).
-    config : SimulationConfig
-    params : RoomParameters, optional
-        UMAR defaults if omitted.
+    weather : 1-minute weather covering [config.start_s, config.end_s)
+    params : the room (default: UMAR)
     """
     params = params or RoomParameters()
     if config.mode is not None:

@@ -1,16 +1,19 @@
 """The thermostat: the room's standard operation, the controller's fallback and the baseline.
 
-Thermostat: the room's standard operation, on/off with hysteresis on setpoints from the comfort
-band. Cooling: open at ``upper - open_margin_k`` or above, close at ``upper - open_margin_k -
-hysteresis_k`` or below. Heating: open at ``lower + open_margin_k`` or below, close at ``lower +
-open_margin_k + hysteresis_k`` or above. In between it keeps its state; a missing reading (NaN)
-keeps it too.
+:class:`Thermostat` follows the band's edges, on/off with hysteresis. Cooling: open at
+``upper - open_margin_k`` or above, close at ``upper - open_margin_k - hysteresis_k`` or below;
+heating: open at ``lower + open_margin_k`` or below, close at ``lower + open_margin_k +
+hysteresis_k`` or above. In between, and on a missing reading (NaN), it keeps its state.
+
+:class:`FixedSetpointThermostat` is a typical site's: one setpoint all day, cooling open at
+``setpoint + hysteresis_k / 2`` or above and closed at ``setpoint - hysteresis_k / 2`` or below,
+heating mirrored; by default the middle of the band's narrowest hour (22.5 C for 22 to 23 C).
 """
 
 from __future__ import annotations
 
 import math
-from typing import Literal, Protocol
+from typing import Literal
 
 from models.control.comfort import ComfortBand
 from models.errors import ConfigError
@@ -18,25 +21,12 @@ from models.errors import ConfigError
 SupplyMode = Literal["cooling", "heating"]
 
 
-class ValveController(Protocol):
-    """The role of the thermostat (and of the controller's fallback)."""
-
-    def step(self, room_temperature_c: float, time_s: int) -> float: ...
-
-
 class Thermostat:
     """The room's standard operation: an on/off valve with hysteresis on comfort-band setpoints.
 
-    The same object serves as the controller's fallback and as the closed-loop baseline, so it
-    knows nothing of the room but the temperature it reads, the time and the supply mode.
-
-    Parameters
-    ----------
-    band : ComfortBand
-        Setpoints (see the module docstring for the rule).
-    mode : {"cooling", "heating"}
-        Supply mode unless ``step`` is told otherwise (a change-over signal).
-    open_margin_k, hysteresis_k : float, K
+    It knows nothing of the room but the temperature it reads, the time and the supply mode.
+    band : setpoints (module docstring); mode : "cooling" or "heating", unless ``step`` is told
+    otherwise (a change-over signal); open_margin_k, hysteresis_k : K.
     """
 
     def __init__(
@@ -116,3 +106,37 @@ class Thermostat:
             elif t >= close_at:
                 self._open = False
         return 1.0 if self._open else 0.0
+
+
+class FixedSetpointThermostat(Thermostat):
+    """One setpoint all day (see the module docstring); the same ``step`` as :class:`Thermostat`.
+
+    band : the band whose narrowest hour sets the default setpoint; setpoint_c : C, or None for
+    that default; hysteresis_k : K, the width of the dead band around the setpoint.
+    """
+
+    def __init__(
+        self,
+        band: ComfortBand | None = None,
+        *,
+        setpoint_c: float | None = None,
+        mode: SupplyMode = "cooling",
+        hysteresis_k: float = 0.5,
+    ) -> None:
+        super().__init__(band, mode=mode, open_margin_k=0.0, hysteresis_k=hysteresis_k)
+        if setpoint_c is None:
+            b = self.band
+            setpoint_c = 0.5 * (b.lower_c + min(b.upper_day_c, b.upper_night_c))
+        if not (math.isfinite(setpoint_c) and -20.0 <= setpoint_c <= 40.0):
+            raise ConfigError(f"thermostat: setpoint_c must be in [-20, 40] C, got "
+                              f"{setpoint_c!r}")
+        self.setpoint_c = float(setpoint_c)
+
+    def thresholds(
+        self, time_s: float, supply_mode: SupplyMode | None = None
+    ) -> tuple[float, float]:
+        """(open_at_c, close_at_c), the same at every ``time_s``."""
+        half = 0.5 * self.hysteresis_k
+        if (supply_mode or self.mode) == "cooling":
+            return self.setpoint_c + half, self.setpoint_c - half
+        return self.setpoint_c - half, self.setpoint_c + half

@@ -65,14 +65,9 @@ def pwm_open_fraction(duty: float, period_s: int, start_s: float, end_s: float) 
     """Share of [start_s, end_s) during which a pulse-width-modulated valve is open.
 
     Periods start at multiples of ``period_s`` (UTC epoch seconds); in each the valve is open
-    during [p, p + duty * period_s). Exact for any interval: duty 0.25 over a 1200 s period opens
-    the minutes :00 to :05, :20 to :25 and :40 to :45 fully and no others. A duty below 0 counts
-    as 0, above 1 as 1.
-
-    Raises
-    ------
-    ValueError
-        NaN duty, a period that is not positive and finite, or an empty or non-finite interval.
+    during [p, p + duty * period_s), exactly for any interval. A duty below 0 counts as 0, above
+    1 as 1. Raises ValueError for a NaN duty, a period that is not positive and finite, or an
+    empty or non-finite interval.
     """
     if math.isnan(duty):
         raise ValueError("pwm: duty is NaN")

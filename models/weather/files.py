@@ -1,27 +1,21 @@
 """Weather files: CSV and EnergyPlus EPW readers, with the gap filling they share.
 
-The series they return follow the conventions of :mod:`models.weather.series`.
+:func:`read_weather` returns series of the conventions of :mod:`models.weather.series`.
 
-Reading files (:func:`read_weather`):
+- CSV (``timestamp_utc, ambient_temperature_c, ghi_w_m2, ...``, as in the shared weather
+  folder): a row's timestamp is the start of its interval (``label="start"``, the default) or
+  its end (``label="end"``).
+- EPW: 8 header lines, then hourly rows; hour ``h`` (1..24) ends an interval in local standard
+  time, converted to UTC by the LOCATION line's offset. The interval's temperature is the mean of
+  the dry-bulb samples (field 7) at its two ends, its irradiance the global horizontal radiation
+  (field 14, Wh/m2 over the hour) in W/m2; 99.9 C and 9999 Wh/m2 are gaps. A typical year's rows
+  are all placed in one year (the first row's, or ``year``).
+- Negative irradiance (night-time sensor noise, down to -50 W/m2) is clipped to 0.
 
-- CSV (``timestamp_utc, ambient_temperature_c, ghi_w_m2, ...``, the files of the project's shared
-  weather folder): by default a row's timestamp is the start of the interval it describes
-  (``label="start"``; ``label="end"`` for loggers that stamp the end).
-- EnergyPlus EPW: 8 header lines, then hourly rows. Hour ``h`` (1..24) of a row is the **end** of an
-  interval in local standard time; the LOCATION line carries the offset from UTC in hours, which is
-  used to convert to UTC. Dry-bulb temperature (field 7) is a sample at the hour: the interval value
-  is the mean of the samples at its two ends. Global horizontal radiation (field 14, Wh/m2 over the
-  hour) is the interval mean in W/m2. Missing-value markers (99.9 C, 9999 Wh/m2) count as gaps.
-  A typical-year file mixes years; every row is placed in one year (the first row's, or ``year``).
-- Night-time sensor noise (negative irradiance down to -50 W/m2) is clipped to 0.
-
-Gaps (missing fields or missing rows), per column:
-
-- up to ``max_interpolate_s`` (default 60 min): linear interpolation (held at the ends of the file);
-- longer, up to ``max_gap_s`` (default 12 h): filled with the values at the same time of day on the
-  nearest day before (else after) that has them, and reported by a logged warning with their count;
-- longer than ``max_gap_s``: :class:`~models.errors.DataError` naming the column and the first
-  missing timestamp.
+Gaps per column: up to ``max_interpolate_s`` (60 min) interpolated linearly (held at the ends);
+up to ``max_gap_s`` (12 h) filled from the same time of day on the nearest day before (else
+after) that has them, with a logged warning and their count; longer ones raise
+:class:`~models.errors.DataError` naming the column and the first missing timestamp.
 """
 
 from __future__ import annotations
@@ -39,6 +33,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.errors import ConfigError, DataError
+from models.files import MAX_WEATHER_BYTES, FileTooLarge, check_regular, read_bounded
+from models.gaps import fill_short_gaps, missing_runs
 from models.timebase import format_utc, parse_iso, warn_naive
 from models.weather.series import WeatherSeries
 
@@ -85,9 +81,12 @@ def read_weather_csv(
         raise ConfigError(f"weather csv: label must be 'start' or 'end', got {label!r}")
     path = Path(path)
     try:
+        check_regular(path, MAX_WEATHER_BYTES)
         handle = path.open(newline="", encoding="utf-8")
     except OSError as exc:
         raise DataError(f"weather file {path}: cannot open: {exc.strerror}") from exc
+    except FileTooLarge as exc:
+        raise DataError(f"weather file {path}: cannot open: {exc}") from None
     with handle:
         reader = csv.reader(handle)
         try:
@@ -164,9 +163,11 @@ def read_epw(
     """Read an EnergyPlus weather file into hourly intervals in UTC (see the module docstring)."""
     path = Path(path)
     try:
-        raw = path.read_bytes()
+        raw = read_bounded(path, MAX_WEATHER_BYTES)
     except OSError as exc:
         raise DataError(f"weather file {path}: cannot open: {exc.strerror}") from exc
+    except FileTooLarge as exc:
+        raise DataError(f"weather file {path}: cannot open: {exc}") from None
     if b"\0" in raw:
         raise DataError(f"weather file {path}: a binary file (NUL bytes), not an EPW text file")
     # EPW files of several producers are Latin-1 in their header comments: replace, not refuse
@@ -317,38 +318,34 @@ def _fill_gaps(
     max_interpolate_s: int,
     max_gap_s: int,
 ) -> NDArray[np.float64]:
+    """``values`` on the grid ``time_s`` with the gaps filled by the rules of the module
+    docstring: short ones interpolated in time and held at the ends, longer ones from another
+    day; DataError for a gap longer than ``max_gap_s`` or a column without values."""
     missing = np.isnan(values)
     if not missing.any():
         return values
     if missing.all():
         raise DataError(f"weather file {source}: column {name!r} has no values")
-    edges = np.diff(np.concatenate(([0], missing.astype(np.int8), [0])))
-    starts = np.flatnonzero(edges == 1)
-    stops = np.flatnonzero(edges == -1)
-    present = np.flatnonzero(~missing)
-    out = values.copy()
-    out[missing] = np.interp(time_s[missing], time_s[present], values[present])
+    out, short = fill_short_gaps(values, max_interpolate_s // step_s, edges="hold",
+                                 positions=time_s)
     per_day = _DAY_S // step_s if _DAY_S % step_s == 0 else 0
     long_gaps = 0
     long_points = 0
-    for a, b in zip(starts, stops, strict=True):
-        length_s = int(b - a) * step_s
-        if length_s <= max_interpolate_s:
-            continue
+    for a, b in missing_runs(out):
+        length_s = (b - a) * step_s
         if length_s > max_gap_s or per_day == 0:
             raise DataError(
                 f"weather file {source}: column {name!r} has a gap of {length_s / 3600:.1f} h "
                 f"from {format_utc(int(time_s[a]))} (longer than max_gap_s={max_gap_s} s)"
             )
         long_gaps += 1
-        long_points += int(b - a)
-        for i in range(int(a), int(b)):
+        long_points += b - a
+        for i in range(a, b):
             out[i] = _same_time_other_day(values, missing, i, per_day, source, name, time_s)
     if long_gaps:
         log.warning("%s: column %r: %d gaps longer than %d s (%d values) filled from the same "
                     "time of day on a neighbouring day", source, name, long_gaps,
                     max_interpolate_s, long_points)
-    short = int(missing.sum()) - long_points
     if short:
         log.debug("%s: column %r: %d missing values interpolated", source, name, short)
     return out

@@ -28,13 +28,9 @@ _DAY_S = 86400
 class WeatherForecast:
     """A weather forecast on the measurement table's convention.
 
-    Parameters
-    ----------
-    time_s : ndarray of int64, shape (n,)
-        End of every forecast interval, UTC epoch seconds: ``origin_s + step_s * (1..n)``.
-    ambient_temperature_c : ndarray, shape (n,), C, at ``time_s``
-    solar_irradiance_w_m2 : ndarray, shape (n,), W/m2, means over the intervals, >= 0
-    step_s : int
+    time_s : int64, shape (n,), end of every forecast interval, UTC epoch seconds
+    (``origin_s + step_s * (1..n)``); ambient_temperature_c : shape (n,), C, at ``time_s``;
+    solar_irradiance_w_m2 : shape (n,), W/m2, interval means, >= 0; step_s : s.
     """
 
     time_s: NDArray[np.int64]
@@ -93,21 +89,10 @@ def perfect_forecast(
 ) -> WeatherForecast:
     """The true weather over (t0_s, t0_s + horizon_s], plus optional error.
 
-    Temperature at every interval end, irradiance as the interval mean (the module's convention).
-
-    Parameters
-    ----------
-    weather : WeatherSeries
-        Must cover [t0_s, t0_s + ceil(horizon_s / step_s) * step_s).
-    t0_s : int
-        Forecast origin, UTC epoch seconds.
-    horizon_s, step_s : int
-        ``ceil(horizon_s / step_s)`` intervals of ``step_s`` seconds.
-    error : ForecastError, optional
-        Error model; none gives the true future.
-    seed : int or numpy Generator, optional
-        With an int the error is drawn from ``default_rng([seed, t0_s // 60])``: reproducible and
-        different for every origin.
+    ``ceil(horizon_s / step_s)`` intervals of ``step_s`` s after the origin ``t0_s`` (UTC epoch
+    seconds); ``weather`` must cover [t0_s, t0_s + ceil(horizon_s / step_s) * step_s). Without
+    ``error`` the forecast is the true future. An int ``seed`` draws the error from
+    ``default_rng([seed, t0_s // 60])``: reproducible and different for every origin.
     """
     n = _horizon_steps(horizon_s, step_s)
     ghi = _irradiance_means(weather, t0_s, n, step_s)

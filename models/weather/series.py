@@ -1,20 +1,12 @@
 """Weather series: the grid convention, resampling, mapping a file to a period, time stamps.
 
-Conventions, used by every weather module (:mod:`models.weather.files`,
-:mod:`models.weather.synthetic`, :mod:`models.weather.forecast`):
-
-- A :class:`WeatherSeries` is a regular grid of intervals. ``time_s[i]`` (UTC epoch seconds) is the
-  **start** of interval ``i``, which lasts ``step_s`` seconds. ``solar_irradiance_w_m2[i]`` is the
-  mean global horizontal irradiance over that interval; ``ambient_temperature_c[i]`` is the
-  temperature representative of it (its mean, or a sample within it for 1-minute data).
-- Irradiance is never negative: night-time sensor noise (-1 W/m2 in real records) is clipped to 0.
-- A temperature at an instant (:func:`temperature_at`) is linear between interval midpoints.
-
-Resampling (:func:`resample`) to a finer step: temperature is interpolated linearly between interval
-midpoints; irradiance is interpolated the same way and then rescaled within every coarse interval so
-that its mean over the interval is preserved exactly (an interval whose interpolation integrates to
-zero gets its mean as a constant). This keeps daily energy sums intact, stays non-negative and
-avoids the staircase of a piecewise-constant spread. To a coarser step both are interval means.
+Conventions of every weather module: a :class:`WeatherSeries` is a regular grid of intervals;
+``time_s[i]`` (UTC epoch seconds) is the **start** of interval ``i``, of ``step_s`` seconds;
+``solar_irradiance_w_m2[i]`` is the mean global horizontal irradiance over it, never negative
+(night-time sensor noise is clipped to 0); ``ambient_temperature_c[i]`` is representative of it
+(its mean, or a sample within it). A temperature at an instant (:func:`temperature_at`) is linear
+between interval midpoints. :func:`resample` keeps every coarse interval's irradiance mean
+exactly, so daily energy sums stay intact.
 """
 
 from __future__ import annotations
@@ -39,14 +31,9 @@ _DAY_S = 86400
 class WeatherSeries:
     """Weather on a regular grid of intervals (see the module docstring for the conventions).
 
-    Parameters
-    ----------
-    time_s : ndarray of int64, shape (n,)
-        Start of every interval, UTC epoch seconds, increasing by ``step_s``.
-    ambient_temperature_c : ndarray, shape (n,), C
-    solar_irradiance_w_m2 : ndarray, shape (n,), W/m2, global horizontal, interval means, >= 0
-    step_s : int
-        Interval length in seconds.
+    time_s : int64, shape (n,), interval starts, UTC epoch seconds, increasing by ``step_s``;
+    ambient_temperature_c : shape (n,), C; solar_irradiance_w_m2 : shape (n,), W/m2, global
+    horizontal interval means, >= 0; step_s : interval length, s.
     """
 
     time_s: NDArray[np.int64]
@@ -132,9 +119,10 @@ class WeatherSeries:
 def resample(weather: WeatherSeries, step_s: int) -> WeatherSeries:
     """The same weather on another step; one of the two steps must divide the other.
 
-    Finer: linear temperature between interval midpoints; irradiance linear and rescaled to keep
-    every coarse interval's mean exactly. Coarser: means over whole coarse intervals (a partial
-    coarse interval at the end is dropped).
+    Finer: temperature linear between interval midpoints; irradiance linear and rescaled to keep
+    every coarse interval's mean exactly (an interval whose interpolation integrates to zero gets
+    its mean as a constant). Coarser: means over whole coarse intervals (a partial one at the end
+    is dropped).
     """
     old = weather.step_s
     if step_s <= 0:

@@ -104,19 +104,13 @@ def synthetic_weather(
     """Synthetic weather for [start_s, start_s + days): seasons, days, weather systems, clouds.
 
     Temperature: annual cosine (warmest on ``warmest_day_of_year``) + daily cosine (warmest at
-    15:00 solar time, damped by clouds) + a synoptic anomaly (sum of sinusoids of 3 to 21 days with
-    random phases) + a warm anomaly on clear days. Irradiance: clear-sky (Haurwitz) x cloud
-    transmission 1 - 0.75 c^k (Kasten-Czeplak form; k = 2 gives the Swiss plateau's 1,150 to
-    1,250 kWh/m2 a year), with a daily cloud cover c drawn from a beta distribution and varied
-    hour by hour.
-
-    Every random quantity is a function of ``seed`` and the calendar day or hour it belongs to, so
-    windows of the same seed agree where they overlap (a long run can be generated in pieces).
-
-    Returns
-    -------
-    WeatherSeries
-        ``ceil(days * 86400 / step_s)`` intervals of ``step_s`` seconds from ``start_s``.
+    15:00 solar time, damped by clouds) + a synoptic anomaly (sinusoids of 3 to 21 days) + a warm
+    anomaly on clear days. Irradiance: clear sky (Haurwitz) x cloud transmission 1 - 0.75 c^k
+    (Kasten-Czeplak; k = ``cloud_exponent``, set for the Swiss plateau's annual sum), with a daily
+    cloud cover c from a beta distribution varied hour by hour.
+    Every random quantity is a function of ``seed`` and its calendar day or hour, so windows of
+    one seed agree where they overlap. Returns ``ceil(days * 86400 / step_s)`` intervals of
+    ``step_s`` seconds from ``start_s``.
     """
     c = climate or SyntheticClimate()
     if not (days > 0 and math.isfinite(days)):

@@ -1,11 +1,56 @@
-"""Request and response schemas of the REST API (one family per entity)."""
+"""Request and response schemas of the REST API (one family per entity); a room's status
+(:class:`service.status.RoomStatus`) is the controller's own.
+
+Every time the API takes (:data:`ApiTime`, in a body or a query) is an ISO 8601 string with a
+UTC offset or ``Z``, between :data:`MIN_TIME` and :data:`MAX_TIME`: a building's data lies in
+that range, and so every sum and difference of the routes stays within what ``datetime`` and the
+store can hold. Every string a request carries has a bounded length.
+"""
 
 from __future__ import annotations
 
-from datetime import datetime
-from typing import Any
+import re
+from datetime import UTC, datetime
+from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field
+
+from models.control.decision import Plan
+from service.status import OverridePublic, RoomStatus
+from service.store import AuditEvent
+
+MIN_TIME = datetime(1970, 1, 1, tzinfo=UTC)
+MAX_TIME = datetime(3000, 1, 1, tzinfo=UTC)
+#: the longest override reason, in characters
+MAX_REASON_CHARS = 200
+#: the latest end of an override, days after the controller's now (longer: omit ``until``)
+MAX_OVERRIDE_DAYS = 366
+#: the longest room name a path or a query may carry (the configuration's names are shorter)
+MAX_ROOM_CHARS = 64
+_ISO_TIME = re.compile(
+    r"\d{4}-\d{2}-\d{2}[Tt ]\d{2}:\d{2}(:\d{2}(\.\d{1,9})?)?([Zz]|[+-]\d{2}:\d{2})")
+
+
+def _iso_string(value: Any) -> Any:
+    """Only a string in the ISO 8601 form with an offset: no epoch number, no naive time."""
+    if isinstance(value, datetime):  # built in Python, not parsed from a request
+        return value
+    if not isinstance(value, str) or _ISO_TIME.fullmatch(value) is None:
+        raise ValueError("needs an ISO 8601 time with a UTC offset or Z "
+                         "(e.g. 2026-07-01T18:00:00Z)")
+    return value
+
+
+def _in_range(value: datetime) -> datetime:
+    if value.tzinfo is None:
+        raise ValueError("needs a UTC offset or Z (e.g. 2026-07-01T18:00:00Z)")
+    # an aware comparison: no conversion, so 9999-12-31T23:59:59-14:00 cannot overflow
+    if not MIN_TIME <= value < MAX_TIME:
+        raise ValueError(f"must lie between {MIN_TIME:%Y-%m-%d} and {MAX_TIME:%Y-%m-%d} (UTC)")
+    return value
+
+
+ApiTime = Annotated[datetime, BeforeValidator(_iso_string), AfterValidator(_in_range)]
 
 
 class _Schema(BaseModel):
@@ -13,74 +58,27 @@ class _Schema(BaseModel):
 
 
 class Problem(_Schema):
-    """The body of a refusal (401, 403, 404, 429, 503, and 400 for a body that is not JSON)."""
+    """The body of a refusal (401, 403, 404, 413, 429, 503, and 400 for a body that cannot be
+    read as JSON text)."""
 
     detail: str
+
+
+class ValidationIssue(_Schema):
+    loc: list[str | int] = Field(description="where: body, query or path, then the field")
+    msg: str
+    type: str
+
+
+class ValidationProblem(_Schema):
+    """The body of a 422: where and what is wrong, at most 10 issues; never the input."""
+
+    detail: list[ValidationIssue]
 
 
 class Health(_Schema):
     status: str
     uptime_s: float
-
-
-class Ready(_Schema):
-    ready: bool
-    broker_connected: bool
-    models_loaded: bool
-    store_writable: bool
-
-
-class SignalPublic(_Schema):
-    value: float | None
-    age_s: float | None = Field(description="age of the latest reading, simulated seconds")
-    max_age_s: float
-    fresh: bool
-
-
-class OverridePublic(_Schema):
-    room: str
-    since: datetime
-    until: datetime | None
-    reason: str
-    actor: str = Field(description="the client address that set it")
-
-
-class CommandPublic(_Schema):
-    ts: datetime
-    duty: float
-    mode: str
-    period_s: int
-    seq: int
-    valid_until: datetime
-    queued: bool
-
-
-class EnergyToday(_Schema):
-    """Panel energy since local midnight, from the 20-minute rows up to the last cycle."""
-
-    since: datetime = Field(description="local midnight in the site's time zone")
-    until: datetime | None = Field(description="the last 20-minute row counted")
-    cooling_kwh: float = Field(description="thermal energy removed, kWh (>= 0)")
-    heating_kwh: float = Field(description="thermal energy supplied, kWh (>= 0)")
-    periods: int = Field(description="20-minute rows with a heat_energy reading")
-
-
-class RoomStatus(_Schema):
-    room: str
-    mode: str
-    reason: str
-    degraded: str | None
-    supply_mode: str
-    model_loaded: bool
-    override: OverridePublic | None
-    signals: dict[str, SignalPublic]
-    plan: dict[str, Any] | None
-    last_command: CommandPublic | None
-    last_cycle: datetime | None
-    next_cycle: datetime | None
-    energy_today: EnergyToday
-    store_error: str | None
-    topics: dict[str, str]
 
 
 class StatusPublic(_Schema):
@@ -95,15 +93,17 @@ class StatusPublic(_Schema):
 class OverrideCreate(_Schema):
     """Force the thermostat fallback, until a time or until ended."""
 
-    until: datetime | None = Field(None, description="ISO 8601 with a time zone; omit for "
-                                   "an open-ended override")
-    reason: str = Field("operator override", min_length=1, max_length=200)
+    until: ApiTime | None = Field(
+        None, description="ISO 8601 with a UTC offset or Z, after the controller's now and at "
+        f"most {MAX_OVERRIDE_DAYS} days ahead; omit for an open-ended override")
+    reason: str = Field("operator override", min_length=1, max_length=MAX_REASON_CHARS,
+                        pattern=r"^[^\x00-\x1f\x7f]+$", description="one line of text")
 
 
 class OverrideState(_Schema):
     room: str
     override: OverridePublic | None
-    audit: list[dict[str, Any]]
+    audit: list[AuditEvent]
 
 
 class HistoryReading(_Schema):
@@ -118,6 +118,7 @@ class HistoryReading(_Schema):
 class HistoryDecision(_Schema):
     ts: datetime
     mode: str
+    kind: str = Field(description="what decided (models.control.decision.DecisionKind)")
     reason: str
     duty: float
     seq: int | None
@@ -125,7 +126,7 @@ class HistoryDecision(_Schema):
     status: str | None
     solve_time_ms: float | None
     degraded: str | None
-    plan: dict[str, Any] | None
+    plan: Plan | None
 
 
 class HistoryPublic(_Schema):

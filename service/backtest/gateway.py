@@ -1,19 +1,14 @@
 """The transport and the site gateway of a backtest, in memory.
 
-:class:`MemoryGateway` is the :class:`service.controller.Publisher` of a backtest: what the MQTT
-link would carry to the site gateway arrives here as the same payload bytes, and the gateway's
-rule of the contract (the one ``sim-room`` implements, :mod:`service.simroom.device`) decides
-what the valve does:
-
-- the payload is parsed as a ``valve/command`` (:func:`service.topics.parse_valve_command`);
-  a malformed one is counted and never executed;
-- the command's validity ends at ``valid_until`` or at the MQTT message expiry, whichever comes
-  first (the backtest's clock is the simulated one, so the expiry is in simulated seconds);
-- a command already expired on arrival, or stamped more than five minutes in the future, is
-  refused; one whose ``(ts, seq)`` is not greater than the held command's is stale;
-- the held command, while valid, sets the valve by pulse-width modulation
-  (:meth:`models.room.valve.ValveCommand.open_fraction`); without one the gateway's own
-  thermostat acts (the loop does that part, since the thermostat reads the room).
+:class:`MemoryGateway` is the :class:`service.controller.Publisher` of a backtest: the payload
+bytes the MQTT link would carry arrive here, and the gateway's rule of the contract (that of
+``sim-room``, :func:`service.topics.judge_valve_command`) decides what the valve does. A
+malformed command is counted and never executed; validity ends at ``valid_until`` or the
+message expiry (in simulated seconds), whichever is first; an expired, future (beyond
+:data:`FUTURE_TOLERANCE_S`) or stale (``(ts, seq)`` not newer) command is refused. The held
+command sets the valve by pulse-width modulation
+(:meth:`models.room.valve.ValveCommand.open_fraction`); without one the loop runs the gateway's
+own thermostat.
 """
 
 from __future__ import annotations

@@ -1,22 +1,20 @@
-"""The closed-loop figures of a backtest (the design notes' ``kpi.json``), and its tables.
+"""The closed-loop figures of a backtest (``kpi.json``, docs/backtest-and-experiment.md) and
+its tables.
 
-Design-note keys, each computed from the minute series of the run (the room's true air
-temperature at the end of every minute, the panel heat metered in every minute):
+The keys of :data:`KPI_KEYS`, from the minute series of the run (the room's true air temperature
+at the end of every minute, the panel heat metered in every minute):
 
 - ``comfort_violation_kh``: sum over minutes of max(0, T - T_max) + max(0, T_min - T), times
-  1/60 h: the integral of the violation with every minute-end sample standing for its minute;
+  1/60 h;
 - ``max_violation_k``: the largest of those;
-- ``cooling_energy_kwh`` / ``heating_energy_kwh``: the panel heat delivered, minute by minute
-  split by its sign (cooling counted positive);
-- ``solve_time_ms``: p50, p95 and max over the cycles that solved (wall time of the decision step
-  including the problem build, as ``serve`` measures it; null where nothing was solved);
-- ``fallback_fraction``: the share of cycles not decided by the MPC (the oracle counts as an
-  MPC; the thermostat controller is 1 by definition).
+- ``cooling_energy_kwh`` / ``heating_energy_kwh``: the panel heat, minute by minute split by its
+  sign (cooling counted positive);
+- ``solve_time_ms``: p50, p95 and max over the cycles that solved (the decision step with the
+  problem build, as ``serve`` measures it; null where nothing was solved);
+- ``fallback_fraction``: the share of cycles not decided by the MPC (the oracle counts as an MPC;
+  the thermostat controller is 1 by definition).
 
-Breakdowns beside them: violation above and below the band, fallbacks by kind (the labels of
-``/metrics``), solver fallbacks, degraded cycles, the solver's own time, the gateway's view
-(minutes under a command, minutes with the actuators lost, blinds open), the rejected inputs,
-an energy check against the room's own ledger, and every figure per day.
+The breakdowns beside them are listed in docs/backtest-and-experiment.md ("Outputs").
 """
 
 from __future__ import annotations
@@ -33,9 +31,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.backtest.loop import BacktestRun, CycleRecord, MinuteSeries
-from service.metrics import fallback_kind
 
-#: the design notes' keys of kpi.json, in order
+#: the main keys of kpi.json, in order (docs/backtest-and-experiment.md, Outputs)
 KPI_KEYS = ("comfort_violation_kh", "max_violation_k", "cooling_energy_kwh", "heating_energy_kwh",
             "solve_time_ms", "fallback_fraction")
 #: fallback kinds that mean the solver (or the decision step around it) failed
@@ -72,7 +69,7 @@ def _figures(minutes: MinuteSeries, lower_c: NDArray[np.float64],
 
 
 def closed_loop_figures(run: BacktestRun) -> dict[str, Any]:
-    """kpi.json: the design notes' keys first, then the breakdowns."""
+    """kpi.json: the main keys (:data:`KPI_KEYS`) first, then the breakdowns."""
     spec = run.spec
     band = spec.room.comfort_band(spec.timezone)
     m = run.minutes
@@ -81,7 +78,7 @@ def closed_loop_figures(run: BacktestRun) -> dict[str, Any]:
     above, below = excess_k(m, lower, upper)
     cycles = run.cycles
     solved = [c.solve_ms for c in cycles if c.solve_ms is not None]
-    kinds = Counter(fallback_kind(c.reason) for c in cycles if c.mode != "mpc")
+    kinds = Counter(c.kind for c in cycles if c.mode != "mpc")
     out: dict[str, Any] = {
         "comfort_violation_kh": round(main["comfort_violation_kh"], 4),
         "max_violation_k": round(main["max_violation_k"], 4),
@@ -98,6 +95,7 @@ def closed_loop_figures(run: BacktestRun) -> dict[str, Any]:
                                "max": round(float(m.room_c.max()), 3)},
         "cycles": len(cycles),
         "fallbacks": dict(sorted(kinds.items())),
+        "floor_cycles": sum(c.kind == "floor" for c in cycles),
         "solver_fallbacks": sum(n for k, n in kinds.items() if k in SOLVER_FALLBACKS),
         "degraded_cycles": sum(c.degraded is not None for c in cycles),
         "statuses": dict(sorted(Counter(c.status or "none" for c in cycles).items())),
@@ -159,8 +157,8 @@ def _write_minutes(minutes: MinuteSeries, path: Path) -> None:
 
 
 def _write_cycles(cycles: tuple[CycleRecord, ...], path: Path) -> None:
-    keys = ("time_s", "mode", "reason", "duty", "solve_ms", "solver_ms", "status", "degraded",
-            "supply", "air_c", "mass_c", "neighbor_c", "u_kwh", "cost")
+    keys = ("time_s", "kind", "mode", "reason", "duty", "solve_ms", "solver_ms", "status",
+            "degraded", "supply", "air_c", "mass_c", "neighbor_c", "u_kwh", "cost")
     with path.open("w", encoding="utf-8", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(keys)

@@ -1,33 +1,19 @@
 """The backtest loop: a controller against the simulated room, minute by minute, in one process.
 
-The decision step and the cycle code are those of ``serve``: the learned MPC and the thermostat
-run inside a :class:`service.controller.RoomController` with a real SQLite store; only the clock
-(the loop's simulated minute) and the transport (:class:`~service.backtest.gateway.MemoryGateway`
-instead of the MQTT link, and readings handed to the controller's inputs through the contract's
-payload parsers instead of the broker) are swapped. The oracle
-(:mod:`models.control.oracle`) reads the room's true state and weather, which no service has, so
-it is a controller of its own; its commands take the same path through the gateway.
+The learned MPC and the thermostat run inside ``serve``'s :class:`service.controller.RoomController`
+with a real SQLite store; only the clock (the loop's simulated minute) and the transport are
+swapped: readings go as the contract's payloads through :func:`service.ingest.ingest`, commands to
+a :class:`~service.backtest.gateway.MemoryGateway`. The oracle (:mod:`models.control.oracle`)
+reads the room's true state and weather, so it is a controller of its own; its commands take the
+same path through the gateway. The room first runs ``warmup_days`` under the gateway's thermostat
+while the controller listens and records its grid rows, and the controller restores its history
+from the store (:meth:`RoomController.restore`), so the MPC decides from the first cycle.
 
-Before the start the room runs ``warmup_days`` under the gateway's thermostat, without events
-(as ``sim-room`` does). The controller is not in charge then, but it listens: the readings reach
-its inputs and every 20 minutes its grid row (:meth:`service.inputs.RoomInputs.grid_row`) is
-written to the store, and at the start the controller restores its history from there
-(:meth:`RoomController.restore`, the path of a restarted ``serve``). So the MPC decides from the
-first cycle.
-
-Order within every simulated minute t (UTC s):
-
-1. at a grid instant (t a multiple of 1200 s): the weather forecast of t and the supply mode
-   reach the controller's inputs, then the control cycle of t runs;
-2. the controller's minute job (fallback duties, hand-over on stale signals);
-3. the gateway: the command in force, unless the actuator connection is lost, sets the valve's
-   open share of the minute; otherwise its own thermostat (stepped every minute, as sim-room's);
-4. the room steps the minute;
-5. its sensors, stamped t + 60 s, reach the inputs (with noise and dropouts when events are on),
-   and the supply mode when it changed.
-
-In a live site the cycle and the arrival of the readings stamped t race; here the readings are in
-first.
+Order within every simulated minute t (UTC s): (1) at a grid instant, the forecast and the
+supply mode reach the inputs, then the cycle of t runs; (2) the controller's minute job; (3) the
+gateway sets the valve's open share from the command in force, or its own thermostat; (4) the
+room steps the minute; (5) its sensors, stamped t + 60 s, reach the inputs.
+``docs/backtest-and-experiment.md`` describes the run and its outputs.
 """
 
 from __future__ import annotations
@@ -43,12 +29,12 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from models.control.decision import Decision, RoomModel
+from models.control.decision import Decision, DecisionKind, RoomModel
 from models.control.oracle import PAPER_STEP_PERIODS, Exogenous, OracleProblem, solve_oracle
 from models.errors import ConfigError
 from models.room.disturbances import DisturbanceProcess, Disturbances, SensorFaults
 from models.room.plant import STEP_S, Room, RoomParameters, RoomState
-from models.room.thermostat import Thermostat
+from models.room.thermostat import FixedSetpointThermostat, Thermostat
 from models.signals import SENSOR_NAMES
 from models.timebase import BASE_PERIOD_S, format_utc
 from models.weather.forecast import (
@@ -60,24 +46,21 @@ from models.weather.forecast import (
 from service.backtest.gateway import GatewayCounters, MemoryGateway
 from service.config import RoomSettings
 from service.controller import HISTORY_PERIODS, RoomController
+from service.ingest import NotOurs, Rejected, ingest
 from service.metrics import Metrics
 from service.simroom.device import WeatherSource
 from service.store import Store
 from service.topics import (
     SENSOR_RANGES,
-    PayloadError,
     forecast_payload,
-    parse_forecast,
-    parse_sensor,
-    parse_supply_mode,
     sensor_payload,
     supply_mode_payload,
     valve_command_payload,
 )
 
-ControllerKind = Literal["mpc", "thermostat", "oracle"]
+ControllerKind = Literal["mpc", "thermostat", "thermostat-fixed", "oracle"]
 ForecastKind = Literal["perfect", "noisy", "persistence"]
-CONTROLLERS: tuple[ControllerKind, ...] = ("mpc", "thermostat", "oracle")
+CONTROLLERS: tuple[ControllerKind, ...] = ("mpc", "thermostat", "thermostat-fixed", "oracle")
 FORECASTS: tuple[ForecastKind, ...] = ("perfect", "noisy", "persistence")
 
 #: the "noisy" forecast: errors of the order of a day-ahead weather forecast (temperature error
@@ -87,10 +70,8 @@ NOISY_FORECAST = ForecastError(temperature_std_k=1.5, irradiance_rel_std=0.4)
 #: actuators, sensor noise and dropouts), at the rates of :class:`Disturbances`
 EVENTS = Disturbances(blinds=True, connection_loss=True, noise=True, dropouts=True)
 FORECAST_HORIZON_S = 25 * 3600
-#: the oracle's pulse-width period: its plan is an average power over every 20-minute period,
-#: and a one-minute period delivers it (the heat of a period within 0.02 %, the air temperature at
-#: its end within 0.001 K); with the MPC's 1200 s the front-loaded pulse leaves the period's end
-#: up to 0.25 K off the plan (tests/test_oracle.py), which the band would count against the bound
+#: the oracle's pulse-width period, s: one minute delivers its plan, an average power over each
+#: 20-minute period; the MPC's 1200 s pulse would miss the period's end (docs, "The oracle")
 ORACLE_PWM_PERIOD_S = 60
 #: decimals of the sensor payloads, as the simulated room publishes them
 SENSOR_DECIMALS = {"room_temperature": 4, "neighbor_temperature": 4, "ambient_temperature": 3,
@@ -102,16 +83,16 @@ ProgressFunction = Callable[[int, int, "BacktestRun"], None]
 class BacktestSpec:
     """What one backtest runs.
 
-    controller : "mpc" (needs a model), "thermostat" (the controller without a model, which is
-        the thermostat of ``serve``) or "oracle"
+    controller : "mpc" (needs a model), "thermostat" (``serve``'s controller without a model),
+        "thermostat-fixed" (no controller: the gateway's own thermostat on one setpoint all day,
+        :class:`models.room.thermostat.FixedSetpointThermostat`) or "oracle"
     start_s : first simulated instant, UTC epoch seconds, on the 20-minute grid
     days : simulated days after the warm-up
     room : the controller's settings of the room (band, weights, capacity, solver, ages)
     params : the simulated room
-    forecast : "perfect" (the true weather), "noisy" (:data:`NOISY_FORECAST`) or "persistence"
-        (temperature held, irradiance of the day before, from the measured weather)
-    events : switch on ``event_rates`` from the start
-    event_rates : which events and how often (default :data:`EVENTS`)
+    forecast : "perfect", "noisy" (:data:`NOISY_FORECAST`) or "persistence" (temperature held,
+        irradiance of the day before)
+    events : switch on ``event_rates`` (which events, how often; :data:`EVENTS`) from the start
     oracle_pwm_period_s : the pulse-width period of the oracle's commands, s (a divisor of 1200)
     seed : seeds the events, the sensor faults and the forecast error
     """
@@ -186,12 +167,13 @@ class BacktestSpec:
 class CycleRecord:
     """One control cycle: who decided what, how long it took, and the room's true state then.
 
+    kind : what decided (a :class:`models.control.decision.DecisionKind` value)
     solve_ms : wall time of the decision with a solve (build and solve), as ``serve`` measures it
     solver_ms : the solver's own time; u_kwh : the plan (heat per period per step), if any
     """
 
     time_s: int
-    mode: str
+    kind: str
     reason: str
     duty: float
     solve_ms: float | None
@@ -204,6 +186,11 @@ class CycleRecord:
     neighbor_c: float
     u_kwh: tuple[float, ...] = ()
     cost: float | None = None
+
+    @property
+    def mode(self) -> str:
+        """The command's mode: ``mpc`` or ``thermostat``."""
+        return DecisionKind(self.kind).mode
 
 
 @dataclass(frozen=True, eq=False)
@@ -284,34 +271,37 @@ class _EventTable:
 
 
 class _Inputs:
-    """Readings to the controller's inputs through the contract's parsers (as the runtime's
-    ``on_message`` does), counting rejections."""
+    """Readings to the controller as the messages of its room's topics, through the runtime's
+    path (:func:`service.ingest.ingest`), counting rejections. A fault of ours on that path
+    (the rejection ``internal_error``, which ``serve`` counts and survives) ends the backtest."""
 
     def __init__(self, controller: RoomController | None) -> None:
         self.controller = controller
         self.rejected = 0
         self._supply: str | None = None
+        self._rooms = {} if controller is None else {controller.topics.base: controller}
+
+    def _send(self, topic: str, payload: bytes, time_s: int) -> None:
+        result = ingest(topic, payload, time_s, self._rooms)
+        if isinstance(result, Rejected):
+            if result.error is not None:
+                raise result.error
+            self.rejected += 1
+        elif isinstance(result, NotOurs):
+            raise RuntimeError(f"backtest: {topic} is not the room's topic")
 
     def sensors(self, time_s: int, values: dict[str, float]) -> None:
         c = self.controller
         if c is None:
             return
         for name, value in values.items():
-            try:
-                reading = parse_sensor(name, sensor_payload(value, time_s), time_s)
-            except PayloadError:
-                self.rejected += 1
-                continue
-            if c.inputs.accept_sensor(name, reading.value, reading.ts.timestamp(), time_s):
-                self.rejected += 1
+            self._send(c.topics.sensor(name), sensor_payload(value, time_s), time_s)
 
     def supply(self, time_s: int, mode: str, every_period: bool) -> None:
         c = self.controller
         if c is None or not (mode != self._supply or every_period):
             return
-        parsed = parse_supply_mode(supply_mode_payload(mode, time_s), time_s)
-        if c.inputs.accept_supply_mode(parsed.value, parsed.ts.timestamp(), time_s):
-            self.rejected += 1
+        self._send(c.topics.supply_mode, supply_mode_payload(mode, time_s), time_s)
         self._supply = mode
 
     def forecast(self, time_s: int, forecast: WeatherForecast) -> None:
@@ -325,8 +315,7 @@ class _Inputs:
             forecast.time_s.tolist(),
             [round(x, 3) for x in forecast.ambient_temperature_c.tolist()],
             [round(min(high, max(low, x)), 2) for x in forecast.solar_irradiance_w_m2.tolist()])
-        if c.inputs.accept_forecast(parse_forecast(payload), time_s):
-            self.rejected += 1
+        self._send(c.topics.forecast_weather, payload, time_s)
 
 
 class _OracleController:
@@ -371,7 +360,7 @@ class _OracleController:
         self.gateway.publish_command(self.topics, payload, 2 * BASE_PERIOD_S)
         state = room.state
         return CycleRecord(
-            t0_s, "mpc" if ok else "thermostat",
+            t0_s, DecisionKind.MPC.value if ok else DecisionKind.SOLVER.value,
             f"oracle: {solution.status.value}" if ok else f"solver: {solution.message}",
             solution.duty, solve_ms, 1000.0 * solution.solve_time_s, solution.status.value, None,
             mode, state.air_c, state.mass_c, state.neighbor_c,
@@ -438,7 +427,9 @@ def _run(spec: BacktestSpec, weather: WeatherSource, model: RoomModel | None, st
     clock = [float(spec.start_s)]
     gateway = MemoryGateway(lambda: clock[0])
     band = spec.room.comfort_band(spec.timezone)
-    local_thermostat = Thermostat(band)  # the gateway's own
+    # the gateway's own; the fixed-setpoint baseline is that thermostat alone, no controller
+    local_thermostat = (FixedSetpointThermostat(band) if spec.controller == "thermostat-fixed"
+                        else Thermostat(band))
     step_periods = (tuple(int(p) for p in model.horizon.step_periods) if model is not None
                     else PAPER_STEP_PERIODS)
     horizon_s = sum(step_periods) * BASE_PERIOD_S
@@ -448,7 +439,7 @@ def _run(spec: BacktestSpec, weather: WeatherSource, model: RoomModel | None, st
     oracle: _OracleController | None = None
     if spec.controller == "oracle":
         oracle = _OracleController(spec, weather, events, gateway, step_periods)
-    else:
+    elif spec.controller != "thermostat-fixed":
         controller = RoomController(spec.room, spec.site, spec.timezone, model, store, gateway,
                                     Metrics(), speed=1.0)
     inputs = _Inputs(controller)
@@ -512,7 +503,7 @@ def _cycle(controller: RoomController, t: int, room: Room, supply: str) -> Cycle
         raise RuntimeError(f"backtest: the cycle of {format_utc(t)} ran twice")
     plan = decision.plan
     return CycleRecord(
-        t, decision.mode, decision.reason, decision.duty, controller.last_solve_ms,
+        t, decision.kind.value, decision.reason, decision.duty, controller.last_solve_ms,
         None if plan is None else 1000.0 * plan.solve_time_s,
         None if plan is None else plan.status, decision.degraded, supply, state.air_c,
         state.mass_c, state.neighbor_c, () if plan is None else plan.u_kwh,

@@ -18,13 +18,18 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+from service.backtest.catalogue import (
+    SCENARIOS,
+    ExperimentConfig,
+    Period,
+    RunTask,
+    is_mpc,
+    paper_events,
+)
 from service.backtest.kpi import KPI_KEYS, read_minutes
 from service.backtest.loop import EVENTS, NOISY_FORECAST
-
-if TYPE_CHECKING:
-    from service.backtest.experiment import ExperimentConfig, Period, RunTask
 
 SAVING_TARGET = 0.20
 ORACLE_TARGET = 0.15
@@ -82,8 +87,6 @@ def _targets(period: Period, scenario: str, rows: dict[str, dict[str, Any]]) -> 
             "oracle_violation_kh": ref["comfort_violation_kh"],
             "comparable_comfort": comparable,
             "met": excess is not None and abs(excess) <= ORACLE_TARGET and comparable}
-    from service.backtest.experiment import is_mpc
-
     mpc = [r for r in rows.values() if is_mpc(r["controller"])]
     out["solver_fallbacks"] = {"value": sum(r["solver_fallbacks"] for r in mpc),
                                "met": all(r["solver_fallbacks"] == 0 for r in mpc)}
@@ -94,8 +97,6 @@ def _targets(period: Period, scenario: str, rows: dict[str, dict[str, Any]]) -> 
 def results_document(config: ExperimentConfig, periods: Sequence[Period],
                      capacity: dict[str, float], tasks: Sequence[RunTask],
                      kpis: Sequence[dict[str, Any]], wall_s: float) -> dict[str, Any]:
-    from service.backtest.experiment import SCENARIOS, paper_events
-
     rows = [_row(t, k) for t, k in zip(tasks, kpis, strict=True)]
     targets = []
     for period in periods:

@@ -1,10 +1,9 @@
 """``icnn-mpc backtest``: a controller against the simulated room in accelerated time.
 
 One process, no broker: the cycle code of ``serve`` (or the oracle) against the simulated room,
-as fast as the machine allows; ``--start`` is the simulated start (the ``--clock-start`` of the
-other commands). Writes ``DIR/kpi.json`` (the closed-loop figures of the design notes and their
-breakdowns), ``DIR/minutes.csv``, ``DIR/cycles.csv`` and ``DIR/run.png``; progress goes to
-stderr, the main figures to stdout as JSON.
+as fast as the machine allows; ``--start`` is the simulated start. Writes ``DIR/kpi.json``,
+``DIR/minutes.csv``, ``DIR/cycles.csv`` and ``DIR/run.png`` (docs/backtest-and-experiment.md);
+progress goes to stderr, the main figures to stdout as JSON.
 """
 
 from __future__ import annotations
@@ -36,7 +35,11 @@ def register(subparsers: Any) -> None:
             "closed-loop figures (kpi.json) and the plot (run.png)."
         ),
     )
-    parser.add_argument("--controller", required=True, choices=("mpc", "thermostat", "oracle"))
+    parser.add_argument("--controller", required=True,
+                        choices=("mpc", "thermostat", "thermostat-fixed", "oracle"),
+                        help="thermostat: the controller without a model (the band-following "
+                        "thermostat); thermostat-fixed: the gateway's thermostat on one "
+                        "setpoint all day, no controller")
     parser.add_argument("--model", action="append", default=[], metavar="FILE",
                         help="model artifact (repeatable: a 20-minute and a 180-minute model for "
                         "the paper's horizon); needed by mpc, sets the oracle's horizon")
@@ -79,6 +82,9 @@ def register(subparsers: Any) -> None:
                         default=None, metavar="KH", help="the comfort watchdog's budget, K h per "
                         "24 h (default: the service's room default, 2.0; 0 turns it off, as in "
                         "the paper)")
+    parser.add_argument("--safety-floor", dest="safety_floor", choices=("on", "off"),
+                        default=None, help="the MPC's safety floor (default: the service's "
+                        "room default, on)")
     for flag, key, default in (("--input-weight", "R", 1.0), ("--slack-weight", "lambda", 100.0),
                                ("--slack-linear-weight", "mu", 1000.0)):
         parser.add_argument(flag, type=float, default=None,
@@ -105,6 +111,8 @@ def run(args: argparse.Namespace) -> int:
                 "pwm_period_s", "planning_margin_k", "comfort_watchdog_kh"):
         if getattr(args, key) is not None:
             room_fields[key] = getattr(args, key)
+    if args.safety_floor is not None:
+        room_fields["safety_floor"] = args.safety_floor == "on"
     try:
         room = RoomSettings(**room_fields)
     except ValidationError as exc:

@@ -18,7 +18,7 @@ from typing import Any
 import torch
 
 from models.icnn import crossval, dataset
-from models.icnn.training import EpochReport
+from models.icnn.fit_loop import EpochReport
 from service.cli import CommandError
 
 LABELS = {

@@ -3,7 +3,11 @@
 It starts, each as a child process of its own that it stops by its process id:
 
 1. **mosquitto** on a free port of 127.0.0.1, from a configuration written to a temporary
-   directory (a listener on 127.0.0.1 only, anonymous clients allowed, no persistence);
+   directory (a listener on 127.0.0.1 only, no persistence). No anonymous client: three users
+   with random passwords (``controller`` and ``simroom`` for the two processes, ``viewer`` to
+   read every topic of the site), each allowed only its topics, so no other user of the
+   machine can read or forge the site's messages; the viewer's password is in a file of the
+   temporary directory (mode 0600) whose path is printed;
 2. **the models**, when none are cached: a 20-minute and a 180-minute PICNN ("mpc" variant)
    trained on the spot on 90 simulated summer days of the UMAR room (``simulate-data``, then
    ``train`` twice; about a minute on two cores). They are cached in ``OUT/models`` with the
@@ -116,7 +120,8 @@ def _port_free(port: int) -> bool:
     return True
 
 
-def _free_port() -> int:
+def free_port() -> int:
+    """A TCP port of 127.0.0.1 that nothing is bound to at the moment (the kernel's choice)."""
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         return int(sock.getsockname()[1])
@@ -129,15 +134,33 @@ def _choose_port(asked: int | None, default: int | None, what: str) -> int:
         return asked
     if default is not None and _port_free(default):
         return default
-    return _free_port()
+    return free_port()
 
 
-def _accepts(port: int) -> bool:
+def accepts(port: int) -> bool:
+    """Whether a server on 127.0.0.1:``port`` takes a TCP connection within 0.2 s."""
     try:
         with socket.create_connection(("127.0.0.1", port), timeout=0.2):
             return True
     except OSError:
         return False
+
+
+def stop_process(proc: subprocess.Popen[Any], grace_s: float, name: str) -> int:
+    """Ends ``proc`` by its process id: SIGTERM, then SIGKILL (logged, naming it ``name``) where
+    it has not exited within ``grace_s``. Returns its exit status once it has exited."""
+    if proc.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            log.warning("%s (pid %d) did not stop within %.0f s: killing it", name, proc.pid,
+                        grace_s)
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=grace_s)
+    return int(proc.returncode)
 
 
 def _die_with_parent() -> Callable[[], None] | None:
@@ -194,17 +217,7 @@ class Children:
         return child
 
     def stop(self, child: Child) -> None:
-        if child.proc.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(child.proc.pid, signal.SIGTERM)
-            try:
-                child.proc.wait(timeout=STOP_GRACE_S)
-            except subprocess.TimeoutExpired:
-                log.warning("%s (pid %d) did not stop within %.0f s: killing it", child.name,
-                            child.proc.pid, STOP_GRACE_S)
-                with contextlib.suppress(ProcessLookupError):
-                    os.kill(child.proc.pid, signal.SIGKILL)
-                child.proc.wait(timeout=STOP_GRACE_S)
+        stop_process(child.proc, STOP_GRACE_S, child.name)
 
     def stop_all(self) -> None:
         for child in reversed(self.started):
@@ -289,15 +302,57 @@ def mosquitto_binary() -> str:
     return found
 
 
+#: the demo broker's users: each one's rights in mosquitto's acl_file syntax
+BROKER_USERS: dict[str, str] = {
+    "controller": "topic readwrite icnn-mpc/#",
+    "simroom": "topic readwrite icnn-mpc/#",
+    "viewer": "topic read icnn-mpc/#",
+}
+
+
+def mosquitto_passwd_binary(mosquitto: str) -> str:
+    found = shutil.which("mosquitto_passwd") or shutil.which(
+        "mosquitto_passwd", path=str(Path(mosquitto).parent))
+    if found is None:
+        raise CommandError("mosquitto_passwd is not installed (Debian's mosquitto package has "
+                           "it): run deploy/setup.sh")
+    return found
+
+
+def write_broker_users(tmp: Path, passwd_binary: str) -> dict[str, str]:
+    """Random passwords for :data:`BROKER_USERS`, hashed into ``tmp/passwd`` by
+    ``mosquitto_passwd -U`` (no password on a command line), the ACL in ``tmp/acl`` and the
+    viewer's password in ``tmp/mqtt-viewer-password``; every file mode 0600. Returns
+    user -> password."""
+    passwords = {user: secrets.token_hex(16) for user in BROKER_USERS}
+    passwd = tmp / "passwd"
+    _write_private(passwd, "".join(f"{user}:{pw}\n" for user, pw in passwords.items()))
+    subprocess.run([passwd_binary, "-U", str(passwd)], check=True, capture_output=True,
+                   timeout=30)
+    _write_private(tmp / "acl", "".join(f"user {user}\n{rule}\n\n"
+                                        for user, rule in BROKER_USERS.items()))
+    _write_private(tmp / "mqtt-viewer-password", passwords["viewer"] + "\n")
+    return passwords
+
+
+def _write_private(path: Path, text: str) -> None:
+    """``text`` into ``path``, readable by this user alone (mode 0600 from the start)."""
+    with open(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600), "w",
+              encoding="utf-8") as f:
+        f.write(text)
+
+
 def write_configs(tmp: Path, mqtt_port: int, api_port: int, models: list[Path],
                   speed: float) -> tuple[Path, Path]:
-    """mosquitto's and the controller's configuration files in ``tmp``."""
+    """mosquitto's and the controller's configuration files in ``tmp`` (the broker's users
+    from :func:`write_broker_users` in the same directory)."""
     broker = tmp / "mosquitto.conf"
     # mosquitto started by root switches to the user "mosquitto", and a change of user clears
     # the parent-death signal (_die_with_parent); it keeps the demo's user instead
     user = pwd.getpwuid(os.getuid()).pw_name
-    broker.write_text(f"listener {mqtt_port} 127.0.0.1\nallow_anonymous true\n"
-                      f"user {user}\npersistence false\nlog_dest stdout\nlog_type error\n"
+    broker.write_text(f"listener {mqtt_port} 127.0.0.1\nallow_anonymous false\n"
+                      f"password_file {tmp / 'passwd'}\nacl_file {tmp / 'acl'}\n"
+                      f"user {user}\npersistence false\nlog_dest stderr\nlog_type error\n"
                       "log_type warning\nlog_type notice\n", encoding="utf-8")
     # a reading is stale after two sensor intervals; in accelerated time the interval is
     # widened so that JITTER_WALL_S of scheduling delay does not make a signal stale
@@ -306,7 +361,7 @@ def write_configs(tmp: Path, mqtt_port: int, api_port: int, models: list[Path],
     models_toml = ", ".join(json.dumps(str(p.resolve())) for p in models)
     controller.write_text("\n".join([
         f'site = "{SITE}"', f'timezone = "{TIMEZONE}"',
-        "[mqtt]", 'host = "127.0.0.1"', f"port = {mqtt_port}",
+        "[mqtt]", 'host = "127.0.0.1"', f"port = {mqtt_port}", 'username = "controller"',
         "[api]", 'host = "127.0.0.1"', f"port = {api_port}",
         "[store]", f"path = {json.dumps(str(tmp / 'store.sqlite'))}",
         "[[rooms]]", f'name = "{ROOM}"', f"models = [{models_toml}]", "max_heat_kwh = 0.25",
@@ -429,11 +484,13 @@ def _run(args: argparse.Namespace, mosquitto: str, ports: tuple[int, int], out: 
     else:
         _say(f"  models     cached in {out / 'models'} (--retrain to train them again)")
     mqtt_port, api_port = ports
+    passwords = write_broker_users(tmp, mosquitto_passwd_binary(mosquitto))
     broker_conf, controller_conf = write_configs(tmp, mqtt_port, api_port, models, args.speed)
 
     broker = children.start("mosquitto", [mosquitto, "-c", str(broker_conf)])
-    _wait(lambda: _accepts(mqtt_port), broker, stop, 10.0, "listener")
-    _say(f"  broker     mqtt://127.0.0.1:{mqtt_port} (mosquitto, pid {broker.proc.pid})")
+    _wait(lambda: accepts(mqtt_port), broker, stop, 10.0, "listener")
+    _say(f"  broker     mqtt://127.0.0.1:{mqtt_port} (mosquitto, pid {broker.proc.pid}); "
+         f"read-only user viewer, password in {tmp / 'mqtt-viewer-password'}")
 
     # one time base for the room and the controller: the same start, speed and anchor
     anchor = datetime.fromtimestamp(int(time.time()), tz=UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
@@ -441,12 +498,15 @@ def _run(args: argparse.Namespace, mosquitto: str, ports: tuple[int, int], out: 
              "--clock-anchor", anchor]
     room = children.start("sim-room", _python_cli(
         "sim-room", "--host", "127.0.0.1", "--port", str(mqtt_port), "--base", BASE,
-        "--seed", str(args.seed), *clock))
+        "--seed", str(args.seed), "--username", "simroom", *clock),
+        env={"ICNN_MPC_MQTT_PASSWORD": passwords["simroom"]})
     _say(f"  room       {BASE} (sim-room, pid {room.proc.pid})")
 
     token = secrets.token_hex(16)
     serve = children.start("serve", _python_cli("serve", "--config", str(controller_conf),
-                                                *clock), env={"ICNN_MPC_API_TOKEN": token})
+                                                *clock),
+                           env={"ICNN_MPC_API_TOKEN": token,
+                                "ICNN_MPC_MQTT_PASSWORD": passwords["controller"]})
     _wait(lambda: _healthy(api_port), serve, stop, 60.0, "answer on /health")
     history_h = history_hours(models)
     _say(f"  controller serve, pid {serve.proc.pid}; logs in {out / 'logs'}")

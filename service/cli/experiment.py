@@ -1,12 +1,9 @@
 """``icnn-mpc experiment``: the paper's experiment in one command.
 
-Trains the networks it needs on simulated seasons (cached in DIR), then backtests PICNN-MPC,
-FICNN-MPC, MPCs on a horizon of one 20-minute model (the stable "mass" form and the linear
-baseline, 7 h or 24 h), the thermostat and the oracle on five-day periods of real weather (the
-hottest days of the Payerne June record and of the Basel typical year, the coldest Basel days in
-heating), with perfect and noisy forecasts and with the room's events, and writes the comparison
-(DIR/results.json, DIR/results.md) and one figure per period and scenario. See
-:mod:`service.backtest.experiment`.
+Trains the networks it needs on simulated seasons (cached in DIR), backtests every controller of
+:mod:`service.backtest.catalogue` on five-day periods of real weather under each scenario, and
+writes the comparison (DIR/results.json, DIR/results.md) and one figure per period and
+scenario (:mod:`service.backtest.experiment`).
 """
 
 from __future__ import annotations
@@ -21,10 +18,11 @@ from typing import Any
 def register(subparsers: Any) -> None:
     from models.control.comfort import DEFAULT_PLANNING_MARGIN_K
     from models.control.solvers import DEFAULT_SOLVER, SOLVERS
-    from service.backtest.experiment import (
+    from service.backtest.catalogue import (
         CONTROLLERS,
         DEFAULT_CONTROLLERS,
         DEFAULT_WEATHER_DIR,
+        PERIODS,
         SCENARIOS,
     )
 
@@ -51,7 +49,7 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--scenario", action="append", choices=tuple(SCENARIOS), default=None,
                         help="only this scenario (repeatable; default: all)")
     parser.add_argument("--period", action="append",
-                        choices=("payerne-hot", "basel-hot", "basel-cold"), default=None,
+                        choices=PERIODS, default=None,
                         help="only this period (repeatable; default: all)")
     parser.add_argument("--controller", action="append", choices=CONTROLLERS, default=None,
                         help="only this controller (repeatable; default: "
@@ -73,7 +71,8 @@ def register(subparsers: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from service.backtest.experiment import ExperimentConfig, run_experiment
+    from service.backtest.catalogue import ExperimentConfig
+    from service.backtest.experiment import run_experiment
 
     config = ExperimentConfig(out=args.out, weather_dir=args.weather_dir, days=args.days,
                               seed=args.seed, workers=args.workers, solver=args.solver,

@@ -12,10 +12,15 @@ import logging
 import signal
 from collections.abc import Iterator
 from types import FrameType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from service.cli import CommandError
 from service.clock import add_clock_arguments, clock_from_args
+
+if TYPE_CHECKING:
+    import uvicorn
+
+    from service.config import ApiSettings
 
 log = logging.getLogger(__name__)
 
@@ -71,9 +76,20 @@ class _Server:
         self.server.run()
 
 
-def run(args: argparse.Namespace) -> int:
+def uvicorn_config(app: Any, api: ApiSettings) -> uvicorn.Config:
+    """uvicorn's configuration of the API: ``X-Forwarded-For`` and ``X-Forwarded-Proto`` are
+    taken from the peers of ``api.trusted_proxies`` alone, and from none by default (uvicorn's
+    own default trusts 127.0.0.1 and its ``FORWARDED_ALLOW_IPS``: a local caller could then
+    name any address, past the token limiter and into the audit)."""
     import uvicorn
 
+    trusted = list(api.trusted_proxies)
+    return uvicorn.Config(app, host=api.host, port=api.port, log_config=None, access_log=False,
+                          lifespan="on", proxy_headers=bool(trusted),
+                          forwarded_allow_ips=trusted or [])
+
+
+def run(args: argparse.Namespace) -> int:
     from service.api.app import create_app
     from service.config import load_settings
     from service.runtime import Runtime
@@ -83,10 +99,7 @@ def run(args: argparse.Namespace) -> int:
     if not settings.rooms:
         raise CommandError("the configuration names no room ([[rooms]] in the TOML file)")
     runtime = Runtime.create(settings, clock)
-    app = create_app(runtime)
-    config = uvicorn.Config(app, host=settings.api.host, port=settings.api.port,
-                            log_config=None, access_log=False, lifespan="on")
-    server = _Server(config)
+    server = _Server(uvicorn_config(create_app(runtime), settings.api))
     if clock.speed > 1:  # in accelerated time a skipped minute run is expected, not news
         logging.getLogger("apscheduler.scheduler").setLevel(logging.ERROR)
 

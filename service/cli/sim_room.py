@@ -20,11 +20,13 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from models.files import FileTooLarge, read_bounded
 from models.room.disturbances import DISTURBANCE_NAMES, Disturbances
 from models.room.plant import RoomParameters
 from models.weather.forecast import ForecastError
 from service.cli import CommandError
 from service.clock import add_clock_arguments, clock_from_args
+from service.redact import MAX_SECRET_FILE_BYTES
 from service.simroom.device import SimRoomDevice, SimRoomSettings, WeatherSource
 
 log = logging.getLogger(__name__)
@@ -90,7 +92,9 @@ def mqtt_password(environ: Mapping[str, str]) -> str | None:
     if path is None:
         return value
     try:
-        text = Path(path).read_bytes().decode("utf-8")
+        text = read_bounded(path, MAX_SECRET_FILE_BYTES).decode("utf-8")
+    except FileTooLarge as exc:
+        raise CommandError(f"{PASSWORD_FILE_VARIABLE}: cannot read {path}: {exc}") from None
     except OSError as exc:
         raise CommandError(f"{PASSWORD_FILE_VARIABLE}: cannot read {path}: "
                            f"{exc.strerror or exc}") from None

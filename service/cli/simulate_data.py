@@ -66,8 +66,6 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    wall_start = time.perf_counter()
-    params = RoomParameters.from_file(args.room) if args.room else RoomParameters()
     config = SimulationConfig(
         start_s=parse_utc(args.start),
         days=args.days,
@@ -78,13 +76,27 @@ def run(args: argparse.Namespace) -> int:
         disturbances=Disturbances.from_names(args.disturbance),
         warmup_days=args.warmup_days,
     )
-    weather, source = weather_for_simulation(args.weather, config.start_s, config.end_s,
-                                             config.seed)
+    write_simulated_data(args.out, config, weather=args.weather, room=args.room)
+    return 0
+
+
+def write_simulated_data(
+    out: Path, config: SimulationConfig, *, weather: Path | None = None, room: Path | None = None
+) -> dict[str, Any]:
+    """Simulate ``config`` and write the measurement table to ``out`` (CSV) and its summary
+    beside it (``<name>.summary.json``); returns that summary.
+
+    ``weather``: weather CSV or EPW file (None: the synthetic weather of the seed); ``room``:
+    room parameters, TOML or JSON (None: UMAR).
+    """
+    wall_start = time.perf_counter()
+    params = RoomParameters.from_file(room) if room else RoomParameters()
+    series, source = weather_for_simulation(weather, config.start_s, config.end_s, config.seed)
     log.info("simulating %s to %s, weather %s", format_utc(config.start_s),
              format_utc(config.end_s), source)
-    table = simulate(weather, config, params)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    write_measurement_csv(table, args.out)
+    table = simulate(series, config, params)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_measurement_csv(table, out)
     wall_s = time.perf_counter() - wall_start
     summary = summarize(
         table,
@@ -92,11 +104,11 @@ def run(args: argparse.Namespace) -> int:
         weather=source,
         mode=config.mode or params.mode,
         disturbances=list(config.disturbances.enabled),
-        room=str(args.room) if args.room else "default",
+        room=str(room) if room else "default",
         wall_time_s=round(wall_s, 2),
     )
-    out_json = summary_path(args.out)
+    out_json = summary_path(out)
     write_summary(summary, out_json)
-    log.info("wrote %d rows to %s and the summary to %s in %.1f s", len(table), args.out,
+    log.info("wrote %d rows to %s and the summary to %s in %.1f s", len(table), out,
              out_json, wall_s)
-    return 0
+    return summary

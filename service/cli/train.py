@@ -3,19 +3,13 @@
 The models are those of ``models.icnn.forms``: the paper's FICNN / PICNN ("mpc", "amos"), the
 leak forms (PICNN "leak", "stable", "mass", trained on K-step rollouts) and the linear baseline
 (``--arch armax``). The last ``--validation-fraction`` of the time range is held out: training
-samples lie wholly before it, validation samples and rollouts wholly inside it. Progress (epoch,
-loss) goes to stderr; a JSON summary of the run to stdout.
+samples lie wholly before it, validation samples and rollouts wholly inside it. Progress goes to
+stderr, a JSON summary of the run to stdout.
 
-How much data is enough (checked here, before any training):
-
-* refused: fewer than ``MIN_TRAINING_SAMPLES`` complete training samples (about a day of
-  20-minute data once the features' history is filled), or, with a validation share, a
-  validation part that holds no complete sample or is shorter than the longest validation
-  rollout the model must be scored on (history plus 6 hours; the 24-hour figure is left out,
-  None, where the validation part is shorter);
-* warned (stderr and the summary's ``warnings``): a table spanning fewer than
-  ``RECOMMENDED_DAYS`` days. Two days train and validate, but a 6-hour MSE of 439 K^2 was measured
-  on such a model: a fortnight covers the weather and operating range far better.
+Before any training, :func:`check_data` refuses fewer than ``MIN_TRAINING_SAMPLES`` complete
+training samples, or a validation part without a complete sample or shorter than the longest
+rollout it must score (history plus 6 hours; the 24-hour figure is None where it is shorter),
+and warns (stderr and the summary's ``warnings``) below ``RECOMMENDED_DAYS`` days of data.
 """
 
 from __future__ import annotations
@@ -32,6 +26,7 @@ import torch
 
 from models.icnn import artifact, dataset, forms, training
 from models.icnn.features import BaseGrid, TrainingSamples
+from models.icnn.fit_loop import EpochReport
 from models.icnn.leak import DEFAULT_SLOPE_CAP
 from models.timebase import BASE_PERIOD_S, SECONDS_PER_DAY, format_utc
 from service.cli import CommandError
@@ -174,23 +169,55 @@ def run(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         raise CommandError(str(exc)) from None
-    torch.set_num_threads(max(1, args.threads))
+    summary = train_artifact(
+        args.data,
+        args.out,
+        name,
+        args.step_minutes,
+        settings,
+        validation_fraction=args.validation_fraction,
+        max_gap_minutes=args.max_gap_minutes,
+        threads=args.threads,
+    )
+    print(json.dumps(summary, indent=1))
+    return 0
+
+
+def train_artifact(
+    data: Path,
+    out: Path,
+    name: str,
+    step_minutes: int,
+    settings: forms.FitSettings,
+    *,
+    validation_fraction: float = 0.25,
+    max_gap_minutes: float = 60.0,
+    threads: int = 1,
+) -> dict[str, Any]:
+    """Fit form ``name`` (``models.icnn.forms``) of ``step_minutes`` to the table at ``data``,
+    validate it on the last ``validation_fraction`` and write its artifact to ``out``.
+
+    Uses ``threads`` torch threads (set for the process). Warnings and progress go to stderr;
+    returns the summary that ``train`` prints. Raises CommandError for data that cannot train or
+    validate the model (``check_data``) or that the fit refuses.
+    """
+    torch.set_num_threads(max(1, threads))
     wall = time.perf_counter()
-    data = dataset.load_base_grid(args.data, max_gap_minutes=args.max_gap_minutes)
-    grid = data.grid
-    train_mask, val_mask = training.time_split(len(grid), args.validation_fraction)
-    samples = training.samples_of(grid, args.step_minutes, forms.schema_of(name, args.step_minutes))
+    loaded = dataset.load_base_grid(data, max_gap_minutes=max_gap_minutes)
+    grid = loaded.grid
+    train_mask, val_mask = training.time_split(len(grid), validation_fraction)
+    samples = training.samples_of(grid, step_minutes, forms.schema_of(name, step_minutes))
     rows = training.rows_inside(samples, train_mask)
-    warnings = check_data(args.data, grid, samples, rows, val_mask, args.validation_fraction)
+    warnings = check_data(data, grid, samples, rows, val_mask, validation_fraction)
     for warning in warnings:
         print(f"train: warning: {warning}", file=sys.stderr)
     print(
-        f"train: {name}, {rows.size} samples of {args.step_minutes} min from {args.data} "
+        f"train: {name}, {rows.size} samples of {step_minutes} min from {data} "
         f"({samples.n_dropped} dropped for missing values)",
         file=sys.stderr,
     )
 
-    def progress(report: training.EpochReport) -> None:
+    def progress(report: EpochReport) -> None:
         print(
             f"train: epoch {report.epoch}/{report.epochs} loss {report.loss_k2[0]:.5g} K^2 "
             f"({report.elapsed_s:.1f} s)",
@@ -202,26 +229,26 @@ def run(args: argparse.Namespace) -> int:
         result = forms.train_model(
             name,
             grid,
-            args.step_minutes,
+            step_minutes,
             train_mask,
             settings,
-            validation_mask=val_mask if args.validation_fraction > 0 else None,
+            validation_mask=val_mask if validation_fraction > 0 else None,
             progress=progress,
         )
     except ValueError as exc:
-        raise CommandError(f"{args.data}: {exc}") from exc
+        raise CommandError(f"{data}: {exc}") from exc
     start_index = samples.start_index[rows]
     time_s = grid.time_s
     arch = result.architecture
     summary_training = {
-        "data": data.summary.to_dict(),
+        "data": loaded.summary.to_dict(),
         "time_range": [
             format_utc(time_s[start_index.min()]), format_utc(time_s[start_index.max()])
         ],
         "samples": int(result.metrics["n_train"] or 0),
         "candidates": int(samples.n_candidates),
         "dropped": int(samples.n_dropped),
-        "validation_fraction": args.validation_fraction,
+        "validation_fraction": validation_fraction,
         "validation_range": (
             [format_utc(time_s[np.flatnonzero(val_mask)[0]]), format_utc(time_s[-1])]
             if val_mask.any()
@@ -229,22 +256,22 @@ def run(args: argparse.Namespace) -> int:
         ),
         "rollout_steps": result.rollout_steps,
         "epochs": None if arch is None else arch.epochs,
-        "lr": args.lr,
-        "batch_size": args.batch_size,
-        "seed": args.seed,
+        "lr": settings.lr,
+        "batch_size": settings.batch_size,
+        "seed": settings.seed,
         "seconds": round(result.seconds, 3),
         "loss_history_k2": result.loss_history_k2.tolist(),
         "warnings": warnings,
     }
     path = artifact.save(
-        args.out,
+        out,
         result.model,
         artifact.ModelMetadata(training=summary_training, metrics=result.metrics),
     )
-    out: dict[str, Any] = {
+    return {
         "model": str(path),
         "network": name,
-        "step_minutes": args.step_minutes,
+        "step_minutes": step_minutes,
         "hidden": None if arch is None else list(arch.hidden),
         "beta_k": None if arch is None else arch.beta_k,
         "epochs": None if arch is None else arch.epochs,
@@ -255,8 +282,6 @@ def run(args: argparse.Namespace) -> int:
         "seconds": round(time.perf_counter() - wall, 3),
         "warnings": warnings,
     }
-    print(json.dumps(out, indent=1))
-    return 0
 
 
 def check_data(

@@ -1,27 +1,17 @@
 """The simulated UMAR room as an MQTT device: the stand-in for the site gateway and its room.
 
-Once per simulated minute the device
+Once per simulated minute the device takes the valve command in force (the latest accepted
+``valve/command`` still valid by ``valid_until`` and the MQTT message expiry, unless a
+lost-connection disturbance is on; else its thermostat, stepped every minute either way), turns it
+into the minute's open share (:func:`models.room.valve.pwm_open_fraction`) and steps the
+:class:`~models.room.plant.Room`. Every ``publish_interval_s`` it publishes the five sensors
+stamped with the end of the interval (a first, incomplete interval is not published); every
+``forecast_interval_s`` the retained weather forecast (``forecast_horizon_s`` ahead, at 20-minute
+steps) and the retained supply mode (also when it changes).
 
-1. takes the valve command in force: the latest accepted ``valve/command`` whose ``valid_until``
-   (and MQTT message expiry, converted to simulated time) lies after the start of the minute,
-   unless a lost-connection disturbance is on; without one it follows its thermostat (which is
-   stepped every minute either way, so it takes over in a consistent state);
-2. turns the command into the open share of the minute by
-   :func:`models.room.valve.pwm_open_fraction` (periods aligned to multiples of ``period_s``,
-   open during the first ``duty * period_s``);
-3. steps the :class:`~models.room.plant.Room` and, every ``publish_interval_s``, publishes the five
-   sensors stamped with the end of the interval (``heat_energy``: kWh over the interval); a first
-   interval that began before the device started is incomplete and not published;
-4. every ``forecast_interval_s`` (and when it changes) publishes the retained supply mode, and
-   every ``forecast_interval_s`` the retained weather forecast (``forecast_horizon_s``,
-   25 h by default, at 20-minute steps, so at least 24 h are always ahead).
-
-Malformed, non-finite or out-of-range commands, commands already expired on arrival and stale
-commands are logged and counted, never executed. Commands are ordered by ``(ts, seq)``: one whose
-pair is not greater than the held command's is stale (an older ``ts``; the same ``ts`` and a seq
-not above the held one, which also covers a re-delivered retained command). A newer ``ts`` wins
-whatever its ``seq``, so a restarted controller that counts from 0 again is obeyed. All
-timestamps are in the simulated time base of :mod:`service.clock`.
+Commands follow the gateway's rule of the contract (:func:`service.topics.judge_valve_command`,
+``docs/mqtt-contract.md``): malformed, expired, future and stale ones are logged and counted,
+never executed. All timestamps are in the simulated time base of :mod:`service.clock`.
 """
 
 from __future__ import annotations
@@ -210,17 +200,12 @@ class _HeldCommand:
 class SimRoomDevice:
     """The room behind an MQTT connection; :meth:`run` until ``stop`` is set.
 
-    Parameters
-    ----------
-    settings : SimRoomSettings
-    clock : SimClock
-        The run's shared time base.
-    params : RoomParameters, optional
-    band : ComfortBand, optional
-        The thermostat's setpoints.
-    disturbances : Disturbances, optional
-    weather : WeatherSource, optional
-        Synthetic weather of ``settings.seed`` by default.
+    settings : where it connects and how often it speaks
+    clock : the run's shared time base
+    params : the simulated room (default: UMAR)
+    band : the thermostat's setpoints
+    disturbances : the events (default: none)
+    weather : the weather source (default: synthetic weather of ``settings.seed``)
     """
 
     def __init__(

@@ -1,33 +1,10 @@
 """Solvers of the MPC problem behind one call, ``solve(problem, name) -> MPCSolution``.
 
-=============  ==========================================================================
-name           method
-=============  ==========================================================================
-``daqp``       the exact solver (``exact``): proven trivial optima, the epigraph QP, branch
-               and bound for lower bounds; QPs by DAQP, refined by Clarabel where DAQP's
-               answer does not certify. The default.
-``clarabel``   the same, QPs by Clarabel, refined by DAQP
-``osqp``       the same, QPs by OSQP, refined by Clarabel
-``cobyla``     the paper's derivative-free local method, the baseline
-=============  ==========================================================================
-
-Every solver returns an immutable ``MPCSolution`` and never raises: a failure is a status. The
-exact solvers differ only in which backend solves their QPs first: whether a QP's answer counts is
-decided by the project's own certificate (``qp.dual_bound``), never by a backend's status.
-
-Why Clarabel runs with its equilibration switched off. Clarabel rescales the rows and columns of
-its KKT system (Ruiz equilibration, factors up to 1e4) and applies its stopping tolerances to the
-rescaled problem. Where the rows are already scaled by the caller (the earlier epigraph QP scaled
-rows by their largest coefficient and auxiliaries by their range), the two scalings compound, and
-"Solved" at 1e-9 in Clarabel's norms meant primal residuals of 1e-6 and dual residuals of 1e-3 in
-ours: a duality gap near zero at the wrong point, the false certificate that led to this design.
-No tolerance or regularisation setting fixes that for every problem (each fixed one case and broke
-another). The QPs here are left in their natural units, Clarabel's tolerances then refer to them
-directly (measured on the branch-and-bound QPs: certified gaps of 1e-10 relative without
-equilibration, 1e-7 with it), and every answer is checked by the dual bound whatever the settings.
-DAQP (a dual active-set method) is fast on these small dense QPs but needs proximal iterations for
-the auxiliaries' zero Hessian; where those stop early its bound does not certify and Clarabel
-refines the node. HiGHS's QP solver was tried and dropped (bounds 1e-6 loose, solve errors).
+``daqp`` (the default), ``clarabel`` and ``osqp`` are the exact solver (``exact``) with that QP
+backend first and another refining the QPs it does not certify (``_chain``); ``cobyla`` is the
+paper's derivative-free local method, the baseline. Every solver returns an immutable
+``MPCSolution`` and never raises: a failure is a status. Whether a QP's answer counts is decided
+by ``qp.dual_bound``, never by a backend's status. The backend choices: docs/decisions.md.
 """
 
 from __future__ import annotations

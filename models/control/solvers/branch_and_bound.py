@@ -1,39 +1,13 @@
 """A proven global optimum of the MPC problem: branch and bound over the input box.
 
-The lower comfort bounds make the problem non-convex (design note, fact 2), but the decision space
-is small (S inputs) and the rollout is monotone and piecewise affine. A node is a box of inputs,
-optionally with the signs of some unstable units fixed. Its bound is the optimal value of the
-epigraph relaxation (``epigraph.relax``), certified by ``qp.dual_bound`` whatever the backend's
-accuracy; every plan a relaxation returns is judged on the true rollout and offered to the
-incumbent. A node is discarded once its bound is within the tolerance of the incumbent's cost;
-the search ends when every node is, and the incumbent is then optimal to within
-
-    gap <= OPTIMALITY_GAP_REL * |cost| + OPTIMALITY_GAP_ABS.
-
-Before its relaxation, a box is narrowed by *probing*: along each input i the box is cut into
-slices, and a slice is dropped when a lower bound on every plan in it already reaches the
-incumbent's cost. The bound uses monotonicity only: on a slice ``u_i in [a, b]`` of the box,
-``T(u) <= T(hi with u_i = b)`` and ``T(u) >= T(lo with u_i = a)``, so the slack is at least
-``max(0, T_min - T(hi_i=b), T(lo_i=a) - T_max)``, and the input cost at least its smallest value
-on the slice. This is where the monotone bound ``T(u) <= T(u_box_max)`` does its work; it costs
-one batched rollout.
-
-After its relaxation, a node's box is narrowed by the relaxation's own certificate: with the
-multipliers fixed the dual bound is a sum of one term per variable, and the values of an input
-whose term alone lifts the bound to the incumbent's cost are cut off exactly
-(``qp.narrowed_bounds``). This is what makes the search short: near the optimum the cost grows
-quadratically in every input, so a small gap confines each input to a narrow interval, and a
-narrow box leaves few units unstable.
-
-Branching: while many units are unstable on a box the box is halved, which makes most units
-stable, along the input whose width costs the bound most: each unstable unit's hull-gap score
-(below) spread over the inputs by its pre-activation's slope in each, times the input's width
-(among the inputs at least half as wide as the widest; the widest where the node has no
-relaxation). Once few units are left, the unit whose
-hull gap costs the bound most is fixed to either side, which makes the relaxation exact once no
-unstable unit is left (a leaf is one QP on one linear piece of the rollout). A child with a
-fixed sign first shrinks its box to what the sign allows (``_sign_box``). Any split is valid;
-these choices only decide how soon the bounds meet the incumbent.
+A node is a box of inputs, optionally with the signs of some unstable units fixed; its bound is
+the optimum of the epigraph relaxation (``epigraph.relax``), certified by ``qp.dual_bound``
+whatever the backend's accuracy. Boxes are narrowed by monotone probing before their QP and by
+the QP's own dual bound after it (``qp.narrowed_bounds``), halved while many units are unstable,
+then split by fixing unit signs, which makes a leaf exact. Every plan evaluated is offered to
+the incumbent. The search ends when every node's bound is within the tolerance of the
+incumbent's cost, which is then optimal to within
+``OPTIMALITY_GAP_REL * |cost| + OPTIMALITY_GAP_ABS``, or at the deadline.
 """
 
 from __future__ import annotations
@@ -70,8 +44,7 @@ OPTIMALITY_GAP_ABS = 1e-9
 QP_GAP_REL = 1e-8
 QP_GAP_ABS = 1e-11
 #: The comfort band is narrowed by this in the QP a plan is taken from, K (an interior-point
-#: backend meets its constraints only to about its tolerance; the linear slack penalty would
-#: turn 1e-10 K over the bound into a visible cost).
+#: backend meets its constraints only to its tolerance).
 BAND_MARGIN_K = 1e-9
 #: Unit phase (fix a unit's sign) once a box holds at most this many unstable units, or at most
 #: MAX_UNITS_ON_SMALL_BOX on a box no wider than MAX_WIDTH_FOR_UNIT_BRANCHING of the input
@@ -84,8 +57,7 @@ PROBE_SLICES = 8
 PROBE_ROUNDS = 2
 DEMOTE_AFTER = 10
 #: A node's box is narrowed by its dual bound (``_narrow``) when that removes more than NARROW_MIN
-#: of its width in some input, and solved again on the narrowed box at most NARROW_ROUNDS times
-#: (0: its children start from the narrowed box; measured fastest).
+#: of its width in some input, and solved again at most NARROW_ROUNDS times (docs/decisions.md).
 NARROW_ROUNDS = 0
 NARROW_MIN = 0.05
 #: Nodes between two true-cost descents from the most promising node's plan.
@@ -140,11 +112,9 @@ class SearchResult:
 class BranchAndBound:
     """The search of the module docstring for one problem.
 
-    ``backends`` are tried in turn on a node whose QP the previous one did not solve to a
-    certified gap (a failure, or an inaccurate answer): the first is the solver's own, the
-    others refine it. A backend that failed to certify DEMOTE_AFTER nodes in a row moves to the
-    end of the list for the rest of the search (DAQP certifies most root QPs of upper-bound
-    problems, quickly, and few of the degenerate node QPs deep in a search).
+    ``backends`` are tried in turn on a node whose QP the previous one did not certify: the
+    first is the solver's own, the others refine it. A backend that failed to certify
+    DEMOTE_AFTER nodes in a row moves to the end of the list for the rest of the search.
     """
 
     def __init__(
@@ -184,8 +154,8 @@ class BranchAndBound:
                 self.result.qps += local_search.convex_concave(
                     self.problem, self.graph, self.backends, self.incumbent, start, self.deadline
                 )
-        # Descents cost some 20 ms; they pay only in long searches (measured), so the first one
-        # comes after DESCENT_EVERY nodes.
+        # Descents pay only in long searches (docs/decisions.md): the first comes after
+        # DESCENT_EVERY nodes.
         last_descent = self.result.nodes
         while self._heap:
             if self.result.nodes - last_descent >= DESCENT_EVERY:
@@ -230,6 +200,12 @@ class BranchAndBound:
         return True
 
     def _branch(self, node: _Node) -> None:
+        """Split the node: halve its box while many units are unstable, else fix one unit's sign.
+
+        The box is halved along the input whose width costs the bound most (among those at least
+        SPLIT_WIDTH_SHARE as wide as the widest); any split is valid, the choice only decides how
+        soon the bounds meet the incumbent.
+        """
         state = self.graph.pattern_on_box(node.pre_lo, node.pre_hi)
         unstable = [j for j in np.flatnonzero(state < 0) if int(j) not in node.fixed]
         width = (node.hi - node.lo) / self._range
@@ -262,12 +238,10 @@ class BranchAndBound:
     def _sign_box(self, node: _Node) -> bool:
         """Shrink the node's box to what its fixed signs allow; False if nothing is left.
 
-        Every pre-activation is non-decreasing in every input. On the node's region a unit fixed
-        inactive has ``a_j(u) <= 0``, and ``a_j(u) >= a_j(lo with u_i = u_i)``: so u_i is below
-        the first slice point t at which ``a_j(lo with u_i = t) > 0``. A unit fixed active has
-        ``a_j(u) >= 0`` and ``a_j(u) <= a_j(hi with u_i = u_i)``: so u_i is above the last slice
-        point at which ``a_j(hi with u_i = t) < 0``. The box keeps every point of the region; its
-        corners are rolled out again, which makes more units stable.
+        The pre-activations are non-decreasing in every input, so a unit fixed inactive bounds
+        each input from above (below the first slice point where the unit is positive with the
+        others at ``lo``) and a unit fixed active from below. The box keeps every point of the
+        node's region; its corners are rolled out again.
         """
         units = np.array(list(node.fixed), dtype=np.int64)
         signs = np.array(list(node.fixed.values()))
@@ -363,9 +337,9 @@ class BranchAndBound:
     def _narrow(self, node: _Node, relaxation: Relaxation, result: QPResult) -> str:
         """Cut off inputs whose Lagrangian bound alone reaches the incumbent (``narrowed_bounds``).
 
-        "narrowed" if the box shrank by more than NARROW_MIN of its width in some input (the
-        node is then solved again on the smaller box, whose corners make more units stable),
-        "empty" if nothing of it is left, "same" otherwise.
+        "narrowed" if the box shrank by more than NARROW_MIN of its width in some input (the node
+        is then solved again on the smaller box), "empty" if nothing of it is left, "same"
+        otherwise.
         """
         if not self.problem.settings.input_weight > 0:
             return "same"
@@ -444,7 +418,13 @@ class BranchAndBound:
 
     # -- probing -------------------------------------------------------------------------------
     def _probe(self, lo: Array, hi: Array) -> tuple[Array, Array] | None:
-        """The box narrowed to the slices that may hold a plan better than the incumbent."""
+        """The box narrowed to the slices that may beat the incumbent; None if no slice may.
+
+        Along each input i the box is cut into PROBE_SLICES slices. On a slice ``u_i in [a, b]``
+        monotonicity gives ``T(lo with u_i = a) <= T(u) <= T(hi with u_i = b)``, which bounds the
+        slack and the input cost from below; a slice whose bound reaches the incumbent's cost is
+        dropped.
+        """
         for _ in range(PROBE_ROUNDS):
             if not np.isfinite(self.incumbent.cost):
                 return lo, hi

@@ -1,17 +1,11 @@
 """A brute-force check of the exact solver: dense random search and local refinement.
 
-It shares nothing with the exact solver but the problem's true rollout: candidates are judged
-with the batched numeric ``models.icnn.rollout.rollout`` and ``MPCProblem.evaluate``; the best
-few are refined by ``local_search.descend``, a trust-region descent on the true cost that uses
-the rollout's own (sub)gradient. (Powell's method on the penalised cost and SLSQP on paper eq. 8
-were tried: both stop at the kinks of the rollout, 1 % to 10 % above the optimum.) The exact
-solver uses the same descent to improve its plans; the check stays independent of what proves
-optimality there, the bounds. It proves nothing; it finds very good plans, so
-an exact solver's "optimal" must never be beaten by it, and its plans must never beat the
-exact solver's by more than the stated tolerance.
-
-Candidates: the corners of the input box, random points (a share of their coordinates put on a
-bound, where optima often sit: no heat in some steps), and a grid along the box's diagonal.
+Candidates (the corners of the input box, random points with a share of their coordinates on a
+bound, a grid along the box's diagonal) are judged by the true rollout
+(``models.icnn.rollout.rollout``, ``MPCProblem.evaluate``), and the best few refined by
+``local_search.descend``; nothing of the exact solver's bounds is used. It proves nothing: an
+exact solver's "optimal" must never be beaten by it, and its plans must never beat the exact
+solver's by more than the stated tolerance. ``docs/decisions.md`` says why it is built so.
 """
 
 from __future__ import annotations
@@ -21,32 +15,45 @@ import time
 import numpy as np
 from numpy.typing import NDArray
 
-from models.control.mpc import MPCProblem, MPCSolution, SolveStatus, solution_from_plan
+from models.control.mpc import (
+    MPCProblem,
+    MPCSolution,
+    SolveStatus,
+    minimal_slack_k,
+    solution_from_plan,
+    stage_costs,
+)
 from models.control.solvers.local_search import descend
 from models.icnn.rollout import RolloutWindow, rollout
 
 Array = NDArray[np.float64]
 
 
+def repeated_window(window: RolloutWindow, copies: int) -> RolloutWindow:
+    """A batch of ``copies`` of a one-state rollout window, to judge that many plans at once."""
+    return RolloutWindow(
+        start_s=np.repeat(window.start_s, copies),
+        room_history_c=np.repeat(window.room_history_c, copies, axis=0),
+        neighbor_c=np.repeat(window.neighbor_c, copies),
+        ambient_c=np.repeat(window.ambient_c, copies, axis=0),
+        solar_w_m2=np.repeat(window.solar_w_m2, copies, axis=0),
+    )
+
+
+def batch_plan_costs(problem: MPCProblem, temperature_c: Array, u_kwh: Array) -> Array:
+    """Costs (B,) of plans ``u_kwh`` (B, S) whose true end-of-step temperatures are
+    ``temperature_c`` (B, S): the problem's minimal slack and cost, a batch at a time."""
+    slack = minimal_slack_k(temperature_c, problem.lower_c, problem.upper_c,
+                            problem.settings.enforce_lower_bound)
+    costs: Array = stage_costs(problem.settings, u_kwh, slack) @ problem.step_periods
+    return costs
+
+
 def batch_costs(problem: MPCProblem, u_kwh: Array) -> Array:
     """True costs of plans (B, S) inside the input box, with the batched numeric rollout."""
-    b = u_kwh.shape[0]
-    w = problem.window
-    window = RolloutWindow(
-        start_s=np.repeat(w.start_s, b),
-        room_history_c=np.repeat(w.room_history_c, b, axis=0),
-        neighbor_c=np.repeat(w.neighbor_c, b),
-        ambient_c=np.repeat(w.ambient_c, b, axis=0),
-        solar_w_m2=np.repeat(w.solar_w_m2, b, axis=0),
-    )
+    window = repeated_window(problem.window, u_kwh.shape[0])
     t = rollout(problem.horizon, window, u_kwh * problem.step_periods[None, :]).room_temperature_c
-    st = problem.settings
-    slack = np.maximum(t - problem.upper_c, 0.0)
-    if st.enforce_lower_bound:
-        slack = np.maximum(slack, problem.lower_c - t)
-    stage = st.input_weight * u_kwh**2 + st.slack_weight * slack**2 + st.slack_linear_weight * slack
-    costs: Array = stage @ problem.step_periods
-    return costs
+    return batch_plan_costs(problem, t, u_kwh)
 
 
 def candidates(problem: MPCProblem, samples: int, rng: np.random.Generator) -> Array:

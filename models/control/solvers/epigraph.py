@@ -1,31 +1,14 @@
 """The epigraph relaxation of the ReLU rollout on a box of inputs: one QP per branch-and-bound node.
 
-Upper comfort bounds (design note, fact 1). Replacing each ``z = relu(a)`` by ``z >= a, z >= 0``
-gives a convex QP whose feasible points all satisfy ``z >= true activation`` (by induction over
-units, because every weight that multiplies a z is non-negative). Its temperatures bound the
-true ones from above, so a relaxed-feasible plan is feasible for the true rollout, and the true
-optimum (z at its true values) is relaxed-feasible: with upper bounds alone the relaxation is
-exact.
-
-On a box ``lo <= u <= hi`` (see ``relu_graph``) the corner rollouts give every unit's exact range
-of pre-activation ``[l_j, h_j]``. A unit with ``h_j <= 0`` is zero on the box and one with
-``l_j >= 0`` passes its pre-activation: both are substituted, so only the *unstable* units keep
-a variable. For those the relaxation adds the upper side of the ReLU's convex hull on
-``[l_j, h_j]``, the chord ``z <= h_j (a - l_j) / (h_j - l_j)``, and ``z <= max(h_j, 0)``. A node
-may also fix the sign of an unstable unit (``fixed``): ``a >= 0, z = a`` or ``a <= 0, z = 0``.
-The sign conditions are elastic (``a >= -e``, resp. ``a <= e``, with ``e >= 0`` at a cost of
-``ELASTIC_COST (e + e^2 / 2)``): the QP is then never infeasible, an empty region simply gets a
-large bound, and no backend's claim of infeasibility needs trusting. (The quadratic part keeps
-the Hessian positive definite where no unit is left unstable, so that an active-set backend
-solves those QPs exactly.)
-Every true point of the node (u in the box, on the fixed sides, z = true activations) satisfies
-all of this, so the QP's optimal value is a valid lower bound on the node.
-
-Lower comfort bounds (fact 2) enter as ``T(u, z) + eps >= T_min``. They are not convex in u; the
-relaxation keeps them anyway, on the relaxed temperatures, which is valid for a *bound* because
-the hull constraints stop the auxiliaries from being inflated beyond what the box allows. When no
-unit is left unstable, every z equals its true activation and the relaxed temperatures are the
-true rollout: the node's QP is then exact on its region.
+Each ``z = relu(a)`` becomes ``z >= a, z >= 0``; the units stable on the box (their corner
+pre-activations ``[l_j, h_j]`` of one sign) are substituted, and each unstable one adds the chord
+``z <= h_j (a - l_j) / (h_j - l_j)`` and ``z <= max(h_j, 0)``. A node may fix an unstable unit's
+sign, elastically (``a >= -e`` or ``a <= e`` at a cost of ``ELASTIC_COST (e + e^2 / 2)``), so the
+QP is never infeasible. Every true point of the node satisfies the QP, so its optimum is a lower
+bound on the node. Fact 1: with upper comfort bounds only the relaxation is exact (every weight
+on a z is non-negative, so the relaxed temperatures bound the true ones from above). Fact 2: the
+lower bounds are not convex in u; they hold on the relaxed temperatures, exactly once no unit is
+left unstable.
 """
 
 from __future__ import annotations
@@ -144,10 +127,9 @@ def relax(
     """The relaxation on the box [lo, hi] whose corners have pre-activations pre_lo, pre_hi.
 
     ``fixed`` maps unstable units to +1 (active side) or -1 (inactive side).
-    ``lower_tangent = (G, rhs)`` replaces the lower comfort rows by ``G u + eps >= rhs``: the
-    rollout's tangent at a point, which lies below the convex rollout, so the QP becomes a
-    *restriction* whose every plan is feasible for the true model (the convex-concave step of
-    ``local_search``), instead of a relaxation.
+    ``lower_tangent = (G, rhs)`` replaces the lower comfort rows by ``G u + eps >= rhs``, the
+    rollout's tangent at a point, which lies below the convex rollout: the QP is then a
+    *restriction* whose every plan is feasible for the true model (``local_search``).
     """
     problem = graph.problem
     s = problem.n_steps

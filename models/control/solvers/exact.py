@@ -1,14 +1,10 @@
 """The exact solver: trivial optima first, then branch and bound on the epigraph relaxation.
 
-1. No heat, when ``trivial.no_heat_is_optimal`` proves it (no QP at all).
-2. Otherwise ``branch_and_bound``: its root is the epigraph QP over the whole input box, exact
-   when only upper bounds matter, so an upper-bound problem ends at the root, and a problem whose
-   lower bound binds goes on to a proven global optimum or to the time limit.
-
-The status is decided from the certificate, not from any backend: OPTIMAL when the proven gap is
-within ``branch_and_bound.gap_tolerance``, TIME_LIMIT when the search was stopped (with the best
-plan and its gap), FEASIBLE when it ended without closing the gap (a node no backend could solve
-to a certified bound). Every plan is the cheapest the solver evaluated (``incumbent``).
+No heat when ``trivial.no_heat_is_optimal`` proves it (no QP); otherwise ``branch_and_bound``,
+whose root QP is exact when only upper bounds matter. The status comes from the certificate:
+OPTIMAL when the proven gap is within ``branch_and_bound.gap_tolerance``, TIME_LIMIT when the
+search was stopped (best plan and its gap), FEASIBLE when it ended without closing the gap (a
+node no backend could certify). Every plan is the cheapest the solver evaluated (``incumbent``).
 """
 
 from __future__ import annotations

@@ -1,11 +1,9 @@
 """The best plan seen so far, judged on the true rollout: what makes a solver never worse.
 
-Every plan an exact solver evaluates (no heat, full heat, box corners, each relaxation's plan)
-is offered here; the answer is the cheapest of them. A solver therefore never returns a plan
-whose true cost is above that of a plan it has already looked at, by construction rather than
-by a comparison at the end. Plans are judged in batches with the ReLU graph's rollout (the same
-arithmetic as ``MPCProblem.rollout``, evaluated for many plans at once); the solution's own
-figures are computed again by ``solution_from_plan``.
+Every plan an exact solver evaluates (no heat, full heat, box corners, each relaxation's plan) is
+offered here, in batches through the ReLU graph's rollout (the arithmetic of
+``MPCProblem.rollout``); the answer is the cheapest, so a solver never returns a plan costlier
+than one it has looked at. The solution's figures are recomputed by ``solution_from_plan``.
 """
 
 from __future__ import annotations

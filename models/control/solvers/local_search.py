@@ -1,16 +1,10 @@
 """Good plans early: the convex-concave procedure on the epigraph QP, and a true-cost descent.
 
-A branch and bound prunes by comparing bounds with the best plan known, so it is only as fast as
-that plan is good. The convex-concave procedure finds good plans in a few QPs: at the point u_j
-the convex rollout lies above its tangent, ``T(u) >= T(u_j) + G_j (u - u_j)``, so imposing the
-lower comfort bound on the tangent is conservative; the upper bound stays on the epigraph
-relaxation (exact and conservative, see ``epigraph``). Every iterate is then feasible for the
-true model and the cost never increases (u_j is feasible for the next QP).
-
-``descend`` is a trust-region descent on the true cost: it moves where the convex-concave steps
-cannot (across the kinks where a tangent underestimates the rollout), so the branch and bound
-runs it on the plans of promising nodes. Both are local: the branch and bound, not these, proves
-optimality.
+The convex-concave procedure imposes the lower comfort bound on the rollout's tangent (below the
+convex rollout, so conservative) and the upper bound on the epigraph relaxation: every iterate is
+feasible for the true model and the cost never increases. ``descend`` is a trust-region descent
+on the true cost, which crosses the kinks where a tangent underestimates the rollout. Both are
+local: they give the branch and bound good incumbents; it proves optimality.
 """
 
 from __future__ import annotations
@@ -45,12 +39,10 @@ def descend(
 ) -> Array:
     """Trust-region descent on the true cost from u0; the best plan it reached.
 
-    Each step solves paper eq. 8 with the rollout replaced by its linearisation at the current
-    plan, inside a box of radius r around it (a QP in (u, eps) with a positive definite
-    Hessian, by DAQP), and keeps the step only if the *true* cost decreases; r doubles after a
-    kept step and shrinks by 4 after a refused one. It handles the kinks of the piecewise-affine
-    rollout, where gradient methods stop early. ``cost`` (plans (B, S) -> costs (B,)) replaces
-    ``MPCProblem.evaluate`` where the caller has a faster evaluation of the same costs.
+    Each step solves paper eq. 8 on the rollout's linearisation at the current plan inside a box
+    of radius r around it (DAQP), and is kept only if the *true* cost decreases; r doubles after
+    a kept step and shrinks by 4 after a refused one. ``cost`` (plans (B, S) -> costs (B,))
+    replaces ``MPCProblem.evaluate`` where the caller has a faster evaluation.
     """
     import daqp
 
@@ -101,12 +93,7 @@ def descend(
 
 
 def starts(problem: MPCProblem, u_first: Array) -> list[Array]:
-    """Linearisation points: ``u_first``, the root relaxation's plan.
-
-    A second start at full heat (the side of the box where the lower bound is met) was measured
-    on the lower-bound problems of the tests and the population: it rarely found a better plan,
-    and the search finds the rest at less cost.
-    """
+    """Linearisation points of the convex-concave procedure: ``u_first``, the root's plan."""
     return [u_first]
 
 

@@ -2,27 +2,13 @@
 
     minimise 1/2 x^T diag(p_diag) x + q^T x   subject to   lower <= A x <= upper,  lb <= x <= ub
 
-Every QP of the exact solver has a diagonal Hessian (the cost is separable in inputs and slacks,
-and the auxiliary variables do not enter it). Data are dense: the programs have a few tens to a
-few hundred variables. Every backend returns a ``QPResult`` whose dual ``y`` (rows) and
-``y_bounds`` (variable bounds) follow one sign convention: positive where an upper bound is
-active, negative where a lower bound is.
-
-What a backend says is not a proof. ``dual_bound`` turns *any* multipliers into a valid lower
-bound on the QP's optimal value, so that optimality is decided here, the same way for every
-backend, from the unscaled data:
-
-* dual feasibility by construction: a multiplier is kept only with the sign its bound allows
-  (a positive one on a finite upper bound, a negative one on a finite lower bound);
-* stationarity is not assumed: the Lagrangian is minimised exactly over the variable box, which
-  is cheap because the Hessian is diagonal. A stationarity residual r therefore costs at most
-  ``sum |r_i| * width_i`` of bound instead of invalidating it;
-* weak duality then gives ``dual_bound(y) <= f(x*)`` for the exact optimum x*, whatever the
-  accuracy of the backend (up to floating-point rounding of one pass over the data).
-
-Only a variable without a Hessian term and with an infinite bound on the side its Lagrangian
-coefficient pushes it to can make the bound ``-inf``; the exact solver gives every auxiliary
-variable finite bounds.
+Data are dense (tens to hundreds of variables). Every backend returns a ``QPResult`` whose duals
+``y`` (rows) and ``y_bounds`` (variable bounds) are positive where an upper bound is active and
+negative where a lower one is. What a backend says is not a proof: ``dual_bound`` turns *any*
+multipliers into a valid lower bound on the optimal value (signs projected, the Lagrangian
+minimised exactly over the variable box), so optimality is decided here, the same way for every
+backend. The bound is ``-inf`` only for a variable without a Hessian term and with an infinite
+bound on the side its Lagrangian pushes it to.
 """
 
 from __future__ import annotations
@@ -116,13 +102,10 @@ def narrowed_bounds(
 ) -> tuple[Array, Array] | None:
     """Bounds of the variables ``index`` beyond which ``dual_bound`` would reach ``threshold``.
 
-    With the multipliers y fixed, the dual bound is a sum of one term per variable (the Lagrangian
-    minimised over its own interval). Restricting variable i to a sub-interval changes only its
-    term, so the values of x_i whose term alone lifts the bound to ``threshold`` can be cut off:
-    no point with such an x_i has an objective below ``threshold``. For a variable with a
-    positive Hessian entry the values kept form an interval, returned as (low, high); None when
-    it is empty for some variable (nothing below ``threshold`` at all). Variables in ``index``
-    must have a positive Hessian entry.
+    With the multipliers fixed the dual bound is a sum of one term per variable, so the values
+    of x_i whose term alone lifts it to ``threshold`` can be cut off. Returns (low, high) arrays,
+    or None when nothing below ``threshold`` is left. Every variable in ``index`` must have a
+    positive Hessian entry.
     """
     yy = _sign_feasible(y, qp.lower, qp.upper)
     rhs = np.where(yy > 0, qp.upper, np.where(yy < 0, qp.lower, 0.0))
@@ -167,12 +150,6 @@ def residuals(qp: QP, x: Array) -> tuple[float, float]:
     )
     box = max(float(np.max(x - qp.ub, initial=0.0)), float(np.max(qp.lb - x, initial=0.0)))
     return rows, box
-
-
-def stationarity_residual(qp: QP, result: QPResult) -> float:
-    """Infinity norm of P x + q + A'y + y_bounds: how far the backend's duals are from exact."""
-    r = qp.p_diag * result.x + qp.q + qp.A.T @ result.y + result.y_bounds
-    return float(np.max(np.abs(r), initial=0.0))
 
 
 def infinite_to(value: float, array: Array) -> Array:

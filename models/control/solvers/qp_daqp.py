@@ -1,10 +1,8 @@
 """DAQP (dual active-set, C) as a QP backend: exact at its solution, fast on small dense QPs.
 
-An active-set method ends on a vertex of its working set: the returned point satisfies the
-active constraints to rounding and its multipliers are the exact ones of that set, so there is
-nothing to "polish". The Hessian of the exact solver's programs is zero in the auxiliary
-variables; DAQP then runs proximal-point iterations (``eps_prox``), which converge to a
-solution of the unregularised problem.
+An active-set solution satisfies its active constraints to rounding, with the exact multipliers
+of that set (nothing to polish). Where the Hessian is zero (the auxiliaries) DAQP runs
+proximal-point iterations (``eps_prox``) towards a solution of the unregularised problem.
 """
 
 from __future__ import annotations

@@ -1,27 +1,13 @@
 """The rollout of one MPC problem as a graph of ReLU units, for the exact solver.
 
-With the context fixed (``MPCProblem.stacks``) every step's network is a stack of layers
-``z_{i+1} = relu(a_i z_i + b_i x + c_i)``, and the step's features ``x`` are affine in the earlier
-predicted changes and in the inputs (``MPCProblem.expressions``). Unrolled over the horizon this is
-one feed-forward graph from the inputs u (S,) to the temperatures T (S,), with ``n_units`` ReLU
-units numbered in evaluation order (step by step, layer by layer).
-
-Two facts of "mpc" networks carry the whole solver (``ReluGraph.check`` refuses other networks):
-
-* every weight on a unit or on a convex feature is non-negative, and every coefficient that
-  feeds a prediction or an input into a convex feature is non-negative, so every
-  pre-activation (and T itself) is a **non-decreasing** function of every input. On a box
-  ``lo <= u <= hi`` each pre-activation therefore lies between its values at ``lo`` and at
-  ``hi``: two rollouts give exact bounds, and a unit whose two values have one sign keeps that
-  sign on the whole box (it is *stable* there);
-* given which units are active, the rollout is **affine** in u (``affine``).
-
-The leak forms and the linear baseline add a linear term to each step's change,
-``dT_s = linear_s @ x_s + sigma_s z_s - beta_s`` (a linear model's step has no unit at all); it
-feeds a unit's output to later rows through coefficients that the leak can make smaller but,
-with lagged-level features, never negative. ``check`` measures
-it: under the pattern that leaves every unit free, no unit may reach a later pre-activation or a
-temperature with a negative coefficient.
+With the context fixed (``MPCProblem.stacks``) the horizon unrolls into one feed-forward graph
+from the inputs u (S,) to the temperatures T (S,), with ``n_units`` ReLU units numbered in
+evaluation order (step by step, layer by layer). For the networks ``ReluGraph.check`` accepts,
+every pre-activation and T are **non-decreasing** in every input (so two corner rollouts bound
+them on a box, and a unit of one sign at both corners is *stable* there), and given which units
+are active the rollout is **affine** in u (``affine``). A leak or linear term,
+``dT_s = linear_s @ x_s + sigma_s z_s - beta_s``, is allowed as long as no unit reaches a later
+row with a negative coefficient (``check`` measures it).
 """
 
 from __future__ import annotations

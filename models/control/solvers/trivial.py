@@ -1,13 +1,9 @@
 """Trivial optima, proven before any QP: no heat when the free-floating room needs none.
 
-The rollout is non-decreasing in every input ("mpc" networks, see ``relu_graph``). In cooling
-mode ``u <= 0``, so every plan's temperatures lie at or below those of no heat, ``T(u) <= T(0)``
-step by step. If ``T(0)`` meets the upper bounds, no plan has an upper violation, and each
-plan's lower violation ``T_min - T(u)`` is at least that of no heat: its slack, hence its slack
-cost, is at least no heat's, and its input cost ``R u^2`` is at least 0. No heat is then the
-global optimum, whatever the lower bound does (a cold room stays cold: cooling cannot help).
-Heating mirrors this: ``T(u) >= T(0)``, and no heat is optimal when ``T(0)`` meets the lower
-bounds, whatever the upper bound does. This is the common case at night and between seasons.
+The rollout is non-decreasing in every input (``relu_graph``). In cooling (``u <= 0``) every
+plan is at or below no heat, ``T(u) <= T(0)``; if ``T(0)`` meets the upper bounds, no plan has
+less slack or a lower input cost, so no heat is the global optimum whatever the lower bound
+does. Heating mirrors this at the lower bounds.
 """
 
 from __future__ import annotations

@@ -1,28 +1,25 @@
 """The dashboard: ``GET /`` and its static files, plus the comfort band it draws.
 
-Everything the page needs comes from this service, so it works on a gateway without internet:
-one HTML page, one script and one style sheet in ``service/api/static/`` (package data, so a
-non-editable install has them too), no library, no CDN. The script polls ``GET /status`` and
-``GET /history`` and draws its plots as inline SVG. The page carries no secret: the API token
-for the override is typed into the page and kept in the tab's ``sessionStorage``.
-
-The answers of this router send a Content-Security-Policy that allows scripts, styles and
-requests to this origin only, so a page that tried to load anything from elsewhere would fail
-in the browser as well as in the tests.
+Everything the page needs comes from this service (one HTML page, one script and one style
+sheet in ``service/api/static/``, package data; no library, no CDN), so it works on a gateway
+without internet. The script polls ``GET /status`` and ``GET /history`` and draws inline SVG.
+The page carries no secret: the API token for the override is typed in and kept in the tab's
+``sessionStorage``. Its answers send a Content-Security-Policy that allows this origin only.
 """
 
 from __future__ import annotations
 
-from datetime import datetime, timedelta
+from datetime import timedelta
 from importlib import resources
 from importlib.resources.abc import Traversable
 from typing import Annotated
 
 import numpy as np
-from fastapi import APIRouter, HTTPException, Query, Response, status
+from fastapi import APIRouter, HTTPException, Path, Query, Response, status
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.api.deps import RuntimeDep
+from service.api.deps import RuntimeDep, problems, unprocessable
+from service.api.schemas import MAX_ROOM_CHARS, ApiTime
 
 router = APIRouter(tags=["dashboard"])
 
@@ -79,29 +76,27 @@ def index() -> Response:
 
 
 @router.get("/static/{name}", response_class=Response, include_in_schema=False)
-def static_file(name: str) -> Response:
+def static_file(name: Annotated[str, Path(max_length=64)]) -> Response:
     return _serve(name)
 
 
 @router.get("/dashboard/band", response_model=ComfortBandSeries,
-            responses={404: {"description": "no such room"},
-                       422: {"description": "bad range"}})
+            responses=problems({404: {"description": "no such room"},
+                                422: {"description": "bad range"}}))
 def band(
     runtime: RuntimeDep,
-    room: Annotated[str, Query(description="room name")],
-    since: Annotated[datetime, Query(description="ISO 8601 with a time zone")],
-    until: Annotated[datetime, Query(description="ISO 8601 with a time zone")],
+    room: Annotated[str, Query(description="room name", max_length=MAX_ROOM_CHARS)],
+    since: Annotated[ApiTime, Query(description="ISO 8601 with a UTC offset or Z")],
+    until: Annotated[ApiTime, Query(description="ISO 8601 with a UTC offset or Z")],
 ) -> ComfortBandSeries:
     """The comfort band the room's controller uses (the same object as its MPC and thermostat),
-    so that the page need not know the day and night rules or the site's daylight saving time."""
+    so that the page need not know the day and night rules or the site's daylight saving time.
+    since and until lie in the range of ``schemas.ApiTime``, at most 8 days apart."""
     controller = runtime.rooms.get(room)
     if controller is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no room {room!r}")
-    if since.tzinfo is None or until.tzinfo is None:
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT,
-                            "since and until need a time zone (e.g. 2026-07-01T00:00:00Z)")
     if not since <= until or until - since > MAX_BAND_SPAN:
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT,
+        raise unprocessable(("query", "since"),
                             f"need since <= until and at most {MAX_BAND_SPAN.days} days between")
     start = int(since.timestamp()) // BAND_STEP_S * BAND_STEP_S
     times = np.arange(start, int(until.timestamp()) + BAND_STEP_S, BAND_STEP_S, dtype=np.int64)

@@ -1,11 +1,10 @@
 """``GET /docs``: the API reference as one plain HTML page, generated from the OpenAPI schema.
 
-FastAPI's own ``/docs`` and ``/redoc`` load Swagger UI or ReDoc from a CDN, so on a site gateway
-without internet they are blank pages. They are switched off (``create_app``), and this page
-takes their place: every path and method with its summary, parameters, whether it needs the
-token, and its documented answers, from ``app.openapi()``. No script, no style sheet, nothing
-from elsewhere (the dashboard's Content-Security-Policy applies); ``/openapi.json`` stays the
-machine-readable schema for a client generator or an offline Swagger UI.
+FastAPI's own ``/docs`` and ``/redoc`` load Swagger UI or ReDoc from a CDN, blank on a gateway
+without internet; they are off (``create_app``), and this page lists every path and method of
+``app.openapi()`` with its summary, parameters, whether it needs the token and its documented
+answers, with no script, no style sheet and nothing from elsewhere. ``/openapi.json`` stays the
+machine-readable schema.
 """
 
 from __future__ import annotations

@@ -7,7 +7,8 @@ import time
 from fastapi import APIRouter, Response, status
 
 from service.api.deps import RuntimeDep
-from service.api.schemas import Health, Ready
+from service.api.schemas import Health
+from service.status import Ready
 
 router = APIRouter(tags=["health"])
 
@@ -20,8 +21,8 @@ def health(runtime: RuntimeDep) -> Health:
 
 @router.get("/ready", response_model=Ready, responses={503: {"model": Ready}})
 def ready(runtime: RuntimeDep, response: Response) -> Ready:
-    """Broker connected, models loaded, store writable; 503 otherwise."""
-    result = Ready(**runtime.ready())
+    """Broker connected, models loaded, store writable and recording; 503 otherwise."""
+    result = runtime.ready()
     if not result.ready:
         response.status_code = status.HTTP_503_SERVICE_UNAVAILABLE
     return result

@@ -3,13 +3,20 @@
 from __future__ import annotations
 
 import math
-from datetime import datetime, timedelta
+from datetime import timedelta
 from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Query, status
 
-from service.api.deps import RuntimeDep, problems, sim_datetime, unprocessable
-from service.api.schemas import HistoryDecision, HistoryPublic, HistoryReading
+from service.api.deps import RuntimeDep, problems, unprocessable
+from service.api.schemas import (
+    MAX_ROOM_CHARS,
+    ApiTime,
+    HistoryDecision,
+    HistoryPublic,
+    HistoryReading,
+)
+from service.status import sim_datetime
 from service.store import StoreError
 
 router = APIRouter(tags=["history"])
@@ -26,15 +33,16 @@ def _opt(x: float) -> float | None:
                                 503: {"description": "the store failed"}}))
 def history(
     runtime: RuntimeDep,
-    room: Annotated[str, Query(description="room name")],
-    since: Annotated[datetime | None, Query(description="default: 24 h before until")] = None,
-    until: Annotated[datetime | None, Query(description="default: now")] = None,
+    room: Annotated[str, Query(description="room name", max_length=MAX_ROOM_CHARS)],
+    since: Annotated[ApiTime | None, Query(description="ISO 8601 with a UTC offset or Z; "
+                                           "default: 24 h before until")] = None,
+    until: Annotated[ApiTime | None, Query(description="ISO 8601 with a UTC offset or Z; "
+                                           "default: now")] = None,
 ) -> HistoryPublic:
+    """Readings and decisions from since to until, at most 31 days apart (both in the range
+    of ``schemas.ApiTime``)."""
     if room not in runtime.rooms:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no room {room!r}")
-    for key, value in (("since", since), ("until", until)):
-        if value is not None and value.tzinfo is None:
-            raise unprocessable(("query", key), "needs a time zone (e.g. 2026-07-01T00:00:00Z)")
     end = until or sim_datetime(runtime.clock.now_s())
     assert end is not None
     start = since or end - timedelta(hours=24)
@@ -45,7 +53,7 @@ def history(
         s, e = int(start.timestamp()), int(end.timestamp())
         rows = runtime.store.readings(room, s, e)
         decisions = runtime.store.decisions(room, s, e)
-    except (StoreError, OverflowError) as exc:
+    except StoreError as exc:
         raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, f"store: {exc}") from None
     return HistoryPublic(
         room=room, since=start, until=end,
@@ -56,7 +64,7 @@ def history(
             solar_irradiance=_opt(r.solar_irradiance), heat_energy=_opt(r.heat_energy))
             for r in rows],
         decisions=[HistoryDecision(
-            ts=sim_datetime(d.time_s), mode=d.mode, reason=d.reason, duty=d.duty, seq=d.seq,
-            solver=d.solver, status=d.status, solve_time_ms=d.solve_time_ms,
+            ts=sim_datetime(d.time_s), mode=d.mode, kind=d.kind, reason=d.reason, duty=d.duty,
+            seq=d.seq, solver=d.solver, status=d.status, solve_time_ms=d.solve_time_ms,
             degraded=d.degraded, plan=d.plan) for d in decisions],
     )

@@ -1,33 +1,40 @@
 """The thermostat-fallback override of a room: see it, set it (optionally until a time), end it.
 
-Setting and ending need the bearer token; both are audited with the caller's address.
+Setting and ending need the bearer token; both are audited with the caller's address. The body
+of a PUT is strict JSON (``deps.StrictJsonRoute``) of at most ``security.MAX_BODY_BYTES``.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import APIRouter, HTTPException, status
+from fastapi import APIRouter, HTTPException, Path, status
 
 from service.api.deps import (
     AUTH_RESPONSES,
+    TOO_LARGE,
     Caller,
     RuntimeDep,
+    StrictJsonRoute,
     problems,
-    sim_datetime,
     unprocessable,
 )
-from service.api.schemas import OverrideCreate, OverridePublic, OverrideState
+from service.api.schemas import (
+    MAX_OVERRIDE_DAYS,
+    MAX_ROOM_CHARS,
+    OverrideCreate,
+    OverrideState,
+)
 from service.controller import RoomController
 from service.runtime import Runtime
+from service.status import OverridePublic
 from service.store import StoreError
 
-router = APIRouter(prefix="/rooms", tags=["override"])
+router = APIRouter(prefix="/rooms", tags=["override"], route_class=StrictJsonRoute)
 _UNKNOWN: dict[int | str, dict[str, Any]] = problems({404: {"description": "no such room"}})
 _AUTH: dict[int | str, dict[str, Any]] = problems({
     **AUTH_RESPONSES, 503: {"description": "the store refused the change"}})
-#: the latest ``until`` an override may have: a date the store and the API can still write
-MAX_OVERRIDE_DAYS = 3660
+Room = Annotated[str, Path(max_length=MAX_ROOM_CHARS)]
 
 
 def _room(runtime: Runtime, room: str) -> RoomController:
@@ -43,34 +50,29 @@ def _state(runtime: Runtime, controller: RoomController) -> OverrideState:
         audit = runtime.store.audit(controller.name, limit=20)
     except StoreError:
         audit = []
-    return OverrideState(
-        room=controller.name,
-        override=None if o is None else OverridePublic(
-            room=o.room, since=sim_datetime(o.since_s), until=sim_datetime(o.until_s),
-            reason=o.reason, actor=o.actor),
-        audit=audit,
-    )
+    return OverrideState(room=controller.name,
+                         override=None if o is None else OverridePublic.of(o), audit=audit)
 
 
 @router.get("/{room}/override", response_model=OverrideState, responses=_UNKNOWN)
-def get_override(room: str, runtime: RuntimeDep) -> OverrideState:
+def get_override(room: Room, runtime: RuntimeDep) -> OverrideState:
     return _state(runtime, _room(runtime, room))
 
 
 @router.put("/{room}/override", response_model=OverrideState,
             responses={**_UNKNOWN, **_AUTH,
-                       **problems({400: {"description": "the body is not JSON"},
-                                   422: {"description": "until is not in the future"}})})
-def put_override(room: str, body: OverrideCreate, runtime: RuntimeDep,
+                       **problems({400: {"description": "the body is not JSON"}, **TOO_LARGE,
+                                   422: {"description": "a bad body, or until not within the "
+                                         f"next {MAX_OVERRIDE_DAYS} days"}})})
+def put_override(room: Room, body: OverrideCreate, runtime: RuntimeDep,
                  caller: Caller) -> OverrideState:
-    """Force the thermostat fallback now; it publishes ``thermostat`` commands within a minute."""
+    """Force the thermostat fallback now; it publishes ``thermostat`` commands within a minute.
+    ``until``, where given, is after the controller's now and at most ``MAX_OVERRIDE_DAYS``
+    days ahead."""
     controller = _room(runtime, room)
     now = runtime.clock.now_s()
     until_s = None
     if body.until is not None:
-        if body.until.tzinfo is None:
-            raise unprocessable(("body", "until"),
-                                "needs a time zone (e.g. 2026-07-01T18:00:00Z)")
         until_s = body.until.timestamp()
         if until_s <= now:
             raise unprocessable(("body", "until"),
@@ -87,7 +89,7 @@ def put_override(room: str, body: OverrideCreate, runtime: RuntimeDep,
 
 
 @router.delete("/{room}/override", response_model=OverrideState, responses={**_UNKNOWN, **_AUTH})
-def delete_override(room: str, runtime: RuntimeDep, caller: Caller) -> OverrideState:
+def delete_override(room: Room, runtime: RuntimeDep, caller: Caller) -> OverrideState:
     """End the override; the MPC decides again from the next cycle."""
     controller = _room(runtime, room)
     try:

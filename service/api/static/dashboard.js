@@ -566,7 +566,13 @@
     }
     if (!r.ok) {
       let detail = `HTTP ${r.status}`;
-      try { detail = (await r.json()).detail || detail; } catch (e) { /* not JSON */ }
+      try {
+        const body = (await r.json()).detail;
+        // a 422 lists its problems: "body.until: must be in the future; ..."
+        detail = Array.isArray(body)
+          ? body.map((e) => `${(e.loc || []).join(".")}: ${e.msg}`).join("; ")
+          : body || detail;
+      } catch (e) { /* not JSON */ }
       message(name, String(detail), "error");
       return;
     }

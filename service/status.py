@@ -1,0 +1,116 @@
+"""What an operator sees of a room: its state as ``GET /status`` shows it, typed and immutable.
+
+:meth:`service.controller.RoomController.status` builds a :class:`RoomStatus` under the room's
+lock; the API returns it as it is, so the fields' names are the keys of the JSON. Times are
+aware UTC datetimes in the run's simulated time base (:func:`sim_datetime` of epoch seconds),
+temperatures C, energies kWh, ages and periods seconds, duties in [0, 1].
+"""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from models.control.decision import Plan
+from service.store import Override
+
+
+def sim_datetime(time_s: float | None) -> datetime | None:
+    """Epoch seconds as an aware UTC datetime; None stays None."""
+    return None if time_s is None else datetime.fromtimestamp(time_s, tz=UTC)
+
+
+class _Status(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class SignalPublic(_Status):
+    """One input signal: its latest value (None for the forecast, or before the first), the
+    latest reading's age and the age beyond which it is stale, s; fresh: age <= max_age_s."""
+
+    value: float | None
+    age_s: float | None = Field(description="age of the latest reading, simulated seconds")
+    max_age_s: float
+    fresh: bool
+
+
+class OverridePublic(_Status):
+    """The override in force: since when, until when (None: until ended), why and who set it."""
+
+    room: str
+    since: datetime
+    until: datetime | None
+    reason: str
+    actor: str = Field(description="the client address that set it")
+
+    @classmethod
+    def of(cls, override: Override) -> OverridePublic:
+        return cls(room=override.room, since=sim_datetime(override.since_s),
+                   until=sim_datetime(override.until_s), reason=override.reason,
+                   actor=override.actor)
+
+
+class CommandPublic(_Status):
+    """The last valve command published: when, duty in [0, 1], mode (``mpc`` or
+    ``thermostat``), pulse-width period s, sequence number, end of validity, and whether the
+    MQTT client queued it."""
+
+    ts: datetime
+    duty: float
+    mode: str
+    period_s: int
+    seq: int
+    valid_until: datetime
+    queued: bool
+
+
+class EnergyToday(_Status):
+    """Panel energy since local midnight, from the 20-minute rows up to the last cycle."""
+
+    since: datetime = Field(description="local midnight in the site's time zone")
+    until: datetime | None = Field(description="the last 20-minute row counted")
+    cooling_kwh: float = Field(description="thermal energy removed, kWh (>= 0)")
+    heating_kwh: float = Field(description="thermal energy supplied, kWh (>= 0)")
+    periods: int = Field(description="20-minute rows with a heat_energy reading")
+
+
+class RoomStatus(_Status):
+    """One room now: who is in charge (``mode``, ``kind``) and why (``reason``), the supply,
+    the override, every input signal by name (and ``forecast``), the latest plan
+    (:class:`models.control.decision.Plan`), the last command, the last and the next cycle,
+    the energy of today, the last store failure (None since a cycle was recorded), and its
+    MQTT topics (``base``, ``valve_command``, ``status``, ``availability``)."""
+
+    room: str
+    mode: str
+    kind: str | None = Field(description="what decided the latest cycle or handed over since "
+                             "(models.control.decision.DecisionKind); null before the first")
+    reason: str
+    degraded: str | None
+    supply_mode: str
+    model_loaded: bool
+    override: OverridePublic | None
+    signals: dict[str, SignalPublic]
+    plan: Plan | None
+    last_command: CommandPublic | None
+    last_cycle: datetime | None
+    next_cycle: datetime | None
+    energy_today: EnergyToday
+    store_error: str | None
+    topics: dict[str, str]
+
+
+class Ready(_Status):
+    """What ``/ready`` answers (:meth:`service.runtime.Runtime.ready`): the broker connected,
+    every configured model loaded, the store writable now and every room's last cycle recorded
+    (``ready``: all four)."""
+
+    ready: bool
+    broker_connected: bool
+    models_loaded: bool
+    store_writable: bool = Field(description="a write transaction succeeds now")
+    store_recording: bool = Field(description="every room's last cycle was recorded")
+    store_pending_cycles: int = Field(description="cycles kept in memory, not yet recorded")
+    store_rejected_cycles: int = Field(
+        description="cycles the store refused as unrecordable and dropped, since start")
