@@ -123,6 +123,36 @@ class TimeBase:
         return self.anchor_wall_s + (sim_s - self.start_s) / self.speed
 
 
+@dataclass
+class PauseWatch:
+    """Gaps in this process's own wall clock, read as pauses of the whole machine.
+
+    ``tick()`` is called from a wait loop that sleeps ``expected_s``; a tick later than
+    ``limit_s`` means the test process, and with it every process of the site, did not run
+    (a virtual machine paused or snapshotted). ``windows_s`` holds each gap in simulated
+    seconds ``(start_s, end_s)`` of ``clock``: at 2400x a 4 s pause is 2.7 h of a building
+    that no real building has, so a test judges the controller outside these windows.
+    """
+
+    clock: TimeBase
+    limit_s: float = 2.0
+    windows_s: list[tuple[float, float]] = field(default_factory=list)
+    _last_wall_s: float = field(default_factory=time.time)
+
+    def tick(self) -> None:
+        now = time.time()
+        if now - self._last_wall_s > self.limit_s:
+            self.windows_s.append((self.clock.start_s + self.clock.speed * (
+                self._last_wall_s - self.clock.anchor_wall_s), self.clock.start_s
+                + self.clock.speed * (now - self.clock.anchor_wall_s)))
+            print(f"machine paused for {now - self._last_wall_s:.1f} s of wall time", flush=True)
+        self._last_wall_s = now
+
+    def excused(self, sim_s: float, after_s: float) -> bool:
+        """Whether ``sim_s`` lies in a pause or in the ``after_s`` seconds that follow it."""
+        return any(start <= sim_s <= end + after_s for start, end in self.windows_s)
+
+
 class Process:
     """A child process of the command line, its output in a file, stopped by its pid.
 
