@@ -20,13 +20,14 @@ lint:
 	.venv/bin/ruff check .
 	.venv/bin/mypy
 
-# Tests: install (with test tools), lint and type-check, then the whole suite. pytest starts its
-# own mosquitto on a free port.
+# Tests: install (with test tools), lint and type-check, then the whole suite on two workers
+# (pytest-xdist). pytest starts its own mosquitto on a free port. The live tests (real processes
+# on an accelerated clock) are one xdist group, run one at a time on one worker (tests/conftest.py).
 test:
 	deploy/setup.sh --dev
 	.venv/bin/ruff check .
 	.venv/bin/mypy
-	.venv/bin/python -m pytest -q
+	.venv/bin/python -m pytest -q -n 2 --dist loadgroup
 
 # The edit loop, once `make test` (or `deploy/setup.sh --dev`) has installed the tools: ruff,
 # then the fast tier, every test not marked slow (none starts a process or trains a model; see

@@ -71,6 +71,59 @@ SLOW_TESTS = frozenset({
 })
 
 
+#: ``make test`` runs on two workers (pytest-xdist, ``--dist loadgroup``). The slow tests that
+#: run real processes on an accelerated clock (a live site, a broker outage, a browser) judge
+#: timing, so they form one xdist group and run one at a time on one worker: those of
+#: ``LIVE_MODULES``, those that use a fixture of ``LIVE_FIXTURES`` or carry a marker of
+#: ``SLOW_MARKERS`` (a real broker), and those of ``LIVE_TESTS``. The container test is a group
+#: of its own (``CONTAINER_MODULE``): its image builds take minutes on a cold engine and run
+#: beside the live group instead of after it.
+LIVE_MODULES = frozenset({
+    "test_api_hardening.py",
+    "test_api_schema.py",
+    "test_dashboard.py",
+    "test_demo.py",
+    "test_fault_broker.py",
+    "test_fault_solver.py",
+    "test_fault_store.py",
+    "test_fuzz_mqtt.py",
+    "test_serve_closed_loop.py",
+    "test_serve_gateway.py",
+    "test_startup_errors.py",
+})
+LIVE_FIXTURES = frozenset({
+    "mosquitto_broker",
+    "test_broker_security.py::broker",
+    "test_simroom.py::site_broker",
+})
+LIVE_TESTS = frozenset({
+    "test_scheduler.py::test_clock_jumps_neither_double_nor_skip_a_cycle",
+    "test_store.py::test_committed_cycles_survive_kill_9",
+})
+CONTAINER_MODULE = "test_container.py"
+
+
+def _uses(item: pytest.Item, fixtures: frozenset[str]) -> bool:
+    module = item.path.name
+    names = getattr(item, "fixturenames", ())
+    return any(name in fixtures or f"{module}::{name}" in fixtures for name in names)
+
+
+def xdist_group(item: pytest.Item) -> str | None:
+    """The xdist group of a slow ``item``: ``live``, ``container`` or None (any worker)."""
+    if item.get_closest_marker("slow") is None:
+        return None
+    module = item.path.name
+    if module == CONTAINER_MODULE:
+        return "container"
+    function = getattr(item, "originalname", item.name)
+    if (module in LIVE_MODULES or _uses(item, LIVE_FIXTURES)
+            or any(item.get_closest_marker(name) is not None for name in SLOW_MARKERS)
+            or f"{module}::{function}" in LIVE_TESTS):
+        return "live"
+    return None
+
+
 def is_slow_by_rule(item: pytest.Item) -> bool:
     """Whether ``item`` uses a fixture of ``SLOW_FIXTURES`` (in its closure), carries a marker
     of ``SLOW_MARKERS`` or is named in ``SLOW_TESTS``."""
@@ -80,15 +133,18 @@ def is_slow_by_rule(item: pytest.Item) -> bool:
         return True
     if any(item.get_closest_marker(name) is not None for name in SLOW_MARKERS):
         return True
-    names = getattr(item, "fixturenames", ())
-    return any(name in SLOW_FIXTURES or f"{module}::{name}" in SLOW_FIXTURES for name in names)
+    return _uses(item, SLOW_FIXTURES)
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Mark ``slow`` every test that :func:`is_slow_by_rule` finds."""
+    """Mark ``slow`` every test that :func:`is_slow_by_rule` finds, and put each slow one in
+    its xdist group (:func:`xdist_group`)."""
     for item in items:
         if item.get_closest_marker("slow") is None and is_slow_by_rule(item):
             item.add_marker(pytest.mark.slow)
+        group = xdist_group(item)
+        if group is not None:
+            item.add_marker(pytest.mark.xdist_group(group))
 
 
 @dataclass(frozen=True)
