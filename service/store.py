@@ -28,7 +28,7 @@ import time
 from collections import deque
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -164,15 +164,36 @@ def _plan_json(plan: Plan) -> str:
 
 def _plan_from_json(text: str) -> Plan:
     """A plan the store kept (:func:`_plan_json`); one recorded before a field existed gets
-    that field's default (``supply_mode`` before it was recorded: ``""``)."""
+    that field's default (``supply_mode`` before it was recorded: ``""``), and a field that a
+    later version recorded is left out. ValueError or TypeError where it is not such a plan."""
+    known = {f.name: f.type for f in fields(Plan)}
     values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v
-                              for k, v in json.loads(text).items()}
+                              for k, v in json.loads(text).items() if k in known}
+    for key, value in values.items():
+        kind = known[key]
+        if kind.startswith("tuple"):
+            ok = isinstance(value, tuple) and all(
+                isinstance(x, int | float) and not isinstance(x, bool) for x in value)
+        elif kind == "str":
+            ok = isinstance(value, str)
+        else:  # int or float
+            ok = isinstance(value, int | float) and not isinstance(value, bool)
+        if not ok:
+            raise ValueError(f"plan field {key!r}: {str(value)[:40]!r} is not a {kind}")
     return Plan(**values)
 
 
 def _decision(r: Sequence[Any]) -> DecisionRecord:
-    return DecisionRecord(r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9],
-                          None if r[10] is None else _plan_from_json(r[10]))
+    """A decision row; a plan that cannot be read is logged and left out (the decision
+    stands: what went out is the row's own duty)."""
+    plan = None
+    if r[10] is not None:
+        try:
+            plan = _plan_from_json(r[10])
+        except (ValueError, TypeError, AttributeError) as exc:
+            log.warning("store: the plan of room %s at %s is unreadable, left out: %s",
+                        r[0], r[1], str(exc)[:200])
+    return DecisionRecord(r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], plan)
 
 
 def _nullable(x: float) -> float | None:

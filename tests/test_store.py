@@ -62,6 +62,35 @@ def test_a_plan_is_kept_as_the_json_of_its_fields(tmp_path: Path) -> None:
     assert last is not None and last.plan == replace(PLAN, supply_mode="")
 
 
+@pytest.mark.parametrize(("stored", "plan"), [
+    # a field a later version records is left out
+    (json.dumps({**asdict(PLAN), "kalman_gain": 0.5, "horizon_name": "paper"}), PLAN),
+    # a plan that is not one: the decision stands without it
+    ("{not json", None),
+    (json.dumps({**asdict(PLAN), "u_kwh": None}), None),
+    (json.dumps({**asdict(PLAN), "start_s": [1]}), None),
+    (json.dumps({**asdict(PLAN), "room_temperature_c": ["warm"]}), None),
+    (json.dumps([1, 2]), None),
+])
+def test_a_stored_plan_of_another_version_or_unreadable_never_fails_a_read(
+        tmp_path: Path, stored: str, plan: Plan | None,
+        caplog: pytest.LogCaptureFixture) -> None:
+    path = tmp_path / "s.sqlite"
+    store = Store(path)
+    _cycle(store, "a", 2400)
+    db = sqlite3.connect(path)
+    with db:
+        db.execute("UPDATE decisions SET plan = ?", (stored,))
+    db.close()
+    last = store.last_decision("a")
+    assert last is not None and last.duty == 0.4 and last.kind == "mpc"
+    assert [d.time_s for d in store.decisions("a", 0, 10**10)] == [2400]
+    if plan is not None:
+        assert last.plan == plan
+    else:
+        assert last.plan is None and "plan of room a at 2400 is unreadable" in caplog.text
+
+
 def test_committed_cycles_survive_kill_9(tmp_path: Path) -> None:
     path = tmp_path / "s.sqlite"
     code = textwrap.dedent(f"""
