@@ -40,18 +40,22 @@ from service.backtest.experiment import find_periods
 REPO = Path(__file__).resolve().parents[1]
 WEATHER_DIR = REPO.parent / "shared" / "data" / "weather"
 #: controller -> (networks, planning margin K or None for the default, comfort watchdog,
-#: safety floor); None networks: no model
-CONTROLLERS: dict[str, tuple[str | None, float | None, bool, bool]] = {
-    "thermostat": (None, None, False, False),
-    "thermostat-fixed": (None, None, False, False),
-    "oracle": ("mpc", None, False, False),  # the networks only set its horizon
-    "picnn-mpc-m0": ("mpc", 0.0, False, False),
-    "picnn-mpc": ("mpc", None, False, False),
-    "picnn-mpc-wd": ("mpc", None, True, False),
-    "picnn-mpc-floor": ("mpc", None, True, True),
-    "picnn-mass": ("mass", None, False, False),
-    "picnn-mass-wd": ("mass", None, True, False),
-    "picnn-mass-floor": ("mass", None, True, True),
+#: safety floor, offset correction or None for off); None networks: no model
+CONTROLLERS: dict[str, tuple[str | None, float | None, bool, bool, str | None]] = {
+    "thermostat": (None, None, False, False, None),
+    "thermostat-fixed": (None, None, False, False, None),
+    "oracle": ("mpc", None, False, False, None),  # the networks only set its horizon
+    "picnn-mpc-m0": ("mpc", 0.0, False, False, None),
+    "picnn-mpc": ("mpc", None, False, False, None),
+    "picnn-mpc-wd": ("mpc", None, True, False, None),
+    "picnn-mpc-floor": ("mpc", None, True, True, None),
+    "picnn-mpc-oc": ("mpc", None, True, True, "constant"),
+    "picnn-mpc-oci": ("mpc", None, True, True, "integrating"),
+    "picnn-mass": ("mass", None, False, False, None),
+    "picnn-mass-wd": ("mass", None, True, False, None),
+    "picnn-mass-floor": ("mass", None, True, True, None),
+    "picnn-mass-oc": ("mass", None, True, True, "constant"),
+    "picnn-mass-oci": ("mass", None, True, True, "integrating"),
 }
 PERIOD_OF_SEASON = {"cooling": "basel-hot", "heating": "basel-cold"}
 
@@ -70,7 +74,7 @@ def cli(args: list[str], log: Path) -> None:
 
 
 def run_season(room: str, params: dict[str, Any], season: str, start_s: int, days: int,
-               work: Path) -> dict[str, Any]:
+               work: Path, controllers: tuple[str, ...] = tuple(CONTROLLERS)) -> dict[str, Any]:
     """Data, networks and the five backtests of one room and season (reused when present)."""
     recipe = ExperimentConfig(out=work).training[season]
     folder = work / f"{room}-{season}"
@@ -91,7 +95,8 @@ def run_season(room: str, params: dict[str, Any], season: str, start_s: int, day
                     folder / f"train-{form}{minutes}.log")
     capacity = capacity_from_data(load_base_grid(data).grid.heat_energy_kwh, season)
     runs: dict[str, Any] = {}
-    for name, (variant, margin, watchdog, floor) in CONTROLLERS.items():
+    for name in controllers:
+        variant, margin, watchdog, floor, offset = CONTROLLERS[name]
         out = folder / name
         if not (out / "kpi.json").is_file():
             kind = name if name in ("thermostat", "thermostat-fixed", "oracle") else "mpc"
@@ -107,6 +112,8 @@ def run_season(room: str, params: dict[str, Any], season: str, start_s: int, day
                 args += ["--comfort-watchdog", "0"]
             if kind == "mpc":
                 args += ["--safety-floor", "on" if floor else "off"]
+            if offset is not None:
+                args += ["--offset-correction", offset]
             cli(args, folder / f"backtest-{name}.log")
         kpi = json.loads((out / "kpi.json").read_text())
         runs[name] = {
@@ -128,7 +135,10 @@ def run_season(room: str, params: dict[str, Any], season: str, start_s: int, day
 def compare(results: list[dict[str, Any]]) -> dict[str, Any]:
     """What the runs say: the margin's effect, comfort against the thermostat, energy."""
     def count(test: Any) -> str:
-        hits = [f"{r['room']}-{r['season']}" for r in results if test(r["runs"])]
+        try:
+            hits = [f"{r['room']}-{r['season']}" for r in results if test(r["runs"])]
+        except KeyError as missing:
+            return f"not run ({missing})"
         return f"{len(hits)} of {len(results)}: {', '.join(hits)}"
 
     tol = 0.05  # K h: what counts as the same comfort
@@ -163,6 +173,22 @@ def compare(results: list[dict[str, Any]]) -> dict[str, Any]:
         "picnn_mpc_floor_energy_15pct_below_fixed_setpoint": count(
             lambda r: r["picnn-mpc-floor"]["energy_kwh"]
             <= 0.85 * r["thermostat-fixed"]["energy_kwh"]),
+        # offset-free planning, on top of the floor and the watchdog (as the service would run it)
+        **{f"{form.replace('-', '_')}_{oc}_comfort_at_or_below_thermostat": count(
+            lambda r, n=f"{form}-{oc}": r[n]["violation_kh"]
+            <= r["thermostat"]["violation_kh"] + tol)
+           for form in ("picnn-mpc", "picnn-mass") for oc in ("oc", "oci")},
+        **{f"{form.replace('-', '_')}_{oc}_comfort_better_than_floor_alone": count(
+            lambda r, n=f"{form}-{oc}", f=f"{form}-floor": r[n]["violation_kh"]
+            < r[f]["violation_kh"] - tol)
+           for form in ("picnn-mpc", "picnn-mass") for oc in ("oc", "oci")},
+        **{f"{form.replace('-', '_')}_{oc}_comfort_worse_than_floor_alone": count(
+            lambda r, n=f"{form}-{oc}", f=f"{form}-floor": r[n]["violation_kh"]
+            > r[f]["violation_kh"] + tol)
+           for form in ("picnn-mpc", "picnn-mass") for oc in ("oc", "oci")},
+        **{f"{form.replace('-', '_')}_{oc}_energy_within_5pct_of_oracle": count(
+            lambda r, n=f"{form}-{oc}": r[n]["energy_kwh"] <= 1.05 * r["oracle"]["energy_kwh"])
+           for form in ("picnn-mpc", "picnn-mass") for oc in ("oc", "oci", "floor")},
         "watchdog_changes_nothing_where_it_never_trips": count(
             lambda r: r["picnn-mpc-wd"]["watchdog_cycles"] == 0
             and r["picnn-mpc-wd"]["violation_kh"] == r["picnn-mpc"]["violation_kh"]),
@@ -178,7 +204,7 @@ def plot(results: list[dict[str, Any]], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(10, 4.5))
-    names = list(CONTROLLERS)
+    names = [name for name in CONTROLLERS if name in results[0]["runs"]]
     width = 0.8 / len(names)
     for k, name in enumerate(names):
         ax.bar([i + k * width for i in range(len(results))],
@@ -200,6 +226,8 @@ def main() -> int:
     parser.add_argument("--population-seed", type=int, default=0,
                         help="the population's seed (0: the rooms the solver work used)")
     parser.add_argument("--days", type=int, default=5)
+    parser.add_argument("--controllers", default=",".join(CONTROLLERS),
+                        help="the controllers to run, comma-separated (default: all)")
     parser.add_argument("--workers", type=int, choices=(1, 2), default=2)
     parser.add_argument("--out", type=Path, default=REPO / "out" / "closed_loop_population.json")
     parser.add_argument("--work", type=Path, default=REPO / "out" / "closed_loop_population")
@@ -214,6 +242,9 @@ def main() -> int:
     not_basel = [name for name in wanted if population[name].climate != "basel"]
     if not_basel:
         parser.error(f"rooms {not_basel} are not in the Basel climate (both periods are Basel's)")
+    controllers = tuple(c.strip() for c in args.controllers.split(",") if c.strip())
+    if not controllers or any(c not in CONTROLLERS for c in controllers):
+        parser.error(f"--controllers: choose from {', '.join(CONTROLLERS)}")
     config = ExperimentConfig(out=args.work, weather_dir=WEATHER_DIR, days=args.days,
                               periods=("basel-hot", "basel-cold"))
     starts = {p.name: int(p.start_s) for p in find_periods(config)}
@@ -223,7 +254,7 @@ def main() -> int:
         seasons = ["cooling"] + (["heating"] if room.params.mode != "cooling" else [])
         for season in seasons:
             jobs.append((name, dataclasses.asdict(room.params), season,
-                         starts[PERIOD_OF_SEASON[season]], args.days, args.work))
+                         starts[PERIOD_OF_SEASON[season]], args.days, args.work, controllers))
     say(f"{len(jobs)} room-seasons, {args.workers} at a time")
     with ThreadPoolExecutor(args.workers) as pool:
         results = list(pool.map(lambda job: run_season(*job), jobs))

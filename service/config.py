@@ -26,6 +26,7 @@ from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, Settings
 from models.control.comfort import DEFAULT_PLANNING_MARGIN_K, ComfortBand
 from models.control.horizon import parse_steps
 from models.control.mpc import MPCSettings
+from models.control.offset import OffsetCorrection
 from models.control.solvers import DEFAULT_SOLVER, SOLVERS
 from models.control.watchdog import DEFAULT_BUDGET_KH, ComfortWatchdog
 from models.errors import ConfigError
@@ -174,6 +175,10 @@ class RoomSettings(_Section):
     #: the comfort watchdog's budget, K h per 24 h: discomfort the MPC may leave with capacity
     #: unused before the thermostat takes over (models.control.watchdog); 0 turns it off
     comfort_watchdog_kh: float = Field(DEFAULT_BUDGET_KH, ge=0, le=1000)
+    #: offset-free planning (models.control.offset): the MPC plans with the mean error of its
+    #: model's recent one-step predictions added to every step ("constant") or integrated over
+    #: each step's length ("integrating"); "off" plans with the model alone
+    offset_correction: Literal["off", "constant", "integrating"] = "off"
     #: usual time between two readings of a sensor; a reading is stale after twice that
     sensor_interval_s: float = Field(60.0, gt=0, le=86400)
     max_age_s: dict[str, float] = Field(default_factory=dict)
@@ -220,6 +225,12 @@ class RoomSettings(_Section):
         """The band the MPC (and the backtest's oracle) plans against: the comfort band
         narrowed by ``planning_margin_k``."""
         return self.comfort_band(timezone).tightened(self.planning_margin_k)
+
+    def offset(self) -> OffsetCorrection | None:
+        """The offset correction of ``offset_correction``, or None where it is off."""
+        if self.offset_correction == "off":
+            return None
+        return OffsetCorrection(self.offset_correction)
 
     def comfort_watchdog(self, timezone: str) -> ComfortWatchdog | None:
         """The comfort watchdog on the room's comfort band, or None where it is turned off."""

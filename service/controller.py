@@ -45,7 +45,9 @@ from models.control.decision import (
     SupplyState,
     band_excursion,
     decide,
+    one_step_prediction,
 )
+from models.control.offset import OneStepPrediction
 from models.control.watchdog import WINDOW_S, MpcCycle
 from models.room.changeover import Changeover, calendar_mode
 from models.room.thermostat import Thermostat
@@ -165,7 +167,8 @@ class RoomController:
         #: the MPC plans against the band narrowed by the planning margin
         self.decision_settings = DecisionSettings(
             settings.planning_band(timezone), settings.mpc_settings(),
-            settings.comfort_watchdog(timezone), band if settings.safety_floor else None)
+            settings.comfort_watchdog(timezone), band if settings.safety_floor else None,
+            settings.offset())
         self.inputs = RoomInputs({n: settings.max_age_of(n) for n in SENSOR_NAMES},
                                  settings.forecast_max_age_s, future_tolerance_s=60.0 + speed)
         self.thermostat = Thermostat(band, open_margin_k=settings.thermostat.open_margin_k,
@@ -180,6 +183,9 @@ class RoomController:
         self._mpc_cycles: dict[int, MpcCycle] = {}
         #: the watchdog decided the latest cycle that either it or the MPC decided
         self._watchdog_holding = False
+        #: the first-step predictions of the last day's plans whose first move was applied, by
+        #: the step's end (what the offset correction measures the model's errors by)
+        self._one_step: dict[int, OneStepPrediction] = {}
         #: what decided the latest cycle (or handed over since); None before the first
         self.kind: DecisionKind | None = None
         self.mode: Literal["mpc", "thermostat"] = "thermostat"
@@ -226,6 +232,7 @@ class RoomController:
                                                    int(now_s)):
                     self._remember_watchdog(record.time_s, DecisionKind(record.kind),
                                             record.duty, record.plan)
+                    self._remember_prediction(DecisionKind(record.kind), record.plan)
                 self.override = self.store.overrides().get(self.name)
                 last = self.store.last_decision(self.name)
                 self._seq_next, self._seq_end = self.store.reserve_seq(self.name)
@@ -321,6 +328,8 @@ class RoomController:
                 del self._history[old]
             for old in [t for t in self._mpc_cycles if t < t0_s - WINDOW_S]:
                 del self._mpc_cycles[old]
+            for old in [t for t in self._one_step if t < t0_s - WINDOW_S]:
+                del self._one_step[old]
             self._expire_override(now_s)
             self._feed_changeover(now_s)
             problems = tuple(self.inputs.problems(now_s))
@@ -331,7 +340,8 @@ class RoomController:
                 signal_problems=problems,
                 override_reason=None if self.override is None else self.override.reason,
                 mpc_cycles=tuple(self._mpc_cycles.values()),
-                watchdog_holding=self._watchdog_holding)
+                watchdog_holding=self._watchdog_holding,
+                one_step_predictions=tuple(self._one_step.values()))
             thermostat = copy.copy(self.thermostat)
         decision, thermostat_after, solve_ms = self._decide(snapshot, thermostat, solve_limit_s)
         with self._lock:
@@ -344,6 +354,7 @@ class RoomController:
             if decision.plan is not None:
                 self.plan = decision.plan
             self._remember_watchdog(t0_s, decision.kind, decision.duty, decision.plan)
+            self._remember_prediction(decision.kind, decision.plan)
             self.last_solve_ms = solve_ms
             period = self.settings.pwm_period_s if decision.mode == "mpc" else THERMOSTAT_PERIOD_S
             command = self._publish(decision.duty, decision.mode, period, now_s)
@@ -416,6 +427,14 @@ class RoomController:
             self._watchdog_holding = False
         elif kind is DecisionKind.COMFORT_WATCHDOG:
             self._watchdog_holding = True
+
+    def _remember_prediction(self, kind: DecisionKind, plan: Plan | None) -> None:
+        """A plan's first-step prediction, where its first move was what went out (the MPC
+        decided, not the floor or a fallback)."""
+        if kind is DecisionKind.MPC and plan is not None:
+            prediction = one_step_prediction(plan)
+            if prediction is not None:
+                self._one_step[prediction.time_s] = prediction
 
     def _thermostat_decision(self, snapshot: Snapshot, kind: DecisionKind,
                              reason: str) -> Decision:

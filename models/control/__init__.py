@@ -1,5 +1,5 @@
 """The MPC of a room: comfort band, problem, solvers behind one call, the decision step, the
-oracle and the comfort watchdog.
+oracle, the comfort watchdog and the offset correction.
 
 The layers: a :class:`ComfortBand` and a model give an :class:`MPCProblem` (data); any solver
 of :data:`SOLVERS` answers it through :func:`solve` with an immutable :class:`MPCSolution`;
@@ -29,6 +29,7 @@ if TYPE_CHECKING:
         Snapshot,
         band_excursion,
         decide,
+        one_step_prediction,
         safety_floor,
     )
     from models.control.horizon import PAPER_STEPS, build_horizon, capacity_from_data, parse_steps
@@ -41,6 +42,7 @@ if TYPE_CHECKING:
         no_plan,
         solution_from_plan,
     )
+    from models.control.offset import OffsetCorrection, OneStepPrediction
     from models.control.oracle import OracleProblem, OracleSolution, solve_oracle
     from models.control.solvers import DEFAULT_SOLVER, SOLVERS, solve
     from models.control.watchdog import ComfortWatchdog, MpcCycle
@@ -59,6 +61,7 @@ _EXPORTS: dict[str, str] = {
     "Snapshot": "models.control.decision",
     "band_excursion": "models.control.decision",
     "decide": "models.control.decision",
+    "one_step_prediction": "models.control.decision",
     "safety_floor": "models.control.decision",
     "PAPER_STEPS": "models.control.horizon",
     "build_horizon": "models.control.horizon",
@@ -71,6 +74,8 @@ _EXPORTS: dict[str, str] = {
     "SolveStatus": "models.control.mpc",
     "no_plan": "models.control.mpc",
     "solution_from_plan": "models.control.mpc",
+    "OffsetCorrection": "models.control.offset",
+    "OneStepPrediction": "models.control.offset",
     "OracleProblem": "models.control.oracle",
     "OracleSolution": "models.control.oracle",
     "solve_oracle": "models.control.oracle",

@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 
 from models.control.comfort import ComfortBand
 from models.control.mpc import MPCProblem, MPCSettings, MPCSolution, SolveStatus
+from models.control.offset import OffsetCorrection, OneStepPrediction, shift_band
 from models.control.solvers import DEFAULT_SOLVER, solve
 from models.control.watchdog import ComfortWatchdog, MpcCycle
 from models.errors import DataError
@@ -103,6 +104,8 @@ class Snapshot:
     override_reason : the reason of the operator's override in force, or None
     mpc_cycles : the MPC's cycles of the last day (what the comfort watchdog judges)
     watchdog_holding : the watchdog decided the latest cycle that either it or the MPC decided
+    one_step_predictions : the first-step predictions of the recent plans whose first move was
+        applied (what the offset correction measures the model's errors by)
     """
 
     time_s: int
@@ -114,6 +117,7 @@ class Snapshot:
     override_reason: str | None = None
     mpc_cycles: tuple[MpcCycle, ...] = ()
     watchdog_holding: bool = False
+    one_step_predictions: tuple[OneStepPrediction, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -131,12 +135,14 @@ class DecisionSettings:
     comfort : the band the MPC plans against
     watchdog : the comfort watchdog on the occupants' band, or None (off)
     floor_band : the occupants' band of the safety floor (:func:`safety_floor`), or None (off)
+    offset : offset-free planning (:mod:`models.control.offset`), or None (off)
     """
 
     comfort: ComfortBand = field(default_factory=ComfortBand)
     mpc: MPCSettings = field(default_factory=MPCSettings)
     watchdog: ComfortWatchdog | None = None
     floor_band: ComfortBand | None = None
+    offset: OffsetCorrection | None = None
 
 
 @dataclass(frozen=True)
@@ -145,8 +151,9 @@ class Plan:
 
     step_end_s : shape (S,), end of every step, UTC epoch seconds
     u_kwh : shape (S,), heat per 20-minute period in every step, kWh (negative: cooling)
-    room_temperature_c : shape (S,), predicted at the end of every step, C
+    room_temperature_c : shape (S,), predicted at the end of every step, C, with the offset
     lower_c, upper_c : shape (S,), the comfort band there, C
+    offset_k : shape (S,) or (), the offset the plan added to the model's prediction, K
     """
 
     start_s: int
@@ -161,6 +168,15 @@ class Plan:
     solve_time_s: float
     message: str = ""
     supply_mode: str = ""  # "cooling" or "heating": what the duty of u_kwh[0] acts in
+    offset_k: tuple[float, ...] = ()
+
+
+def one_step_prediction(plan: Plan) -> OneStepPrediction | None:
+    """The model's own prediction (offset removed) for the end of the plan's first step."""
+    if not plan.step_end_s or not plan.room_temperature_c:
+        return None
+    offset = plan.offset_k[0] if plan.offset_k else 0.0
+    return OneStepPrediction(plan.step_end_s[0], plan.room_temperature_c[0] - offset)
 
 
 class DecisionKind(StrEnum):
@@ -264,23 +280,35 @@ def decide(
     window = rollout_window(history, forecast, snapshot.time_s, horizon)
     mpc_settings = _with_mode(settings.mpc, "cooling" if snapshot.supply_mode == "cooling"
                               else "heating")
+    offset_note = ""
     try:
         problem = MPCProblem.build(horizon, window, settings.comfort, mpc_settings)
+        offset = np.zeros(horizon.n_steps)
+        if settings.offset is not None:
+            measured = dict(zip(snapshot.history.time_s.tolist(),
+                                snapshot.history.room_temperature_c.tolist(), strict=True))
+            disturbance, samples = settings.offset.disturbance_k(
+                snapshot.time_s, snapshot.one_step_predictions, measured)
+            offset = settings.offset.per_step_k(disturbance, horizon.end_offsets_s)
+            lower, upper = shift_band(problem.lower_c, problem.upper_c, offset)
+            problem = MPCProblem(horizon, window, lower, upper, mpc_settings)
+            offset_note = f", offset {disturbance:+.2f} K of {samples} errors"
     except ValueError as exc:
         return _thermostat(snapshot, thermostat, DecisionKind.PROBLEM, f"problem: {exc}")
     solution = solve_function(problem, model.solver)
     usable = _usable(solution)
     if usable is not None:
         return _thermostat(snapshot, thermostat, DecisionKind.SOLVER, f"solver: {usable}",
-                           _plan(problem, solution))
+                           _plan(problem, solution, offset if settings.offset else None))
     duty = duty_from_heat(float(solution.u_kwh[0]), mpc_settings.mode, mpc_settings.max_heat_kwh)
-    reason = f"mpc: {solution.status.value}"
+    reason = f"mpc: {solution.status.value}{offset_note}"
     kind = DecisionKind.MPC
     if settings.floor_band is not None:
         floored, why = safety_floor(duty, snapshot, settings.floor_band)
         if why is not None:
             kind, duty, reason = DecisionKind.FLOOR, floored, f"floor: {why} ({reason})"
-    return Decision(kind, duty, reason, _plan(problem, solution), degraded)
+    return Decision(kind, duty, reason,
+                    _plan(problem, solution, offset if settings.offset else None), degraded)
 
 
 def band_excursion(room_c: float, time_s: int, supply: SupplyState,
@@ -343,23 +371,28 @@ def _usable(solution: MPCSolution) -> str | None:
     return None
 
 
-def _plan(problem: MPCProblem, solution: MPCSolution) -> Plan | None:
+def _plan(problem: MPCProblem, solution: MPCSolution, offset_k: Array | None = None
+          ) -> Plan | None:
+    """The plan of a solve; with ``offset_k`` (S,) the prediction is the corrected one and the
+    band the occupants' (the problem's bounds are that band moved by the offset)."""
     if not solution.has_plan:
         return None
     start = int(problem.window.start_s[0])
+    offset = np.zeros(problem.n_steps) if offset_k is None else offset_k
     return Plan(
         start_s=start,
         step_end_s=tuple(int(start + o) for o in problem.horizon.end_offsets_s),
         u_kwh=tuple(float(u) for u in solution.u_kwh),
-        room_temperature_c=tuple(float(t) for t in solution.room_temperature_c),
-        lower_c=tuple(float(x) for x in problem.lower_c),
-        upper_c=tuple(float(x) for x in problem.upper_c),
+        room_temperature_c=tuple(float(t) for t in solution.room_temperature_c + offset),
+        lower_c=tuple(float(x) for x in problem.lower_c + offset),
+        upper_c=tuple(float(x) for x in problem.upper_c + offset),
         solver=solution.solver,
         status=solution.status.value,
         cost=float(solution.cost),
         solve_time_s=float(solution.solve_time_s),
         message=solution.message,
         supply_mode=problem.settings.mode,
+        offset_k=() if offset_k is None else tuple(float(x) for x in offset_k),
     )
 
 

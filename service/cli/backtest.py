@@ -85,6 +85,10 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--safety-floor", dest="safety_floor", choices=("on", "off"),
                         default=None, help="the MPC's safety floor (default: the service's "
                         "room default, on)")
+    parser.add_argument("--offset-correction", dest="offset_correction",
+                        choices=("off", "constant", "integrating"), default=None,
+                        help="offset-free planning from the model's recent one-step errors "
+                        "(default: the service's room default, off)")
     for flag, key, default in (("--input-weight", "R", 1.0), ("--slack-weight", "lambda", 100.0),
                                ("--slack-linear-weight", "mu", 1000.0)):
         parser.add_argument(flag, type=float, default=None,
@@ -108,7 +112,8 @@ def run(args: argparse.Namespace) -> int:
     room_fields: dict[str, Any] = {"name": "room", "models": args.model, "steps": args.steps,
                                    "solver": args.solver}
     for key in ("max_heat_kwh", "input_weight", "slack_weight", "slack_linear_weight",
-                "pwm_period_s", "planning_margin_k", "comfort_watchdog_kh"):
+                "pwm_period_s", "planning_margin_k", "comfort_watchdog_kh",
+                "offset_correction"):
         if getattr(args, key) is not None:
             room_fields[key] = getattr(args, key)
     if args.safety_floor is not None:
