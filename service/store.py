@@ -28,9 +28,9 @@ import time
 from collections import deque
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, get_origin, get_type_hints
 
 from models.control.decision import FALLBACK_KINDS, DecisionKind, Plan
 from models.signals import SENSOR_NAMES
@@ -162,25 +162,42 @@ def _plan_json(plan: Plan) -> str:
     return json.dumps(asdict(plan), allow_nan=False)
 
 
+def _json_kind(annotation: object) -> type | tuple[type, ...]:
+    """What JSON gives for a field of this annotation: a tuple (an array), str, or a number."""
+    if get_origin(annotation) is tuple:
+        return tuple
+    return str if annotation is str else (int, float)
+
+
+#: each field of a plan and the JSON kind of its value, resolved once
+_PLAN_FIELD_KINDS: dict[str, type | tuple[type, ...]] = {
+    name: _json_kind(annotation) for name, annotation in get_type_hints(Plan).items()}
+
+
 def _plan_from_json(text: str) -> Plan:
     """A plan the store kept (:func:`_plan_json`); one recorded before a field existed gets
     that field's default (``supply_mode`` before it was recorded: ``""``), and a field that a
     later version recorded is left out. ValueError or TypeError where it is not such a plan."""
-    known = {f.name: f.type for f in fields(Plan)}
+    document = json.loads(text)
+    if not isinstance(document, dict):
+        raise ValueError(f"a plan is a JSON object, got {type(document).__name__}")
     values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v
-                              for k, v in json.loads(text).items() if k in known}
+                              for k, v in document.items() if k in _PLAN_FIELD_KINDS}
     for key, value in values.items():
-        kind = known[key]
-        if kind.startswith("tuple"):
-            ok = isinstance(value, tuple) and all(
-                isinstance(x, int | float) and not isinstance(x, bool) for x in value)
-        elif kind == "str":
+        kind = _PLAN_FIELD_KINDS[key]
+        if kind is tuple:
+            ok = isinstance(value, tuple) and all(_is_number(x) for x in value)
+        elif kind is str:
             ok = isinstance(value, str)
-        else:  # int or float
-            ok = isinstance(value, int | float) and not isinstance(value, bool)
+        else:
+            ok = _is_number(value)
         if not ok:
-            raise ValueError(f"plan field {key!r}: {str(value)[:40]!r} is not a {kind}")
+            raise ValueError(f"plan field {key!r}: {str(value)[:40]!r} is not of its kind")
     return Plan(**values)
+
+
+def _is_number(x: object) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool)
 
 
 def _decision(r: Sequence[Any]) -> DecisionRecord:
@@ -190,7 +207,7 @@ def _decision(r: Sequence[Any]) -> DecisionRecord:
     if r[10] is not None:
         try:
             plan = _plan_from_json(r[10])
-        except (ValueError, TypeError, AttributeError) as exc:
+        except (ValueError, TypeError) as exc:
             log.warning("store: the plan of room %s at %s is unreadable, left out: %s",
                         r[0], r[1], str(exc)[:200])
     return DecisionRecord(r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], plan)

@@ -117,7 +117,10 @@ class TimeBase:
                 self.anchor]
 
     def now_s(self) -> float:
-        return self.start_s + self.speed * (time.time() - self.anchor_wall_s)
+        return self.sim_s_at(time.time())
+
+    def sim_s_at(self, wall_s: float) -> float:
+        return self.start_s + self.speed * (wall_s - self.anchor_wall_s)
 
     def wall_s_for(self, sim_s: float) -> float:
         return self.anchor_wall_s + (sim_s - self.start_s) / self.speed
@@ -142,9 +145,8 @@ class PauseWatch:
     def tick(self) -> None:
         now = time.time()
         if now - self._last_wall_s > self.limit_s:
-            self.windows_s.append((self.clock.start_s + self.clock.speed * (
-                self._last_wall_s - self.clock.anchor_wall_s), self.clock.start_s
-                + self.clock.speed * (now - self.clock.anchor_wall_s)))
+            self.windows_s.append((self.clock.sim_s_at(self._last_wall_s),
+                                   self.clock.sim_s_at(now)))
             print(f"machine paused for {now - self._last_wall_s:.1f} s of wall time", flush=True)
         self._last_wall_s = now
 

@@ -126,7 +126,7 @@ def test_a_room_warmer_than_the_model_says_is_cooled_more(hz: Horizon) -> None:
     off, on = plans["off"].plan, plans["constant"].plan
     assert off is not None and on is not None
     assert off.offset_k == () and on.offset_k == pytest.approx((0.4,) * hz.n_steps)
-    assert on.upper_c == pytest.approx(off.upper_c)  # the band shown is the occupants'
+    assert on.upper_c == pytest.approx(off.upper_c)  # the band shown is the one planned against
     assert sum(on.u_kwh) < sum(off.u_kwh) - 1e-6  # more cooling (negative heat)
     assert plans["constant"].duty >= plans["off"].duty
     assert "offset +0.40 K of 9 errors" in plans["constant"].reason

@@ -281,9 +281,9 @@ def decide(
     mpc_settings = _with_mode(settings.mpc, "cooling" if snapshot.supply_mode == "cooling"
                               else "heating")
     offset_note = ""
+    offset: Array | None = None
     try:
         problem = MPCProblem.build(horizon, window, settings.comfort, mpc_settings)
-        offset = np.zeros(horizon.n_steps)
         if settings.offset is not None:
             measured = dict(zip(snapshot.history.time_s.tolist(),
                                 snapshot.history.room_temperature_c.tolist(), strict=True))
@@ -299,7 +299,7 @@ def decide(
     usable = _usable(solution)
     if usable is not None:
         return _thermostat(snapshot, thermostat, DecisionKind.SOLVER, f"solver: {usable}",
-                           _plan(problem, solution, offset if settings.offset else None))
+                           _plan(problem, solution, offset))
     duty = duty_from_heat(float(solution.u_kwh[0]), mpc_settings.mode, mpc_settings.max_heat_kwh)
     reason = f"mpc: {solution.status.value}{offset_note}"
     kind = DecisionKind.MPC
@@ -307,8 +307,7 @@ def decide(
         floored, why = safety_floor(duty, snapshot, settings.floor_band)
         if why is not None:
             kind, duty, reason = DecisionKind.FLOOR, floored, f"floor: {why} ({reason})"
-    return Decision(kind, duty, reason,
-                    _plan(problem, solution, offset if settings.offset else None), degraded)
+    return Decision(kind, duty, reason, _plan(problem, solution, offset), degraded)
 
 
 def band_excursion(room_c: float, time_s: int, supply: SupplyState,
@@ -374,18 +373,22 @@ def _usable(solution: MPCSolution) -> str | None:
 def _plan(problem: MPCProblem, solution: MPCSolution, offset_k: Array | None = None
           ) -> Plan | None:
     """The plan of a solve; with ``offset_k`` (S,) the prediction is the corrected one and the
-    band the occupants' (the problem's bounds are that band moved by the offset)."""
+    band the one planned against (the problem's bounds are that band moved by the offset)."""
     if not solution.has_plan:
         return None
     start = int(problem.window.start_s[0])
-    offset = np.zeros(problem.n_steps) if offset_k is None else offset_k
+    temperature_c, lower_c, upper_c = (
+        solution.room_temperature_c, problem.lower_c, problem.upper_c)
+    if offset_k is not None:
+        temperature_c, lower_c, upper_c = (
+            temperature_c + offset_k, lower_c + offset_k, upper_c + offset_k)
     return Plan(
         start_s=start,
         step_end_s=tuple(int(start + o) for o in problem.horizon.end_offsets_s),
         u_kwh=tuple(float(u) for u in solution.u_kwh),
-        room_temperature_c=tuple(float(t) for t in solution.room_temperature_c + offset),
-        lower_c=tuple(float(x) for x in problem.lower_c + offset),
-        upper_c=tuple(float(x) for x in problem.upper_c + offset),
+        room_temperature_c=tuple(float(t) for t in temperature_c),
+        lower_c=tuple(float(x) for x in lower_c),
+        upper_c=tuple(float(x) for x in upper_c),
         solver=solution.solver,
         status=solution.status.value,
         cost=float(solution.cost),
