@@ -5,7 +5,8 @@ row, decides on the snapshot (:func:`models.control.decision.decide`), publishes
 records the cycle in the store. :meth:`RoomController.run_minute` (every minute) steps the
 thermostat while it is in charge (fallback or override: mode ``thermostat``, 60 s period) and,
 while the MPC is, hands the room to it as soon as a required signal goes stale or the safety
-floor applies between cycles.
+floor applies between cycles (outside the band on the supply's side, or on the other side with
+the MPC's pulse open).
 
 Guarantees: every published duty is finite and in [0, 1]; the decision runs on a thread of its
 own under a hard time limit, and a solve that raises or overruns leaves the thermostat in charge
@@ -51,7 +52,7 @@ from models.control.offset import OneStepPrediction
 from models.control.watchdog import WINDOW_S, MpcCycle
 from models.room.changeover import Changeover, calendar_mode
 from models.room.thermostat import Thermostat
-from models.room.valve import duty_from_heat
+from models.room.valve import duty_from_heat, pwm_open_fraction
 from models.signals import SENSOR_NAMES
 from models.timebase import BASE_PERIOD_S, format_utc
 from service.config import RoomSettings
@@ -469,16 +470,26 @@ class RoomController:
 
     def _floor_between_cycles(self, t_s: int, now_s: float) -> str | None:
         """The safety floor between two cycles: why the thermostat takes the room until the
-        next cycle (the fresh room temperature outside the band on the side the supply acts
-        on), or None."""
+        next cycle, or None. It does when the fresh room temperature is outside the band on
+        the side the supply acts on (the thermostat opens the valve), or on the other side
+        while the MPC's command in force opens the valve in the coming minute (the thermostat
+        closes it: its closing threshold lies inside the band)."""
         band = self.decision_settings.floor_band
         if band is None:
             return None
         room_c = self.inputs.fresh_value("room_temperature", now_s)
-        edge, _ = band_excursion(room_c, t_s, self.supply_mode(now_s), band)
-        if edge is None:
+        supply = self.supply_mode(now_s)
+        acting_edge, other_edge = band_excursion(room_c, t_s, supply, band)
+        if acting_edge is not None:
+            return (f"floor: {room_c:.2f} C {acting_edge}; the thermostat keeps the room until "
+                    f"the next cycle")
+        command = self.last_command
+        if other_edge is None or command is None or command.mode != "mpc":
             return None
-        return f"floor: {room_c:.2f} C {edge}; the thermostat keeps the room until the next cycle"
+        if pwm_open_fraction(command.duty, command.period_s, t_s, t_s + 60) <= 0.0:
+            return None
+        return (f"floor: {room_c:.2f} C {other_edge} in {supply} with the valve open; the "
+                f"thermostat closes it until the next cycle")
 
     def _thermostat_duty(self, t_s: int, room_c: float, supply: SupplyState) -> float:
         if supply == "off":

@@ -181,6 +181,63 @@ def test_between_cycles_the_floor_hands_the_room_to_the_thermostat(
     runtime.store.close()
 
 
+def _half_heat(problem: MPCProblem, solver: str) -> MPCSolution:
+    """A model that heats at half the capacity whatever the room: a 20-minute pulse open for
+    its first 10 minutes."""
+    u = np.full(problem.n_steps, 0.5 * problem.settings.max_heat_kwh)
+    return solution_from_plan(problem, solver, SolveStatus.OPTIMAL, u, 0.001)
+
+
+def test_between_cycles_the_floor_closes_an_open_pulse_above_the_band(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """An MPC heating a room that its pulse takes above the band: while the pulse is open, a
+    reading above the band hands the room to the thermostat, whose closed valve goes out
+    within that minute; after the pulse has ended a reading above the band changes nothing
+    (the valve is closed already), and neither does one inside the band."""
+    from models.control.decision import DecisionKind
+
+    real_decide = decide
+    monkeypatch.setattr(controller_module, "decide", lambda s, m, st, th: real_decide(
+        s, m, st, th, _half_heat))
+    t = NOON_S - 40 * P
+    runtime = _start(_room(tmp_path, safety_floor=True), t)
+    room = runtime.rooms["r"]
+    broker = MemoryPublisher()
+    room.publisher = broker
+    for k in range(30):  # past the warm-up, the room inside the band (22..25 C by day)
+        _cycle(runtime, t + k * P, room_c=23.0)
+    t0 = t + 29 * P
+    assert room.kind is DecisionKind.MPC and broker.commands[-1]["duty"] == 0.5
+    sent = len(broker.commands)
+
+    def reading(minute: int, room_c: float, t_start: int) -> None:
+        now = t_start + 60 * minute
+        values = {"room_temperature": room_c, "neighbor_temperature": 22.0,
+                  "ambient_temperature": 0.0, "solar_irradiance": 0.0}
+        for name in REQUIRED_SENSORS:
+            assert room.inputs.accept_sensor(name, values[name], now - 5, now) is None
+        room.run_minute(now, now)
+
+    reading(1, 24.9, t0)  # inside the band: the MPC's pulse stands
+    assert len(broker.commands) == sent and room.mode == "mpc"
+    reading(2, 25.2, t0)  # above it with the pulse open (until minute 10): closed
+    closing = broker.commands[-1]
+    assert (closing["mode"], closing["duty"], closing["period_s"]) == ("thermostat", 0.0, 60)
+    assert room.kind is DecisionKind.FLOOR
+    assert room.reason.startswith("floor: 25.20 C above 25.0 C in heating with the valve open")
+    assert runtime.metrics.floors.labels("r")._value.get() == 1
+    reading(3, 25.3, t0)  # the thermostat keeps it closed
+    assert broker.commands[-1]["duty"] == 0.0 and room.mode == "thermostat"
+
+    d = _cycle(runtime, t0 + P, room_c=24.0)  # back inside the band: the MPC's pulse again
+    assert d.kind is DecisionKind.MPC and d.duty == 0.5 and room.mode == "mpc"
+    sent = len(broker.commands)
+    reading(11, 25.4, t0 + P)  # above the band after the pulse has ended: nothing to close
+    assert len(broker.commands) == sent and room.kind is DecisionKind.MPC
+    assert runtime.metrics.floors.labels("r")._value.get() == 1
+    runtime.store.close()
+
+
 def test_a_failing_mpc_goes_to_the_thermostat_until_its_charge_has_left_the_window(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     real_decide = decide
