@@ -22,6 +22,8 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from models.errors import ArtifactError
+from models.icnn import windows
+from models.icnn.features import BaseGrid
 from models.icnn.network import AffineStack
 from models.icnn.schema import FeatureSchema, levels_mass, mass_feature_names
 
@@ -215,6 +217,17 @@ def fit_arx(features: Array, target_k: Array, step_minutes: int) -> ArxModel:
     if pulls[0] + pulls[1] < MIN_RESTORING:
         pulls[0] += MIN_RESTORING - (pulls[0] + pulls[1])
     return ArxModel(step_minutes=int(step_minutes), coefficients=theta)
+
+
+def fit_on_grid(grid: BaseGrid, step_minutes: int, train_mask: NDArray[np.bool_]
+                ) -> tuple[ArxModel, int]:
+    """The model fitted to every one-step window of ``grid`` lying inside ``train_mask``
+    (base-grid booleans, shape (n,)), and the number of those windows. Numpy and Clarabel
+    only (no torch). ValueError when there are too few."""
+    samples = windows.rollout_samples(grid, step_minutes, levels_mass(step_minutes), 1)
+    rows = windows.samples_inside(samples, np.asarray(train_mask, dtype=bool))
+    x1, t1 = samples.first_step()
+    return fit_arx(x1[rows], t1[rows], step_minutes), int(rows.size)
 
 
 def from_terms(step_minutes: int, terms: Mapping[str, float]) -> ArxModel:

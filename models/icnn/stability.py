@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from models.icnn import features as ft
 from models.icnn.model import StepModel
-from models.icnn.multistep import RolloutSamples, simulate
+from models.icnn.windows import RolloutSamples, simulate
 
 Array = NDArray[np.float64]
 
