@@ -148,6 +148,62 @@ class ChangeoverSettings(_Section):
                 parse_month_day("cooling_season_end", self.cooling_season_end))
 
 
+CommissionedForm = Literal["armax", "picnn-mass"]
+COMMISSIONED_FORMS: tuple[CommissionedForm, ...] = ("armax", "picnn-mass")
+
+
+class CommissioningSettings(_Section):
+    """How a room without a hand-placed model commissions itself (``service.lifecycle``).
+
+    ``enabled``: None commissions a room whose ``models`` is empty (the default), True or
+    False decide for the room; a room with ``models`` runs them as placed and is not
+    commissioned. Days and hours are of the site's clock.
+    """
+
+    enabled: bool | None = None
+    #: the valve follows the excitation while no model acts (false: the plain thermostat
+    #: records)
+    excitation: bool = True
+    #: ... where the room is this far inside the band, K
+    excitation_margin_k: float = Field(0.5, ge=0, le=3)
+    #: the excitation's seed (None: drawn from the room's name, recorded in the audit)
+    excitation_seed: int | None = Field(None, ge=0, le=2**32 - 1)
+    min_days: float = Field(7.0, gt=0, le=365)
+    holdout_days: float = Field(2.0, gt=0, le=60)
+    #: at least 12 h: the shadow is scored by 6-hour rollouts that start inside it
+    shadow_hours: float = Field(24.0, ge=12, le=24 * 30)
+    retrain_days: float = Field(7.0, gt=0, le=365)
+    #: after a rejected or failed training job, the next one waits this long, h
+    retry_hours: float = Field(24.0, gt=0, le=24 * 30)
+    forms: list[CommissionedForm] = Field(
+        default_factory=lambda: list(COMMISSIONED_FORMS), min_length=1, max_length=2)
+    #: at most this share of the shadow's cycles may end without a usable plan
+    shadow_max_failure_share: float = Field(0.1, ge=0, le=1)
+    #: a version plans with the panels' capacity its training job measured in the site's data
+    #: (the most heat of one 20-minute period, per supply mode) instead of ``max_heat_kwh``
+    estimate_capacity: bool = True
+
+    @model_validator(mode="after")
+    def _holdout_inside(self) -> CommissioningSettings:
+        if self.holdout_days >= self.min_days:
+            raise ValueError(f"commissioning: holdout_days ({self.holdout_days:g}) must be less "
+                             f"than min_days ({self.min_days:g})")
+        return self
+
+
+class TrainingSettings(_Section):
+    """The site's training jobs (``icnn-mpc commission`` in a process of its own, one at a
+    time): where versions live and what a job may use."""
+
+    #: the versions' folder (None: ``models`` beside the store)
+    registry: Path | None = None
+    nice: int = Field(10, ge=0, le=19)
+    cpu_seconds: int = Field(3600, ge=10, le=86400)
+    memory_mib: int = Field(4096, ge=256, le=1 << 20)
+    #: a job running longer than this is stopped and counts as failed, wall s
+    timeout_s: float = Field(7200.0, gt=0, le=86400)
+
+
 class RoomSettings(_Section):
     """One controlled room."""
 
@@ -186,6 +242,15 @@ class RoomSettings(_Section):
     comfort: ComfortSettings = ComfortSettings()
     thermostat: ThermostatSettings = ThermostatSettings()
     changeover: ChangeoverSettings = ChangeoverSettings()
+    commissioning: CommissioningSettings = CommissioningSettings()
+
+    @property
+    def commissioned(self) -> bool:
+        """The room commissions itself (``service.lifecycle``) rather than running ``models``."""
+        if self.models:
+            return False
+        enabled = self.commissioning.enabled
+        return True if enabled is None else enabled
 
     @model_validator(mode="after")
     def _consistent(self) -> RoomSettings:
@@ -256,11 +321,18 @@ class Settings(BaseSettings):
     mqtt: MqttSettings = MqttSettings()
     api: ApiSettings = ApiSettings()
     store: StoreSettings = StoreSettings()
+    training: TrainingSettings = TrainingSettings()
     rooms: list[RoomSettings] = Field(default_factory=list, max_length=10000)
     api_token: SecretStr | None = None
     api_token_file: Path | None = None
     mqtt_password: SecretStr | None = None
     mqtt_password_file: Path | None = None
+
+    @property
+    def registry_path(self) -> Path:
+        """Where the model versions live: ``training.registry``, else ``models`` beside the
+        store."""
+        return self.training.registry or self.store.path.parent / "models"
 
     @classmethod
     def settings_customise_sources(

@@ -30,7 +30,7 @@ from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass, replace
 from datetime import datetime
-from typing import Literal, Protocol, TypeVar
+from typing import Any, Literal, Protocol, TypeVar
 from zoneinfo import ZoneInfo
 
 import numpy as np
@@ -50,17 +50,22 @@ from models.control.decision import (
 )
 from models.control.offset import OneStepPrediction
 from models.control.watchdog import WINDOW_S, MpcCycle
+from models.errors import ConfigError
 from models.room.changeover import Changeover, calendar_mode
 from models.room.thermostat import Thermostat
 from models.room.valve import duty_from_heat, pwm_open_fraction
 from models.signals import SENSOR_NAMES
 from models.timebase import BASE_PERIOD_S, format_utc
+from service.commissioning import HISTORY_PERIODS as COMMISSIONED_HISTORY_PERIODS
+from service.commissioning import RoomCommissioning
 from service.config import RoomSettings
 from service.inputs import REQUIRED_SENSORS, RoomInputs
+from service.lifecycle import PHASES
 from service.metrics import Metrics
 from service.status import (
     CommandPublic,
     EnergyToday,
+    LifecyclePublic,
     OverridePublic,
     RoomStatus,
     SignalPublic,
@@ -150,8 +155,11 @@ class RoomController:
         speed: float = 1.0,
         availability_topic: str = "",
         wall_time: Callable[[], float] = time.perf_counter,
+        commissioning: RoomCommissioning | None = None,
     ) -> None:
         self.name = settings.name
+        #: the room's lifecycle where it commissions itself (None: ``model`` as placed)
+        self.commissioning = commissioning
         self.settings = settings
         self.topics = settings.topics(site)
         self.timezone = ZoneInfo(timezone)
@@ -210,18 +218,25 @@ class RoomController:
         self._restored_until_s = -math.inf
         #: the latest valve command of this room seen on the broker and taken (observe_command)
         self._seen_command: ValveCommandPayload | None = None
+        #: the excitation is in charge of the valve (commissioning, inside the band)
+        self._exciting = False
 
     @property
     def history_periods(self) -> int:
         """Grid rows kept: a day and an hour, or more where the model's features reach further
         back (the "mass" form's 36 hours)."""
         need = 0 if self.model is None else self.model.horizon.history_periods + 2
+        if self.commissioning is not None:
+            need = max(need, COMMISSIONED_HISTORY_PERIODS)
         return max(HISTORY_PERIODS, need)
 
     # -- start-up ------------------------------------------------------------------------------
     def restore(self, now_s: float) -> None:
-        """History, override, last decision and sequence numbers from the store."""
+        """History, override, last decision, sequence numbers and lifecycle from the store."""
         with self._lock:
+            if self.commissioning is not None:
+                self.commissioning.restore(now_s)
+                self.model = self.commissioning.acting_model()
             since = int(now_s) - self.history_periods * BASE_PERIOD_S
             last = None
             try:
@@ -333,6 +348,11 @@ class RoomController:
                 del self._one_step[old]
             self._expire_override(now_s)
             self._feed_changeover(now_s)
+            shadow_model = None
+            if self.commissioning is not None:
+                self.commissioning.sync(now_s)
+                self.model = self.commissioning.acting_model()
+                shadow_model = self.commissioning.shadow_model()
             problems = tuple(self.inputs.problems(now_s))
             snapshot = Snapshot(
                 time_s=t0_s, history=self.history(t0_s),
@@ -345,11 +365,17 @@ class RoomController:
                 one_step_predictions=tuple(self._one_step.values()))
             thermostat = copy.copy(self.thermostat)
         decision, thermostat_after, solve_ms = self._decide(snapshot, thermostat, solve_limit_s)
+        shadow = None if shadow_model is None else self._shadow(snapshot, shadow_model,
+                                                                 solve_limit_s)
         with self._lock:
             if thermostat_after is not None:
                 self.thermostat = thermostat_after
             else:  # hung or failed: the shell's own thermostat decides
                 decision = self._thermostat_decision(snapshot, decision.kind, decision.reason)
+            self._exciting = False
+            if self.commissioning is not None and decision.kind is DecisionKind.NO_MODEL:
+                decision = self._commissioning_decision(snapshot, decision, shadow)
+            was_watchdog = self.kind is DecisionKind.COMFORT_WATCHDOG
             self.kind, self.mode, self.reason = decision.kind, decision.mode, decision.reason
             self.degraded = decision.degraded
             if decision.plan is not None:
@@ -357,7 +383,8 @@ class RoomController:
             self._remember_watchdog(t0_s, decision.kind, decision.duty, decision.plan)
             self._remember_prediction(decision.kind, decision.plan)
             self.last_solve_ms = solve_ms
-            period = self.settings.pwm_period_s if decision.mode == "mpc" else THERMOSTAT_PERIOD_S
+            period = (self.settings.pwm_period_s if decision.mode == "mpc" or self._exciting
+                      else THERMOSTAT_PERIOD_S)
             command = self._publish(decision.duty, decision.mode, period, now_s)
             self.metrics.cycles.labels(self.name).inc()
             if decision.kind.is_fallback:
@@ -375,8 +402,90 @@ class RoomController:
                 self.store_error = None
             except StoreError as exc:
                 self._store_failed("record_cycle", exc)
+            if self.commissioning is not None:
+                tripped = decision.kind is DecisionKind.COMFORT_WATCHDOG and not was_watchdog
+                self.commissioning.after_cycle(t0_s, now_s, None if shadow is None else
+                                               shadow.plan is not None and
+                                               shadow.kind in (DecisionKind.MPC,
+                                                               DecisionKind.FLOOR), tripped)
+                self.model = self.commissioning.acting_model()
+                self._phase_metric()
             self._publish_status(now_s)
         return decision
+
+    def _cycle_settings(self, supply: str, version: str | None = None) -> DecisionSettings:
+        """The decision settings of a cycle in ``supply``: the room's, with the capacity the
+        version acting (or ``version``) estimated from the site's data where commissioning has
+        one."""
+        settings = self.decision_settings
+        capacity = self.max_heat_kwh(supply, version)
+        if capacity != settings.mpc.max_heat_kwh:
+            settings = replace(settings, mpc=replace(settings.mpc, max_heat_kwh=capacity))
+        return settings
+
+    def max_heat_kwh(self, supply: str, version: str | None = None) -> float:
+        """The panels' capacity in ``supply`` the MPC plans with, kWh per 20 minutes: the
+        room's setting, or the estimate of the acting version (or ``version``) where
+        commissioning has one."""
+        c = self.commissioning
+        if c is None:
+            return self.settings.max_heat_kwh
+        estimate = c.capacity_kwh(version or c.state.live, supply)
+        return self.settings.max_heat_kwh if estimate is None else estimate
+
+    def _shadow(self, snapshot: Snapshot, model: RoomModel, solve_limit_s: float
+                ) -> Decision:
+        """The candidate's decision on the cycle's snapshot, without acting (its own copy of
+        the thermostat; no override, watchdog or floor judges it)."""
+        quiet = replace(snapshot, override_reason=None, mpc_cycles=(), watchdog_holding=False,
+                        one_step_predictions=())
+        base = self._cycle_settings(snapshot.supply_mode, None if self.commissioning is None
+                                    else self.commissioning.state.candidate)
+        limit = min(solve_limit_s, base.mpc.time_limit_s)
+        settings = replace(base, watchdog=None, floor_band=None, offset=None,
+                           mpc=replace(base.mpc, time_limit_s=limit))
+        thermostat = copy.copy(self.thermostat)
+        future = _on_thread(f"shadow-{self.name}", lambda: decide(quiet, model, settings,
+                                                                  thermostat))
+        try:
+            return future.result(timeout=limit + SOLVE_GRACE_S)
+        except FutureTimeout:
+            return Decision(DecisionKind.TIMEOUT, 0.0, "shadow: no decision in time")
+        except Exception as exc:
+            log.exception("room %s: the shadow decision raised", self.name)
+            return Decision(DecisionKind.ERROR, 0.0, f"shadow: {type(exc).__name__}")
+
+    def _commissioning_decision(self, snapshot: Snapshot, thermostat_decision: Decision,
+                                shadow: Decision | None) -> Decision:
+        """A commissioning cycle: the excitation's level where the room is inside the band
+        with its margin, else the thermostat's duty; with a candidate in shadow, its plan and
+        how it solved go with the cycle."""
+        assert self.commissioning is not None
+        excitation = self.commissioning.excitation
+        kind = DecisionKind.COMMISSIONING if shadow is None else DecisionKind.SHADOW
+        room_c = snapshot.room_temperature_c
+        self._exciting = excitation is not None and excitation.inside(
+            room_c, snapshot.time_s, self.band)
+        if self._exciting:
+            assert excitation is not None
+            level = excitation.level(snapshot.time_s)
+            duty, why = level, (f"excitation level {level:.2f} ({room_c:.2f} C, at least "
+                                f"{excitation.margin_k:g} K inside the band)")
+        elif excitation is None:
+            duty, why = thermostat_decision.duty, "the thermostat records (excitation off)"
+        elif math.isfinite(room_c):
+            duty, why = thermostat_decision.duty, (
+                f"the thermostat keeps the band ({room_c:.2f} C, within "
+                f"{excitation.margin_k:g} K of its edge or outside)")
+        else:
+            duty, why = thermostat_decision.duty, "the thermostat (no fresh room temperature)"
+        head = self.commissioning.state.reason.split(";")[0]
+        plan = None
+        if shadow is not None:
+            candidate = self.commissioning.state.candidate
+            why += f"; {candidate} in shadow: {shadow.reason}"
+            plan = shadow.plan
+        return Decision(kind, duty, f"{head}; {why}"[:400], plan)
 
     def _decide(self, snapshot: Snapshot, thermostat: Thermostat, solve_limit_s: float = math.inf
                 ) -> tuple[Decision, Thermostat | None, float | None]:
@@ -388,7 +497,8 @@ class RoomController:
                              "solves still running"), None, None)
         started = self._wall()
         model = self.model
-        settings = self.decision_settings  # its MPC time limit: the room's solve_time_limit_s
+        # its MPC time limit: the room's solve_time_limit_s
+        settings = self._cycle_settings(snapshot.supply_mode)
         if solve_limit_s < settings.mpc.time_limit_s:
             settings = replace(settings, mpc=replace(settings.mpc, time_limit_s=solve_limit_s))
         future = _on_thread(f"decide-{self.name}", lambda: (
@@ -423,7 +533,7 @@ class RoomController:
         if kind in (DecisionKind.MPC, DecisionKind.FLOOR) and supply is not None:
             if kind is DecisionKind.FLOOR and plan is not None and plan.u_kwh:
                 # judged on the MPC's own first move: the floor covering for it does not clear it
-                duty = duty_from_heat(float(plan.u_kwh[0]), supply, self.settings.max_heat_kwh)
+                duty = duty_from_heat(float(plan.u_kwh[0]), supply, self.max_heat_kwh(supply))
             self._mpc_cycles[time_s] = MpcCycle(time_s, duty, supply)
             self._watchdog_holding = False
         elif kind is DecisionKind.COMFORT_WATCHDOG:
@@ -442,6 +552,46 @@ class RoomController:
         duty = self._thermostat_duty(snapshot.time_s, snapshot.room_temperature_c,
                                      snapshot.supply_mode)
         return Decision(kind, duty, reason)
+
+    # -- training jobs (service.trainer) ---------------------------------------------------
+    def training_due(self, now_s: float) -> bool:
+        """A commissioned room whose next training job should start now, with enough data."""
+        with self._lock:
+            c = self.commissioning
+            return (c is not None and c.training_due(now_s)
+                    and c.data_days(now_s) >= c.settings.min_days)
+
+    def live_version(self) -> str | None:
+        with self._lock:
+            return None if self.commissioning is None else self.commissioning.state.live
+
+    def promote(self, version: str, actor: str, now_s: float, force: bool = False) -> None:
+        """An operator makes ``version`` live (:meth:`RoomCommissioning.promote`); ConfigError
+        for a room that does not commission itself, or a version that cannot be."""
+        with self._lock:
+            if self.commissioning is None:
+                raise ConfigError(f"room {self.name} runs the models of its settings")
+            self.commissioning.promote(version, now_s, actor, force)
+            self.model = self.commissioning.acting_model()
+
+    def rollback(self, actor: str, now_s: float) -> None:
+        with self._lock:
+            if self.commissioning is None:
+                raise ConfigError(f"room {self.name} runs the models of its settings")
+            self.commissioning.rollback(now_s, actor)
+            self.model = self.commissioning.acting_model()
+
+    def training_finished(self, result: dict[str, Any] | None, failure: str | None,
+                          now_s: float) -> None:
+        """A training job's result (or why it failed) reaches the room's lifecycle."""
+        with self._lock:
+            if self.commissioning is not None:
+                self.commissioning.job_finished(result, failure, now_s)
+                self.model = self.commissioning.acting_model()
+                outcome = ("failed" if failure is not None else "accepted"
+                           if self.commissioning.state.phase == "shadow" else "rejected")
+                self.metrics.training_jobs.labels(self.name, outcome).inc()
+                self._phase_metric()
 
     # -- every minute --------------------------------------------------------------------------
     def run_minute(self, t_s: int, now_s: float) -> None:
@@ -464,8 +614,17 @@ class RoomController:
                     self.metrics.floors.labels(self.name).inc()
                     log.info("room %s: %s", self.name, floor)
             room_c = self.inputs.fresh_value("room_temperature", now_s)
-            duty = self._thermostat_duty(t_s, room_c, self.supply_mode(now_s))
-            self._publish(duty, "thermostat", THERMOSTAT_PERIOD_S, now_s)
+            supply = self.supply_mode(now_s)
+            duty = self._thermostat_duty(t_s, room_c, supply)
+            period = THERMOSTAT_PERIOD_S
+            excitation = None if self.commissioning is None else self.commissioning.excitation
+            self._exciting = False
+            if (excitation is not None and supply != "off"
+                    and self.kind in (DecisionKind.COMMISSIONING, DecisionKind.SHADOW)):
+                self._exciting = excitation.inside(room_c, t_s, self.band)
+                if self._exciting:
+                    duty, period = excitation.level(t_s), self.settings.pwm_period_s
+            self._publish(duty, "thermostat", period, now_s)
             self._publish_status(now_s)
 
     def _floor_between_cycles(self, t_s: int, now_s: float) -> str | None:
@@ -681,7 +840,26 @@ class RoomController:
                 topics={"base": self.topics.base, "valve_command": self.topics.valve_command,
                         "status": self.topics.controller_status,
                         "availability": self.availability_topic},
+                lifecycle=self._lifecycle_public(),
             )
+
+    def _phase_metric(self) -> None:
+        if self.commissioning is not None:
+            phase_now = self.commissioning.state.phase
+            for phase in PHASES:
+                self.metrics.phase.labels(self.name, phase).set(1 if phase == phase_now else 0)
+
+    def _lifecycle_public(self) -> LifecyclePublic | None:
+        if self.commissioning is None:
+            return None
+        state, excitation = self.commissioning.state, self.commissioning.excitation
+        self._phase_metric()
+        return LifecyclePublic(
+            phase=state.phase, since=sim_datetime(state.since_s), reason=state.reason,
+            live=state.live, candidate=state.candidate, previous=state.previous,
+            training_due=sim_datetime(state.training_due_s),
+            shadow_cycles=state.shadow_cycles,
+            excitation_seed=None if excitation is None else excitation.seed)
 
 
 def local_midnight_s(now_s: float, timezone: ZoneInfo) -> int:

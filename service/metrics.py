@@ -57,6 +57,12 @@ class Metrics:
             buckets=(0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0, 600.0),
             registry=r)
         self.duty = Gauge("icnn_mpc_duty", "Last published duty cycle", ["room"], registry=r)
+        self.phase = Gauge("icnn_mpc_lifecycle_phase", "1 for a commissioned room's phase "
+                           "(commissioning, shadow, mpc), 0 for the others", ["room", "phase"],
+                           registry=r)
+        self.training_jobs = Counter("icnn_mpc_training_jobs", "Training jobs finished, by "
+                                     "outcome (accepted: a candidate shadows)",
+                                     ["room", "outcome"], registry=r)
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

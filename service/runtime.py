@@ -13,19 +13,22 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from models.control.decision import RoomModel
-from models.control.horizon import build_horizon, parse_steps
-from models.errors import ArtifactError, ConfigError
-from models.icnn.artifact import load
+from models.control.horizon import parse_steps
+from models.errors import ConfigError
 from service.clock import SimClock
+from service.commissioning import RoomCommissioning
 from service.config import RoomSettings, Settings
 from service.controller import RoomController
 from service.ingest import Accepted, Rejected, ingest
 from service.metrics import Metrics
+from service.modelfiles import load_models
 from service.mqtt import MqttLink
+from service.registry import Registry
 from service.scheduler import ControlScheduler
 from service.status import Ready
 from service.store import GridRow, Store, StoreError
 from service.topics import Topics
+from service.trainer import TrainingJobs
 
 log = logging.getLogger(__name__)
 
@@ -48,26 +51,8 @@ def load_room_model(room: RoomSettings) -> RoomModel | None:
     """
     if not room.models:
         return None
-    networks = {}
-    for path in room.models:
-        try:
-            loaded = load(path)
-        except (ArtifactError, OSError, ValueError) as exc:
-            raise ConfigError(f"room {room.name}: model {path}: {exc}".splitlines()[0]) from None
-        if not loaded.icnn.rollout_convex:
-            raise ConfigError(f"room {room.name}: model {path} is a {loaded.icnn.name} network, "
-                              "not convex along rollouts; the exact MPC needs one that is (the "
-                              "'mpc', 'leak', 'stable' or 'mass' forms, or the armax baseline)")
-        minutes = loaded.icnn.step_minutes
-        if minutes in networks:
-            raise ConfigError(f"room {room.name}: two models with a {minutes}-minute step")
-        networks[minutes] = loaded.icnn
     steps = None if room.steps is None else parse_steps(room.steps)
-    try:
-        horizon = build_horizon(networks, steps)
-    except ConfigError as exc:
-        raise ConfigError(f"room {room.name}: {exc}") from None
-    return RoomModel(horizon, room.solver)
+    return load_models(room.name, room.models, steps, room.solver)
 
 
 class RateLimitedLog:
@@ -101,6 +86,7 @@ class Runtime:
     metrics: Metrics
     link: MqttLink | None = None
     scheduler: ControlScheduler | None = None
+    training: TrainingJobs | None = None
     started_wall_s: float = field(default_factory=time.time)
     reload_error: str | None = None
     _by_base: dict[str, RoomController] = field(default_factory=dict)
@@ -124,11 +110,17 @@ class Runtime:
         metrics.store_pending.set_function(lambda: store.pending_cycles)
         metrics.store_rejected.set_function(lambda: store.rejected_cycles)
         runtime = cls(settings, clock, store, {}, metrics)
+        registry = Registry(settings.registry_path)
+        if any(room.commissioned for room in settings.rooms):
+            runtime.training = TrainingJobs(settings.training, settings.store.path,
+                                            settings.registry_path)
         for room in settings.rooms:
             controller = RoomController(
                 room, settings.site, settings.timezone, models[room.name], store,
                 runtime, metrics, speed=clock.speed,
-                availability_topic=settings.availability_topic)
+                availability_topic=settings.availability_topic,
+                commissioning=RoomCommissioning(room, store, registry)
+                if room.commissioned else None)
             runtime.rooms[room.name] = controller
             runtime._by_base[controller.topics.base] = controller
         if connect:
@@ -172,6 +164,8 @@ class Runtime:
     def stop(self) -> None:
         if self.scheduler is not None:
             self.scheduler.shutdown()
+        if self.training is not None:
+            self.training.stop()
         if self.link is not None:
             self.link.stop([room.topics for room in self.rooms.values()])
         self.store.close()
@@ -219,6 +213,11 @@ class Runtime:
                 room.run_minute(t_s, now_s)
             except Exception:
                 log.exception("room %s: minute %d failed", room.name, t_s)
+        if self.training is not None:
+            try:
+                self.training.tick(self.rooms, now_s)
+            except Exception:
+                log.exception("the training jobs' minute %d failed", t_s)
 
     def maintenance(self, t_s: int, now_s: float) -> None:
         """Nightly: enforce the retention of the store."""

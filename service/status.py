@@ -75,6 +75,22 @@ class EnergyToday(_Status):
     periods: int = Field(description="20-minute rows with a heat_energy reading")
 
 
+class LifecyclePublic(_Status):
+    """A commissioned room's lifecycle (``service.lifecycle``): the phase, since when and why,
+    the live and the candidate versions, when the next training job is due, and the
+    excitation's seed (None: off)."""
+
+    phase: str
+    since: datetime
+    reason: str
+    live: str | None
+    candidate: str | None
+    previous: str | None
+    training_due: datetime | None
+    shadow_cycles: int
+    excitation_seed: int | None
+
+
 class RoomStatus(_Status):
     """One room now: who is in charge (``mode``, ``kind``) and why (``reason``), the supply,
     the override, every input signal by name (and ``forecast``), the latest plan
@@ -99,6 +115,8 @@ class RoomStatus(_Status):
     energy_today: EnergyToday
     store_error: str | None
     topics: dict[str, str]
+    lifecycle: LifecyclePublic | None = Field(
+        None, description="null for a room that runs hand-placed models, or plain thermostat")
 
 
 class Ready(_Status):

@@ -403,6 +403,12 @@ class Store:
             " ORDER BY time_s", (room, int(since_s), int(until_s)))
         return [GridRow(int(r[0]), *(_nan(v) for v in r[1:])) for r in rows]
 
+    def count_readings(self, room: str, until_s: int) -> int:
+        """Grid rows of ``room`` up to ``until_s`` that hold a room temperature."""
+        rows = self._query("SELECT COUNT(*) FROM readings WHERE room = ? AND time_s <= ? AND "
+                           "room_temperature IS NOT NULL", (room, int(until_s)))
+        return int(rows[0][0])
+
     def decisions(self, room: str, since_s: int, until_s: int,
                   limit: int = 10000) -> list[DecisionRecord]:
         rows = self._query(
@@ -489,7 +495,8 @@ class Store:
         return {r[0]: Override(*r) for r in rows}
 
     def audit(self, room: str | None = None, limit: int = 100) -> list[AuditEvent]:
-        """The latest ``limit`` override events, of ``room`` or of every room, newest first."""
+        """The latest ``limit`` audited events (overrides, lifecycle changes), of ``room`` or
+        of every room, newest first."""
         sql = "SELECT time_s, room, event, reason, until_s, actor FROM audit"
         args: list[Any] = []
         if room is not None:
@@ -497,6 +504,34 @@ class Store:
             args.append(room)
         rows = self._query(sql + " ORDER BY id DESC LIMIT ?", [*args, int(limit)])
         return [AuditEvent(*r) for r in rows]
+
+    # -- the room's lifecycle (service.lifecycle) ----------------------------------------------
+    def lifecycle(self, room: str) -> dict[str, Any] | None:
+        """The room's stored lifecycle document, or None (none stored, or unreadable: logged)."""
+        rows = self._query("SELECT value FROM state WHERE room = ? AND key = 'lifecycle'",
+                           (room,))
+        if not rows:
+            return None
+        try:
+            doc = json.loads(rows[0][0])
+        except (TypeError, ValueError):
+            doc = None
+        if not isinstance(doc, dict):
+            log.error("store: room %s: the stored lifecycle is not a JSON object; left out",
+                      room)
+            return None
+        return doc
+
+    def set_lifecycle(self, room: str, doc: dict[str, Any], now_s: float, event: str | None,
+                      reason: str = "", actor: str = "") -> None:
+        """Store the room's lifecycle document and audit the change as ``event`` (None: a
+        change of counters, not audited), in one transaction."""
+        text = json.dumps(doc, sort_keys=True, allow_nan=False)
+        with self._transaction() as db:
+            db.execute("INSERT OR REPLACE INTO state VALUES (?, 'lifecycle', ?)", (room, text))
+            if event is not None:
+                db.execute("INSERT INTO audit (time_s, room, event, reason, actor) "
+                           "VALUES (?, ?, ?, ?, ?)", (now_s, room, event, reason[:500], actor))
 
     # -- maintenance ---------------------------------------------------------------------------
     def prune(self, before_s: float) -> int:

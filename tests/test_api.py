@@ -54,7 +54,8 @@ def test_health_ready_and_status(api: tuple[TestClient, Runtime]) -> None:
     assert room["topics"]["valve_command"] == "icnn-mpc/t/r1/valve/command"
     runtime.run_cycle(int(T0), T0)
     room = client.get("/status").json()["rooms"]["r1"]
-    assert room["reason"] == "no model loaded" and room["kind"] == "no_model"
+    assert room["kind"] == "commissioning" and room["lifecycle"]["phase"] == "commissioning"
+    assert room["reason"].startswith("commissioning: no model yet")
     assert room["last_command"]["mode"] == "thermostat"
 
 
@@ -135,7 +136,7 @@ def test_history_ranges_are_checked(api: tuple[TestClient, Runtime]) -> None:
     runtime.run_cycle(int(T0), T0)
     h = client.get("/history", params={"room": "r1", "since": "2021-07-01T00:00:00Z",
                                        "until": "2021-07-02T00:00:00Z"}).json()
-    assert [(d["mode"], d["kind"]) for d in h["decisions"]] == [("thermostat", "no_model")]
+    assert [(d["mode"], d["kind"]) for d in h["decisions"]] == [("thermostat", "commissioning")]
     assert h["readings"][0]["ts"] == "2021-07-01T12:00:00Z"
     assert client.get("/history", params={"room": "x"}).status_code == 404
     bad = client.get("/history", params={"room": "r1", "since": "2021-07-03T00:00:00Z",

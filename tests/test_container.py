@@ -337,6 +337,30 @@ def site(engine: Engine, tmp_path_factory: pytest.TempPathFactory) -> Iterator[S
 # -- the image -------------------------------------------------------------------------------
 
 
+#: five simulated days of the default room, the linear form fitted on four and gated on the last
+COMMISSION_PROBE = """
+import sys
+from models.icnn import armax, gate
+from models.room.simdata import SimulationConfig, simulate
+from models.weather.synthetic import synthetic_weather
+from service.commissioning import grid_of
+from service.store import GridRow
+t0 = 1610236800
+table = simulate(synthetic_weather(t0 - 4 * 86400, 10, seed=1),
+                 SimulationConfig(start_s=t0, days=5, seed=1, mode="heating"))
+rows = [GridRow(int(t), *(float(c[i]) for c in table.columns()))
+        for i, t in enumerate(table.time_s)]
+grid = grid_of(rows, "image")
+settings = gate.GateSettings(holdout_days=1)
+model, _ = armax.fit_on_grid(grid, 20, ~settings.holdout_mask(grid))
+report = gate.judge(model, grid, settings)
+print(report.reason)
+sys.exit(0 if report.accepted and "torch" not in sys.modules else 1)
+"""
+
+
+
+
 def test_the_serving_image_is_small_and_has_no_torch(site: Site) -> None:
     size = int(site.docker("image", "inspect", "--format", "{{.Size}}", TEST_IMAGE).stdout)
     _log(f"{TEST_IMAGE}: {size / 1e6:.0f} MB")
@@ -348,6 +372,8 @@ def test_the_serving_image_is_small_and_has_no_torch(site: Site) -> None:
     site.docker("run", "--rm", "--entrypoint", "python3", TEST_IMAGE, "-c",
                 "import sys, service.cli.serve, service.runtime, service.api.app; "
                 "sys.exit('torch' in sys.modules)")
+    # commissioning's training job fits the linear form and gates it in the image, no torch
+    site.docker("run", "--rm", "--entrypoint", "python3", TEST_IMAGE, "-c", COMMISSION_PROBE)
 
 
 def test_no_secret_and_no_index_is_in_the_image_or_its_history(site: Site) -> None:

@@ -298,6 +298,9 @@ def _check_live_page(page: Page, serve: Serve) -> None:
     wait_for(lambda: "warming up" in page.text("[data-room=umar] [data-field=reason]"), 15,
              "the warm-up on the page", every_s=0.2)
     assert page.text("[data-room=umar] [data-field=mode]") == "thermostat"
+    # a room with hand-placed models does not commission itself, and the page says so
+    assert page.text("[data-room=umar] [data-field=lifecycle]") == \
+        "off: the models of the settings"
     age = "[data-room=umar] tr[data-signal=room_temperature] td.age"
     ages = {page.attr(age, "data-age-s")}
     clocks = {page.attr("#clock", "data-now")}

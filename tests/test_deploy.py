@@ -486,7 +486,7 @@ def test_the_health_check_passes_only_on_a_healthy_answer(
 def test_the_example_configuration_has_the_settings_of_the_contract() -> None:
     config = example_config()
     assert set(config) == {"site", "timezone", "period_s", "site_cycle_budget_s", "mqtt", "api",
-                           "store", "rooms"}
+                           "store", "training", "rooms"}
     assert re.fullmatch(r"[a-z0-9-]+", config["site"])
     assert 0 < config["site_cycle_budget_s"] <= 1200
     ZoneInfo(config["timezone"])

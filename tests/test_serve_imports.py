@@ -1,7 +1,8 @@
 """`icnn-mpc serve` never imports torch (nor matplotlib): the serving image has neither.
 
 A fresh interpreter, in which importing torch or matplotlib fails outright, builds what
-``serve`` builds, for a site of two rooms, one with a PICNN pair and one with an ARX model:
+``serve`` builds, for a site of three rooms, one with a PICNN pair, one with an ARX model and
+one that commissions itself (its lifecycle, registry and training jobs):
 the settings from a TOML file, model artifacts loaded and checked, the runtime, the API app,
 one control cycle and the API's answers, then asserts that neither module was imported. The
 artifacts are written here, in this process (which may have torch), from seeded random
@@ -41,6 +42,8 @@ _CHILD = textwrap.dedent(
     from service.api.app import create_app
     from service.cli import build_parser
     from service.cli.serve import run  # noqa: F401  (the sub-command's own module)
+    from service.cli.commission import run as commission  # noqa: F401  (the training job's)
+    from service.cli.models import run as models  # noqa: F401
     from service.clock import SimClock
     from service.config import load_settings
     from service.runtime import Runtime
@@ -49,8 +52,10 @@ _CHILD = textwrap.dedent(
     settings = load_settings(sys.argv[1])
     clock = SimClock(1625140800.0, 1.0, 0.0, wall_time=lambda: 0.0)
     runtime = Runtime.create(settings, clock, connect=False)
-    assert all(room.model is not None for room in runtime.rooms.values()), "a model is missing"
+    assert runtime.rooms["picnn"].model is not None and runtime.rooms["arx"].model is not None
+    assert runtime.rooms["new"].commissioning is not None and runtime.training is not None
     runtime.run_cycle(1625140800, 1625140800.0)
+    runtime.run_minute(1625140860, 1625140860.0)
     app = create_app(runtime)
     with TestClient(app) as client:
         for path in ("/health", "/status", "/metrics"):
@@ -93,6 +98,8 @@ def test_serve_builds_its_site_without_torch(tmp_path: Path) -> None:
         name = "arx"
         models = ["{_armax(tmp_path / 'arx20.json')}"]
         max_heat_kwh = 0.2
+        [[rooms]]
+        name = "new"
         """), encoding="utf-8")
     done = subprocess.run([sys.executable, "-c", _CHILD, str(config)], cwd=REPO,
                           capture_output=True, text=True, timeout=120)

@@ -190,6 +190,11 @@ class DecisionKind(StrEnum):
     SUPPLY_OFF = "supply_off"
     OVERRIDE = "override"
     NO_MODEL = "no_model"
+    #: a commissioning room without a live model: the thermostat keeps the band, the valve
+    #: follows the excitation inside it (service.lifecycle)
+    COMMISSIONING = "commissioning"
+    #: the same while a candidate plans without acting (its plan is the cycle's)
+    SHADOW = "shadow"
     SIGNALS = "signals"
     COMFORT_WATCHDOG = "comfort_watchdog"
     WARMING_UP = "warming_up"

@@ -18,7 +18,16 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
-from service.api.routes import dashboard, docs, health, history, metrics, rooms, status
+from service.api.routes import (
+    dashboard,
+    docs,
+    health,
+    history,
+    metrics,
+    models,
+    rooms,
+    status,
+)
 from service.api.security import AuthLimiter, BodyLimit
 from service.runtime import Runtime
 
@@ -52,7 +61,7 @@ def create_app(runtime: Runtime, *, manage: bool = True) -> FastAPI:
     app.add_middleware(BodyLimit)
     app.add_exception_handler(RequestValidationError, _invalid)
     app.add_exception_handler(Exception, _internal_error)
-    for module in (health, status, rooms, history, metrics, dashboard, docs):
+    for module in (health, status, rooms, models, history, metrics, dashboard, docs):
         app.include_router(module.router)
     return app
 

@@ -16,7 +16,7 @@ from typing import Annotated, Any
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field
 
 from models.control.decision import Plan
-from service.status import OverridePublic, RoomStatus
+from service.status import LifecyclePublic, OverridePublic, RoomStatus
 from service.store import AuditEvent
 
 MIN_TIME = datetime(1970, 1, 1, tzinfo=UTC)
@@ -135,6 +135,30 @@ class HistoryPublic(_Schema):
     until: datetime
     readings: list[HistoryReading]
     decisions: list[HistoryDecision]
+
+
+class ModelVersion(_Schema):
+    """One stored model version of a commissioned room (``service.registry``)."""
+
+    version: str
+    form: str
+    created: datetime
+    accepted: bool = Field(description="the gate accepted it (models.icnn.gate)")
+    reason: str
+    role: str = Field(description="live, candidate, or empty")
+    gate: list[dict[str, Any]] = Field(description="the gate's figures per artifact")
+    data: dict[str, Any] | None
+
+
+class ModelVersions(_Schema):
+    room: str
+    lifecycle: LifecyclePublic | None
+    versions: list[ModelVersion]
+    audit: list[AuditEvent]
+
+
+class PromoteRequest(_Schema):
+    force: bool = Field(False, description="promote a version the gate rejected")
 
 
 class ReloadResult(_Schema):

@@ -44,10 +44,12 @@ from models.weather.forecast import (
     persistence_forecast,
 )
 from service.backtest.gateway import GatewayCounters, MemoryGateway
-from service.config import RoomSettings
+from service.commissioning import RoomCommissioning
+from service.config import RoomSettings, TrainingSettings
 from service.controller import HISTORY_PERIODS, RoomController
 from service.ingest import NotOurs, Rejected, ingest
 from service.metrics import Metrics
+from service.registry import Registry
 from service.simroom.device import WeatherSource
 from service.store import Store
 from service.topics import (
@@ -57,10 +59,12 @@ from service.topics import (
     supply_mode_payload,
     valve_command_payload,
 )
+from service.trainer import TrainingJobs
 
-ControllerKind = Literal["mpc", "thermostat", "thermostat-fixed", "oracle"]
+ControllerKind = Literal["mpc", "thermostat", "thermostat-fixed", "oracle", "commissioned"]
 ForecastKind = Literal["perfect", "noisy", "persistence"]
-CONTROLLERS: tuple[ControllerKind, ...] = ("mpc", "thermostat", "thermostat-fixed", "oracle")
+CONTROLLERS: tuple[ControllerKind, ...] = ("mpc", "thermostat", "thermostat-fixed", "oracle",
+                                           "commissioned")
 FORECASTS: tuple[ForecastKind, ...] = ("perfect", "noisy", "persistence")
 
 #: the "noisy" forecast: errors of the order of a day-ahead weather forecast (temperature error
@@ -83,7 +87,8 @@ ProgressFunction = Callable[[int, int, "BacktestRun"], None]
 class BacktestSpec:
     """What one backtest runs.
 
-    controller : "mpc" (needs a model), "thermostat" (``serve``'s controller without a model),
+    controller : "mpc" (needs a model), "thermostat" (``serve``'s controller without a model,
+        not commissioning),
         "thermostat-fixed" (no controller: the gateway's own thermostat on one setpoint all day,
         :class:`models.room.thermostat.FixedSetpointThermostat`) or "oracle"
     start_s : first simulated instant, UTC epoch seconds, on the 20-minute grid
@@ -91,7 +96,9 @@ class BacktestSpec:
     room : the controller's settings of the room (band, weights, capacity, solver, ages)
     params : the simulated room
     forecast : "perfect", "noisy" (:data:`NOISY_FORECAST`) or "persistence" (temperature held,
-        irradiance of the day before)
+        irradiance of the day before); "commissioned": ``serve``'s controller of a room
+        without a model that commissions itself (``service.lifecycle``), its training jobs run
+        while the simulated clock stands still
     events : switch on ``event_rates`` (which events, how often; :data:`EVENTS`) from the start
     oracle_pwm_period_s : the pulse-width period of the oracle's commands, s (a divisor of 1200)
     seed : seeds the events, the sensor faults and the forecast error
@@ -110,6 +117,9 @@ class BacktestSpec:
     site: str = "backtest"
     event_rates: Disturbances = EVENTS
     oracle_pwm_period_s: int = ORACLE_PWM_PERIOD_S
+    #: "commissioned": where the model versions go (None: beside the store)
+    registry: Path | None = None
+    training: TrainingSettings = field(default_factory=TrainingSettings)
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -437,11 +447,17 @@ def _run(spec: BacktestSpec, weather: WeatherSource, model: RoomModel | None, st
                          spec.start_s, spec.end_s + horizon_s)
     controller: RoomController | None = None
     oracle: _OracleController | None = None
+    jobs: TrainingJobs | None = None
     if spec.controller == "oracle":
         oracle = _OracleController(spec, weather, events, gateway, step_periods)
     elif spec.controller != "thermostat-fixed":
+        commissioning = None
+        if spec.controller == "commissioned":
+            registry = spec.registry or store.path.parent / "models"
+            commissioning = RoomCommissioning(spec.room, store, Registry(registry))
+            jobs = TrainingJobs(spec.training, store.path, registry)
         controller = RoomController(spec.room, spec.site, spec.timezone, model, store, gateway,
-                                    Metrics(), speed=1.0)
+                                    Metrics(), speed=1.0, commissioning=commissioning)
     inputs = _Inputs(controller)
     room = _warm_up(spec, weather, local_thermostat, inputs, store, clock)
     if controller is not None:
@@ -465,6 +481,8 @@ def _run(spec: BacktestSpec, weather: WeatherSource, model: RoomModel | None, st
                 cycles.append(oracle.run_cycle(t, room))
         if controller is not None:
             controller.run_minute(t, t)
+            if jobs is not None and t % BASE_PERIOD_S == 0 and controller.training_due(t):
+                jobs.run_blocking(controller, t)
         fallback = local_thermostat.step(room.state.air_c, t, supply_mode=mode)
         lost = events.connection_lost(t)
         commanded_fraction = None if lost else gateway.open_fraction(t, t + STEP_S)

@@ -32,6 +32,8 @@ COMMANDS: dict[str, str] = {
     "demo": "demo",
     "backtest": "backtest",
     "experiment": "experiment",
+    "commission": "commission",
+    "models": "models",
 }
 
 

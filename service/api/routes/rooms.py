@@ -47,7 +47,8 @@ def _room(runtime: Runtime, room: str) -> RoomController:
 def _state(runtime: Runtime, controller: RoomController) -> OverrideState:
     o = controller.override
     try:
-        audit = runtime.store.audit(controller.name, limit=20)
+        audit = [e for e in runtime.store.audit(controller.name, limit=100)
+                 if e.event.startswith("override")][:20]
     except StoreError:
         audit = []
     return OverrideState(room=controller.name,

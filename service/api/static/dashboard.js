@@ -257,7 +257,8 @@
     };
     const facts = el("dl", { class: "facts" },
       fact("Valve now", "duty"), fact("Supply", "supply"), fact("Next cycle", "next"),
-      fact("Last solve", "solve"), fact("Cooling today", "energy"), fact("Model", "model"));
+      fact("Last solve", "solve"), fact("Cooling today", "energy"), fact("Model", "model"),
+      fact("Commissioning", "lifecycle"));
     v.tempChart = svgEl("svg", { class: "chart temperature", "data-chart": "temperature",
       role: "img", "aria-label": "room temperature and comfort band" });
     v.dutyChart = svgEl("svg", { class: "chart duty", "data-chart": "duty", role: "img",
@@ -343,6 +344,12 @@
       + ` since ${fmtTime(ms(e.since))}, to ${fmtTime(ms(e.until))}` : "not metered yet";
     v.energy.dataset.kwh = String(e.cooling_kwh);
     v.model.textContent = s.model_loaded ? "loaded" : "none: the thermostat decides";
+    const lc = s.lifecycle;
+    v.lifecycle.textContent = lc ? `${lc.phase} since ${fmtFull(ms(lc.since))}`
+      + (lc.live ? `, live ${lc.live}` : "") + (lc.candidate ? `, in shadow ${lc.candidate}` : "")
+      + (lc.training_due ? `, next training ${fmtFull(ms(lc.training_due))}` : "")
+      : "off: the models of the settings";
+    v.lifecycle.dataset.phase = lc ? lc.phase : "";
 
     for (const [sig, x] of Object.entries(s.signals)) {
       let cells = v.signalCells.get(sig);
