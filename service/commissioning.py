@@ -123,8 +123,16 @@ class RoomCommissioning:
 
     # -- state -------------------------------------------------------------------------------
     def restore(self, now_s: float) -> None:
-        """The stored state, or a new commissioning one stored now."""
-        stored = self._stored()
+        """The stored state, or a new commissioning one stored now. Where the store cannot be
+        read, the room commissions in memory and the next cycle reads again (:meth:`sync`),
+        so a passing failure never overwrites a stored live model."""
+        try:
+            stored = self._stored()
+        except StoreError as exc:
+            log.error("room %s: reading the lifecycle failed: %s; commissioning until it can "
+                      "be read", self.room.name, exc)
+            self.state = Lifecycle.start(int(now_s))
+            return
         if stored is None:
             seed = None if self.excitation is None else self.excitation.seed
             self.change(Lifecycle.start(int(now_s)), now_s, "controller",
@@ -135,11 +143,9 @@ class RoomCommissioning:
             self._load_models(now_s)
 
     def _stored(self) -> Lifecycle | None:
-        try:
-            doc = self.store.lifecycle(self.room.name)
-        except StoreError as exc:
-            log.error("room %s: reading the lifecycle failed: %s", self.room.name, exc)
-            return None
+        """The stored state; None where none is stored or it cannot be read as one (logged).
+        Raises StoreError where the store fails."""
+        doc = self.store.lifecycle(self.room.name)
         if doc is None:
             return None
         try:
@@ -150,7 +156,11 @@ class RoomCommissioning:
 
     def sync(self, now_s: float) -> None:
         """Adopt a change made in the store by someone else (an operator's promotion)."""
-        stored = self._stored()
+        try:
+            stored = self._stored()
+        except StoreError as exc:
+            log.error("room %s: reading the lifecycle failed: %s", self.room.name, exc)
+            return
         if stored is not None and stored != self.state:
             log.info("room %s: lifecycle changed in the store: %s", self.room.name,
                      stored.reason)

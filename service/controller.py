@@ -364,9 +364,13 @@ class RoomController:
                 watchdog_holding=self._watchdog_holding,
                 one_step_predictions=tuple(self._one_step.values()))
             thermostat = copy.copy(self.thermostat)
+            # a candidate shadows before the command where no model acts (its plan is the
+            # cycle's), after it where one does (its command does not wait for the shadow)
+            shadow_first = self.model is None
         decision, thermostat_after, solve_ms = self._decide(snapshot, thermostat, solve_limit_s)
-        shadow = None if shadow_model is None else self._shadow(snapshot, shadow_model,
-                                                                 solve_limit_s)
+        shadow = None
+        if shadow_model is not None and shadow_first:
+            shadow = self._shadow(snapshot, shadow_model, solve_limit_s)
         with self._lock:
             if thermostat_after is not None:
                 self.thermostat = thermostat_after
@@ -402,15 +406,18 @@ class RoomController:
                 self.store_error = None
             except StoreError as exc:
                 self._store_failed("record_cycle", exc)
-            if self.commissioning is not None:
+            self._publish_status(now_s)
+        if self.commissioning is not None:
+            if shadow_model is not None and not shadow_first:
+                shadow = self._shadow(snapshot, shadow_model, solve_limit_s)
+            with self._lock:
                 tripped = decision.kind is DecisionKind.COMFORT_WATCHDOG and not was_watchdog
-                self.commissioning.after_cycle(t0_s, now_s, None if shadow is None else
-                                               shadow.plan is not None and
-                                               shadow.kind in (DecisionKind.MPC,
-                                                               DecisionKind.FLOOR), tripped)
+                usable = None if shadow is None else (
+                    shadow.plan is not None
+                    and shadow.kind in (DecisionKind.MPC, DecisionKind.FLOOR))
+                self.commissioning.after_cycle(t0_s, now_s, usable, tripped)
                 self.model = self.commissioning.acting_model()
                 self._phase_metric()
-            self._publish_status(now_s)
         return decision
 
     def _cycle_settings(self, supply: str, version: str | None = None) -> DecisionSettings:
@@ -740,8 +747,8 @@ class RoomController:
 
     def _publish(self, duty: float, mode: str, period_s: int, now_s: float) -> PublishedCommand:
         """Publish ``duty`` with pulse-width period ``period_s``. An MPC command stays valid for
-        two cycles (it is renewed every cycle), a thermostat command for two of its periods (it
-        is renewed every minute)."""
+        two cycles (it is renewed every cycle), a thermostat command (the excitation's too,
+        whatever its period) for two minutes (it is renewed every minute)."""
         if not (math.isfinite(duty) and 0.0 <= duty <= 1.0):  # never a bad valve command
             log.error("room %s: refusing to publish duty %r; publishing 0", self.name, duty)
             duty = 0.0
@@ -749,7 +756,7 @@ class RoomController:
         if self.last_command is not None and ts < self.last_command.time_s:
             ts = self.last_command.time_s  # never a timestamp before the last command's
         seq = self._next_seq()
-        renewal_s = BASE_PERIOD_S if mode == "mpc" else period_s
+        renewal_s = BASE_PERIOD_S if mode == "mpc" else THERMOSTAT_PERIOD_S
         valid_until = ts + 2 * renewal_s
         payload = valve_command_payload(duty, period_s, mode, seq, ts, valid_until)
         queued = self.publisher.publish_command(self.topics, payload,

@@ -367,14 +367,16 @@ def test_the_rest_api_lists_promotes_and_rolls_back(tmp_path: Path) -> None:
 @pytest.mark.slow  # six simulated days, minute by minute
 def test_a_site_commissions_itself_from_an_empty_store(tmp_path: Path) -> None:
     """The UMAR room in January with short settings (3 days of data, 1 held out, 12 hours of
-    shadow): commissioning with the excitation visible in the recorded duties and inside the
-    band with its margin whenever it acts, a training job in its own process, the gate, the
-    shadow, then the MPC with the capacity measured in the site's data."""
+    shadow, retraining every day): commissioning with the excitation visible in the recorded
+    duties and inside the band with its margin whenever it acts, a training job in its own
+    process, the gate, the shadow, then the MPC with the capacity measured in the site's data;
+    a retrained candidate shadows while the live model acts."""
     from service.backtest.loop import BacktestSpec, run_backtest
     from service.simroom.device import WeatherSource
 
     room = RoomSettings(name="room", supply_mode="heating", commissioning={
-        "min_days": 3, "holdout_days": 1, "shadow_hours": 12, "forms": ["armax"]})
+        "min_days": 3, "holdout_days": 1, "shadow_hours": 12, "retrain_days": 1,
+        "forms": ["armax"]})
     spec = BacktestSpec(controller="commissioned", start_s=JAN, days=6, room=room,
                         warmup_days=0.1, registry=tmp_path / "models",
                         training=TrainingSettings(timeout_s=300))
@@ -396,8 +398,11 @@ def test_a_site_commissions_itself_from_an_empty_store(tmp_path: Path) -> None:
     store.close()
     assert doc is not None and doc["phase"] == "mpc" and doc["live"].endswith("-armax")
     assert events[:2] == ["lifecycle commissioning", "lifecycle shadow"]
-    assert events[-1] == "lifecycle mpc" and set(events) == {
-        "lifecycle commissioning", "lifecycle shadow", "lifecycle mpc"}
+    assert set(events) == {"lifecycle commissioning", "lifecycle shadow", "lifecycle mpc"}
+    # retraining: a candidate shadows again after the first MPC phase, while the live acts
+    live_from = events.index("lifecycle mpc")
+    assert "lifecycle shadow" in events[live_from:], events
+    assert set(kinds[first_mpc:]) <= {"mpc", "floor"}
     live = Registry(tmp_path / "models").get("room", doc["live"])
     capacity = live.report["capacity_kwh"]["heating"]
     assert capacity == pytest.approx(0.39, abs=0.03)  # UMAR's panels, not the 0.25 default

@@ -113,9 +113,9 @@ def test_a_room_without_a_model_commissions_itself_to_the_mpc(
         recorder.close()
     log = serve.output()
     assert "training job started (pid" in log
-    assert metrics['icnn_mpc_lifecycle_phase{room="umar",phase="mpc"}'] == 1.0
-    assert metrics['icnn_mpc_lifecycle_phase{room="umar",phase="commissioning"}'] == 0.0
-    assert metrics.get('icnn_mpc_training_jobs_total{room="umar",outcome="accepted"}', 0) >= 1
+    assert metrics['icnn_mpc_lifecycle_phase{phase="mpc",room="umar"}'] == 1.0
+    assert metrics['icnn_mpc_lifecycle_phase{phase="commissioning",room="umar"}'] == 0.0
+    assert metrics.get('icnn_mpc_training_jobs_total{outcome="accepted",room="umar"}', 0) >= 1
     assert status["lifecycle"]["live"] == live and status["mode"] == "mpc", status["reason"]
     events = [e["event"] for e in reversed(models["audit"])]
     assert events[0] == "lifecycle commissioning" and events[-1] == "lifecycle mpc"
@@ -153,6 +153,10 @@ def test_a_room_without_a_model_commissions_itself_to_the_mpc(
     # MPC commands reached the device after the shadow
     commands = [json.loads(p) for p, _ in recorder.on("/valve/command")]
     assert any(c["mode"] == "mpc" and parse_utc(c["ts"]) >= first_mpc_s for c in commands)
+    # the excitation's commands: the thermostat's mode and renewal, the MPC's pulse period
+    excitation = [c for c in commands if c["mode"] == "thermostat" and c["period_s"] == 1200]
+    assert excitation and {round(c["duty"], 2) for c in excitation} >= {0.33, 0.67}
+    assert all(parse_utc(c["valid_until"]) - parse_utc(c["ts"]) == 120 for c in excitation)
     assert (first_mpc_s - clock.start_s) / 86400 < 4.0
     print(f"commissioned: MPC from {format_utc(first_mpc_s)}, live {live}, "
           f"{len(excited)} excited cycles, pauses {pauses.windows_s}")
