@@ -266,6 +266,9 @@ class Runtime:
         for room in self.settings.rooms:
             if rooms is not None and room.name not in rooms:
                 continue
+            if self.rooms[room.name].commissioning is not None:
+                result[room.name] = "commissioned: its lifecycle names the version that acts"
+                continue
             try:
                 model = load_room_model(room)
             except ConfigError as exc:

@@ -359,6 +359,9 @@ def test_the_rest_api_lists_promotes_and_rolls_back(tmp_path: Path) -> None:
         assert [e["actor"] for e in back["audit"]][:3] == ["api:testclient"] * 3
         status = client.get("/status").json()["rooms"]["r1"]
         assert status["lifecycle"]["live"] == good and status["model_loaded"] is True
+        # a reload of the configured artifacts leaves the commissioned room's version acting
+        assert runtime.reload_models()["r1"].startswith("commissioned")
+        assert runtime.rooms["r1"].model is not None
         assert client.get("/rooms/nobody/models").status_code == 404
     runtime.store.close()
 
