@@ -1,0 +1,238 @@
+"""Benchmark: a site's first weeks from an empty store, on rooms nobody tuned the controller on.
+
+Rooms of ``models.room.population`` (a seed the solver and closed-loop work did not use), each
+in two climates (Basel's typical year and the synthetic generator), in the season its panels
+serve (auto rooms: heating from 4 January; rooms that only cool: from 1 June). Per room and
+climate two backtests of ``--days`` days, from a store that holds nothing:
+
+- ``commissioned``: ``serve``'s controller of a room without a model, with the service's
+  defaults (commissioning, excitation, training jobs of ``icnn-mpc commission`` in their own
+  processes, gate, shadow, weekly retraining), and ``max_heat_kwh`` left at its default: the
+  capacity comes from the site's own data; ``--forms`` (default ``armax``) is what it trains;
+- ``thermostat``: the same controller with commissioning off (the band-following thermostat).
+
+Reports per room: the day the MPC took over, the form the gate chose and its validation
+figures, the comfort (K h) and energy of the ``--after-days`` after the MPC took over against
+the thermostat's over the same days, and the commissioning weeks' comfort against the
+thermostat's (what the excitation cost). Targets (docs/commissioning.md): MPC within 14 days in
+every room; after it, comfort at most the thermostat's + 0.1 K h per week.
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_commissioning.py \\
+        [--population-seed 11] [--rooms 8] [--climates basel,synthetic] [--days 42] \\
+        [--workers 2] [--out out/commissioning.json] [--work out/commissioning]
+
+Writes JSON and a plot beside it; progress goes to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+WEATHER_DIR = REPO.parent / "shared" / "data" / "weather"
+CLIMATES = {"basel": WEATHER_DIR / "basel_typical_year_1h.csv", "synthetic": None}
+START = {"heating": "2021-01-04", "cooling": "2021-06-01"}
+MPC_KINDS = ("mpc", "floor")
+
+
+def say(text: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {text}", file=sys.stderr, flush=True)
+
+
+def _window_figures(run: Any, start_s: int, end_s: int, band: Any) -> dict[str, float]:
+    from service.backtest.kpi import MINUTE_H
+
+    m = run.minutes
+    pick = (m.time_s > start_s) & (m.time_s <= end_s)
+    lower, upper = band.bounds(m.time_s[pick].astype(np.float64))
+    room = m.room_c[pick]
+    excess = np.maximum(0.0, room - upper) + np.maximum(0.0, lower - room)
+    heat = m.heat_kwh[pick]
+    return {"violation_kh": round(float(excess.sum() * MINUTE_H), 4),
+            "energy_kwh": round(float(np.abs(heat).sum()), 3),
+            "days": round((end_s - start_s) / 86400, 2)}
+
+
+def run_room(job: dict[str, Any]) -> dict[str, Any]:
+    """Both backtests of one room and climate; the commissioned one's store and versions stay
+    in the room's work folder."""
+    from models.room.plant import RoomParameters
+    from models.timebase import format_utc, parse_utc
+    from service.backtest.loop import BacktestSpec, run_backtest
+    from service.config import RoomSettings
+    from service.registry import Registry
+    from service.simroom.device import WeatherSource
+    from service.store import Store
+
+    folder = Path(job["folder"])
+    shutil.rmtree(folder, ignore_errors=True)
+    folder.mkdir(parents=True)
+    params = RoomParameters(**job["params"])
+    season = "cooling" if params.mode == "cooling" else "heating"
+    start_s = parse_utc(START[season])
+    weather = WeatherSource(job["weather"], job["seed"])
+    wall = time.perf_counter()
+    runs = {}
+    for kind in ("commissioned", "thermostat"):
+        room = RoomSettings(name="room", commissioning={"enabled": kind == "commissioned",
+                                                        "forms": job["forms"]})
+        spec = BacktestSpec(controller=kind, start_s=start_s, days=job["days"], room=room,
+                            params=params, warmup_days=0.1, seed=job["seed"],
+                            registry=folder / "models")
+        runs[kind] = run_backtest(spec, weather, store_path=folder / f"{kind}.sqlite")
+    band = RoomSettings(name="room").comfort_band("Europe/Zurich")
+    commissioned = runs["commissioned"]
+    took_over = next((c.time_s for c in commissioned.cycles if c.kind in MPC_KINDS), None)
+    end_s = start_s + round(job["days"] * 86400)
+    out: dict[str, Any] = {"room": job["name"], "climate": job["climate"], "season": season,
+                           "start": format_utc(start_s), "days": job["days"],
+                           "wall_s": round(time.perf_counter() - wall, 1)}
+    out["mpc_day"] = None if took_over is None else round((took_over - start_s) / 86400, 2)
+    kinds: dict[str, int] = {}
+    for c in commissioned.cycles:
+        kinds[c.kind] = kinds.get(c.kind, 0) + 1
+    out["cycles"] = kinds
+    before_end = took_over if took_over is not None else end_s
+    out["commissioning"] = {
+        "commissioned": _window_figures(commissioned, start_s, before_end, band),
+        "thermostat": _window_figures(runs["thermostat"], start_s, before_end, band)}
+    if took_over is not None:
+        after_end = min(end_s, took_over + round(job["after_days"] * 86400))
+        out["after"] = {
+            "commissioned": _window_figures(commissioned, took_over, after_end, band),
+            "thermostat": _window_figures(runs["thermostat"], took_over, after_end, band)}
+    store = Store(folder / "commissioned.sqlite")
+    doc = store.lifecycle("room") or {}
+    out["lifecycle"] = {k: doc.get(k) for k in ("phase", "live", "previous", "reason")}
+    out["events"] = [f"{format_utc(e.time_s)} {e.event}: {e.reason}"[:300]
+                     for e in reversed(store.audit("room", 100))]
+    store.close()
+    versions = Registry(folder / "models").versions("room")
+    out["versions"] = [{"version": v.name, "form": v.form, "accepted": v.accepted,
+                        "gate": [{s["horizon_h"]: s["candidate_rmse_k"] for s in g["scores"]}
+                                 for g in v.report.get("gate", [])],
+                        "capacity_kwh": v.report.get("capacity_kwh")} for v in versions]
+    first_live = next((e for e in out["events"] if " lifecycle mpc: " in e), None)
+    out["first_live"] = first_live
+    return out
+
+
+def judge(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """The targets, room by room."""
+    within_14 = [r for r in results if r["mpc_day"] is not None and r["mpc_day"] <= 14]
+    within_7 = [r for r in results if r["mpc_day"] is not None and r["mpc_day"] <= 7]
+    comfort_ok = []
+    for r in results:
+        a = r.get("after")
+        if a is None:
+            continue
+        weeks = a["commissioned"]["days"] / 7.0
+        if a["commissioned"]["violation_kh"] <= a["thermostat"]["violation_kh"] + 0.1 * weeks:
+            comfort_ok.append(r)
+    key = [f"{r['room']}-{r['climate']}" for r in results]
+    return {"room_climates": len(results),
+            "mpc_within_14_days": [f"{r['room']}-{r['climate']}" for r in within_14],
+            "mpc_within_7_days": [f"{r['room']}-{r['climate']}" for r in within_7],
+            "comfort_at_or_below_thermostat_plus_0.1_kh_per_week":
+                [f"{r['room']}-{r['climate']}" for r in comfort_ok],
+            "all": key}
+
+
+def plot(results: list[dict[str, Any]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = [f"{r['room']}\n{r['climate']}" for r in results]
+    x = np.arange(len(results))
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(max(8, len(results) * 0.8), 7))
+    after = [r.get("after") for r in results]
+    ax1.bar(x - 0.2, [a["thermostat"]["violation_kh"] if a else 0 for a in after], 0.4,
+            label="thermostat")
+    ax1.bar(x + 0.2, [a["commissioned"]["violation_kh"] if a else 0 for a in after], 0.4,
+            label="commissioned MPC")
+    ax1.set_ylabel("K h after the MPC took over")
+    ax1.set_yscale("symlog", linthresh=1.0)
+    ax1.legend()
+    ax2.bar(x, [r["mpc_day"] if r["mpc_day"] is not None else 0 for r in results])
+    ax2.axhline(14, color="red", linestyle="--", label="target: 14 days")
+    ax2.set_ylabel("day the MPC took over")
+    ax2.legend()
+    for ax in (ax1, ax2):
+        ax.set_xticks(x, labels, fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main() -> int:
+    from models.room.population import draw_rooms
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--population-seed", type=int, default=11)
+    parser.add_argument("--rooms", type=int, default=8)
+    parser.add_argument("--climates", default="basel,synthetic")
+    parser.add_argument("--days", type=float, default=42.0)
+    parser.add_argument("--after-days", type=float, default=28.0)
+    parser.add_argument("--workers", type=int, choices=(1, 2), default=2)
+    parser.add_argument("--forms", default="armax",
+                        help="what commissioning trains (the service's default adds picnn-mass "
+                        "from 14 days; its training takes minutes per job, so the benchmark "
+                        "leaves it out unless asked)")
+    parser.add_argument("--out", type=Path, default=REPO / "out" / "commissioning.json")
+    parser.add_argument("--work", type=Path, default=REPO / "out" / "commissioning")
+    args = parser.parse_args()
+    climates = [c.strip() for c in args.climates.split(",") if c.strip()]
+    unknown = sorted(set(climates) - set(CLIMATES))
+    if unknown:
+        parser.error(f"--climates: unknown {unknown}; known: {sorted(CLIMATES)}")
+    population = [r for r in draw_rooms(3 * args.rooms, seed=args.population_seed)
+                  if r.climate != "payerne"][:args.rooms]
+    jobs = []
+    for room in population:
+        for climate in climates:
+            weather = CLIMATES[climate]
+            jobs.append({"name": room.name, "climate": climate, "params": room.params.to_dict(),
+                         "weather": None if weather is None else str(weather),
+                         "seed": room.seed, "days": args.days, "after_days": args.after_days,
+                         "forms": [f.strip() for f in args.forms.split(",") if f.strip()],
+                         "folder": str(args.work / f"{room.name}-{climate}")})
+    say(f"{len(jobs)} room-climates of population seed {args.population_seed}, "
+        f"{args.workers} at a time, {args.days:g} days each")
+    started = time.perf_counter()
+    results = []
+    with ProcessPoolExecutor(max_workers=args.workers) as pool:
+        for result in pool.map(run_room, jobs):
+            a = result.get("after")
+            say(f"{result['room']} {result['climate']} {result['season']}: MPC from day "
+                f"{result['mpc_day']}, live {result['lifecycle'].get('live')}; after: " +
+                ("-" if a is None else
+                 f"{a['commissioned']['violation_kh']:.2f} K h / "
+                 f"{a['commissioned']['energy_kwh']:.1f} kWh against the thermostat's "
+                 f"{a['thermostat']['violation_kh']:.2f} K h / "
+                 f"{a['thermostat']['energy_kwh']:.1f} kWh") +
+                f" ({result['wall_s']:.0f} s)")
+            results.append(result)
+    doc = {"population_seed": args.population_seed, "days": args.days,
+           "after_days": args.after_days, "climates": climates,
+           "wall_s": round(time.perf_counter() - started, 1), "results": results,
+           "judgement": judge(results)}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(doc, indent=2) + "\n")
+    plot(results, args.out.with_suffix(".png"))
+    say(f"wrote {args.out} and {args.out.with_suffix('.png')}")
+    print(json.dumps(doc["judgement"], indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
