@@ -84,6 +84,8 @@ log = logging.getLogger(__name__)
 #: history kept in memory: a day and an hour of grid rows (persistence forecast, warm start)
 HISTORY_PERIODS = 25 * 3600 // BASE_PERIOD_S + 1
 THERMOSTAT_PERIOD_S = 60
+#: the time constant of the thermostat's mean duty that the excitation moves around, s
+THERMOSTAT_MEAN_S = 6 * 3600
 #: added to the solver's own time limit before the decision counts as hung, s (wall clock)
 SOLVE_GRACE_S = 2.0
 #: hung decisions of one room left running before the next cycles stop starting new ones
@@ -220,6 +222,9 @@ class RoomController:
         self._seen_command: ValveCommandPayload | None = None
         #: the excitation is in charge of the valve (commissioning, inside the band)
         self._exciting = False
+        #: the thermostat's mean duty of the last hours (an exponential mean of its minute
+        #: duties): what the excitation moves around
+        self._thermostat_mean = 0.5
 
     @property
     def history_periods(self) -> int:
@@ -476,8 +481,10 @@ class RoomController:
         if self._exciting:
             assert excitation is not None
             level = excitation.level(snapshot.time_s)
-            duty, why = level, (f"excitation level {level:.2f} ({room_c:.2f} C, at least "
-                                f"{excitation.margin_k:g} K inside the band)")
+            duty = excitation.duty(snapshot.time_s, self._thermostat_mean)
+            why = (f"excitation level {level:.2f}, duty {duty:.2f} around the thermostat's "
+                   f"{self._thermostat_mean:.2f} ({room_c:.2f} C, at least "
+                   f"{excitation.margin_k:g} K inside the band)")
         elif excitation is None:
             duty, why = thermostat_decision.duty, "the thermostat records (excitation off)"
         elif math.isfinite(room_c):
@@ -623,6 +630,8 @@ class RoomController:
             room_c = self.inputs.fresh_value("room_temperature", now_s)
             supply = self.supply_mode(now_s)
             duty = self._thermostat_duty(t_s, room_c, supply)
+            self._thermostat_mean += (duty - self._thermostat_mean) * (
+                THERMOSTAT_PERIOD_S / THERMOSTAT_MEAN_S)
             period = THERMOSTAT_PERIOD_S
             excitation = None if self.commissioning is None else self.commissioning.excitation
             self._exciting = False
@@ -630,7 +639,8 @@ class RoomController:
                     and self.kind in (DecisionKind.COMMISSIONING, DecisionKind.SHADOW)):
                 self._exciting = excitation.inside(room_c, t_s, self.band)
                 if self._exciting:
-                    duty, period = excitation.level(t_s), self.settings.pwm_period_s
+                    duty = excitation.duty(t_s, self._thermostat_mean)
+                    period = self.settings.pwm_period_s
             self._publish(duty, "thermostat", period, now_s)
             self._publish_status(now_s)
 

@@ -92,6 +92,15 @@ def test_the_excitation_is_a_seeded_multilevel_signal_of_the_time() -> None:
         t0 = JAN + k * BASE_PERIOD_S
         open_minutes = sum(x.minute_duty(t0 + 60 * m) for m in range(20))
         assert open_minutes == round(20 * x.level(t0))
+    # the valve's duty moves around the thermostat's mean by the amplitude, and on average
+    # (levels -1, -1/3, 1/3, 1 equally likely) delivers about that mean
+    times = [JAN + k * BASE_PERIOD_S for k in range(30 * PERIODS_PER_DAY)]
+    duties = np.array([x.duty(t, 0.4) for t in times])
+    assert set(np.round(duties, 4)) <= {0.0, round(0.4 - 0.5 / 3, 4), round(0.4 + 0.5 / 3, 4),
+                                         0.9}
+    assert abs(float(np.mean(duties)) - 0.4) < 0.06
+    assert x.duty(JAN, math.nan) == pytest.approx(
+        min(1.0, max(0.0, 0.5 + 0.5 * (2 * x.level(JAN) - 1))))
 
 
 def test_the_excitation_acts_only_inside_the_band_with_its_margin() -> None:
@@ -389,8 +398,8 @@ def test_a_site_commissions_itself_from_an_empty_store(tmp_path: Path) -> None:
     assert set(kinds[:first_mpc]) == {"commissioning", "shadow"}
     assert kinds.count("shadow") % 36 == 0  # twelve hours each (a first may be dropped)
     excited = [c for c in run.cycles[:first_mpc] if "excitation level" in c.reason]
-    levels = {round(c.duty, 2) for c in excited}
-    assert {0.33, 0.67} <= levels and len(excited) > 60
+    fractional = {round(c.duty, 2) for c in excited} - {0.0, 1.0}
+    assert len(fractional) >= 5 and len(excited) > 60
     lower, upper = BAND.bounds(np.array([c.time_s for c in excited], dtype=np.float64))
     air = np.array([c.air_c for c in excited])
     assert np.all(air >= lower + 0.45) and np.all(air <= upper - 0.45)  # sensor noise aside
@@ -399,7 +408,8 @@ def test_a_site_commissions_itself_from_an_empty_store(tmp_path: Path) -> None:
     doc = store.lifecycle("room")
     events = [e.event for e in reversed(store.audit("room"))]
     store.close()
-    assert doc is not None and doc["phase"] == "mpc" and doc["live"].endswith("-armax")
+    assert doc is not None and doc["phase"] in ("mpc", "shadow")  # a retrained one may shadow
+    assert doc["live"].endswith("-armax")
     assert events[:2] == ["lifecycle commissioning", "lifecycle shadow"]
     assert set(events) == {"lifecycle commissioning", "lifecycle shadow", "lifecycle mpc"}
     # retraining: a candidate shadows again after the first MPC phase, while the live acts

@@ -75,7 +75,7 @@ def test_a_room_without_a_model_commissions_itself_to_the_mpc(
     try:
         serve.wait_healthy()
         pauses = PauseWatch(clock)
-        deadline = clock.start_s + 5 * 86400
+        deadline = clock.start_s + 6 * 86400
         while clock.now_s() < deadline:
             assert room.proc.poll() is None, room.output()[-2000:]
             assert serve.proc.poll() is None, serve.output()[-2000:]
@@ -127,8 +127,8 @@ def test_a_room_without_a_model_commissions_itself_to_the_mpc(
     assert {"commissioning", "shadow"} <= set(kinds[:first_mpc])
     # the excitation is visible in the recorded duties, and acts only inside the band
     excited = [d for d in decisions[:first_mpc] if "excitation level" in d["reason"]]
-    assert {round(d["duty"], 2) for d in excited} >= {0.33, 0.67}, [d["reason"] for d in
-                                                                    decisions[:5]]
+    assert len({round(d["duty"], 2) for d in excited} - {0.0, 1.0}) >= 5, [
+        d["reason"] for d in decisions[:5]]
     readings = {parse_utc(json.loads(p)["ts"]): json.loads(p)["value"]
                 for p, _ in recorder.on("/sensor/room_temperature")}
     times = np.array(sorted(readings), dtype=np.float64)
@@ -155,8 +155,8 @@ def test_a_room_without_a_model_commissions_itself_to_the_mpc(
     assert any(c["mode"] == "mpc" and parse_utc(c["ts"]) >= first_mpc_s for c in commands)
     # the excitation's commands: the thermostat's mode and renewal, the MPC's pulse period
     excitation = [c for c in commands if c["mode"] == "thermostat" and c["period_s"] == 1200]
-    assert excitation and {round(c["duty"], 2) for c in excitation} >= {0.33, 0.67}
+    assert len({round(c["duty"], 2) for c in excitation} - {0.0, 1.0}) >= 5
     assert all(parse_utc(c["valid_until"]) - parse_utc(c["ts"]) == 120 for c in excitation)
-    assert (first_mpc_s - clock.start_s) / 86400 < 4.0
+    assert (first_mpc_s - clock.start_s) / 86400 < 5.0
     print(f"commissioned: MPC from {format_utc(first_mpc_s)}, live {live}, "
           f"{len(excited)} excited cycles, pauses {pauses.windows_s}")

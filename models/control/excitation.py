@@ -39,6 +39,8 @@ class Excitation:
     min_periods: int = 1
     max_periods: int = 6
     lookahead_s: int = 4 * 3600
+    #: how far the duty moves around the thermostat's mean duty (:meth:`duty`)
+    amplitude: float = 0.5
 
     def __post_init__(self) -> None:
         if self.seed < 0:
@@ -48,6 +50,8 @@ class Excitation:
         if not 0 <= self.lookahead_s <= SECONDS_PER_DAY:
             raise ValueError(f"excitation: lookahead_s must be in [0, 86400], got "
                              f"{self.lookahead_s}")
+        if not (math.isfinite(self.amplitude) and 0.0 < self.amplitude <= 1.0):
+            raise ValueError(f"excitation: amplitude must be in (0, 1], got {self.amplitude}")
         if not 1 <= self.min_periods <= self.max_periods <= PERIODS_PER_DAY:
             raise ValueError(f"excitation: need 1 <= min_periods <= max_periods <= "
                              f"{PERIODS_PER_DAY}, got {self.min_periods}, {self.max_periods}")
@@ -57,6 +61,15 @@ class Excitation:
         day = int(time_s // SECONDS_PER_DAY)
         period = int(time_s % SECONDS_PER_DAY) // BASE_PERIOD_S
         return _day_levels(self.seed, day, self.min_periods, self.max_periods)[period]
+
+    def duty(self, time_s: float, mean_duty: float) -> float:
+        """The valve's duty in [0, 1] at ``time_s``: the thermostat's recent ``mean_duty``
+        moved by ``amplitude`` times the level's place in [-1, 1] (levels 0, 1/3, 2/3, 1: -1,
+        -1/3, +1/3, +1), clipped. Around the thermostat's mean, the excitation puts into the
+        room, and into its mass, about the heat the thermostat would have: the segments move
+        the valve, not the room's store of heat."""
+        mean = min(1.0, max(0.0, mean_duty)) if math.isfinite(mean_duty) else 0.5
+        return min(1.0, max(0.0, mean + self.amplitude * (2.0 * self.level(time_s) - 1.0)))
 
     def minute_duty(self, time_s: float) -> float:
         """1.0 (open) or 0.0 for the minute starting at ``time_s``: a level ``d`` opens the
