@@ -199,8 +199,9 @@ def test_daylight_saving_days_have_72_cycles_and_a_band_in_local_time(
     wall = [0.0]
     start = parse_utc(f"{day_before}T00:00:00Z")
     clock = SimClock(start, 1.0, start, wall_time=lambda: wall[0])
-    # 23.9 C: the thermostat cools at night (upper bound 23 C) and not by day (25 C)
-    runtime, link = _runtime(tmp_path, clock)
+    # 23.9 C: the thermostat cools at night (upper bound 23 C) and not by day (25 C); the plain
+    # thermostat (commissioning's excitation would move the valve by day)
+    runtime, link = _runtime(tmp_path, clock, commissioning={"enabled": False})
     scheduler = ControlScheduler(clock, BASE_PERIOD_S, runtime.run_cycle, runtime.run_minute,
                                  runtime.maintenance)
 

@@ -31,7 +31,7 @@ router = APIRouter(prefix="/rooms", tags=["models"], route_class=StrictJsonRoute
 _UNKNOWN: dict[int | str, dict[str, Any]] = problems({
     404: {"description": "no such room, or it does not commission itself"}})
 _CHANGE: dict[int | str, dict[str, Any]] = problems({
-    **AUTH_RESPONSES, **TOO_LARGE,
+    **AUTH_RESPONSES, **TOO_LARGE, 400: {"description": "the body is not JSON"},
     409: {"description": "the version cannot be made live (rejected by the gate without "
           "force, unreadable, or no previous version)"}})
 Room = Annotated[str, Path(max_length=MAX_ROOM_CHARS)]
