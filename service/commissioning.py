@@ -241,9 +241,8 @@ class RoomCommissioning:
             raise ConfigError(f"room {self.room.name}: {version} was rejected by the gate "
                               f"({found.reason[:200]}); promote it with force to override")
         self.load(version)
-        retrain = int(now_s + self.settings.retrain_days * SECONDS_PER_DAY)
-        self.change(self.state.operator_promoted(version, int(now_s), actor, retrain), now_s,
-                    actor)
+        self.change(self.state.operator_promoted(version, int(now_s), actor,
+                                                 self._retrain_at(now_s)), now_s, actor)
 
     def rollback(self, now_s: float, actor: str) -> None:
         """Make the previous live version live again. ConfigError where there is none or it
@@ -252,8 +251,12 @@ class RoomCommissioning:
         if previous is None:
             raise ConfigError(f"room {self.room.name}: no previous version to roll back to")
         self.load(previous)
-        retrain = int(now_s + self.settings.retrain_days * SECONDS_PER_DAY)
-        self.change(self.state.rolled_back(int(now_s), actor, retrain), now_s, actor)
+        self.change(self.state.rolled_back(int(now_s), actor, self._retrain_at(now_s)), now_s,
+                    actor)
+
+    def _retrain_at(self, time_s: float) -> int:
+        """When a model made live at ``time_s`` is retrained, UTC s."""
+        return int(time_s + self.settings.retrain_days * SECONDS_PER_DAY)
 
     # -- the cycle ---------------------------------------------------------------------------
     def after_cycle(self, t0_s: int, now_s: float, shadow_usable: bool | None,
@@ -295,8 +298,8 @@ class RoomCommissioning:
                                  self.settings.shadow_hours, state.shadow_cycles,
                                  state.shadow_failures, self.settings.shadow_max_failure_share)
         if verdict.passed:
-            retrain = t0_s + int(self.settings.retrain_days * SECONDS_PER_DAY)
-            self.change(state.promoted(t0_s, verdict.reason, retrain), now_s, "controller")
+            self.change(state.promoted(t0_s, verdict.reason, self._retrain_at(t0_s)), now_s,
+                        "controller")
         else:
             retry = t0_s + int(self.settings.retry_hours * 3600)
             self.change(state.dropped(t0_s, verdict.reason, retry), now_s, "controller")

@@ -134,6 +134,11 @@ def _on_thread(name: str, fn: Callable[[], _T]) -> Future[_T]:
     return future
 
 
+def _phase_is(commissioning: RoomCommissioning, phase: str) -> Callable[[], float]:
+    """1.0 while the room's lifecycle is in ``phase``, else 0.0 (the phase gauge's value)."""
+    return lambda: float(commissioning.state.phase == phase)
+
+
 def _acted_in(plan: Plan | None) -> Literal["cooling", "heating"] | None:
     """The supply mode the duty of the plan's first move acted in; None without a plan, or for
     one recorded before its mode was."""
@@ -162,10 +167,14 @@ class RoomController:
         self.name = settings.name
         #: the room's lifecycle where it commissions itself (None: ``model`` as placed)
         self.commissioning = commissioning
+        if commissioning is not None:
+            for phase in PHASES:
+                metrics.phase.labels(self.name, phase).set_function(
+                    _phase_is(commissioning, phase))
         self.settings = settings
         self.topics = settings.topics(site)
         self.timezone = ZoneInfo(timezone)
-        self.model = model
+        self._model = model
         self.store = store
         self.publisher = publisher
         self.metrics = metrics
@@ -227,6 +236,18 @@ class RoomController:
         self._thermostat_mean = 0.5
 
     @property
+    def model(self) -> RoomModel | None:
+        """The model that acts: the lifecycle's where the room commissions itself
+        (:meth:`RoomCommissioning.acting_model`), else the one of the settings."""
+        if self.commissioning is not None:
+            return self.commissioning.acting_model()
+        return self._model
+
+    @model.setter
+    def model(self, model: RoomModel | None) -> None:
+        self._model = model
+
+    @property
     def history_periods(self) -> int:
         """Grid rows kept: a day and an hour, or more where the model's features reach further
         back (the "mass" form's 36 hours)."""
@@ -241,7 +262,6 @@ class RoomController:
         with self._lock:
             if self.commissioning is not None:
                 self.commissioning.restore(now_s)
-                self.model = self.commissioning.acting_model()
             since = int(now_s) - self.history_periods * BASE_PERIOD_S
             last = None
             try:
@@ -356,7 +376,6 @@ class RoomController:
             shadow_model = None
             if self.commissioning is not None:
                 self.commissioning.sync(now_s)
-                self.model = self.commissioning.acting_model()
                 shadow_model = self.commissioning.shadow_model()
             problems = tuple(self.inputs.problems(now_s))
             snapshot = Snapshot(
@@ -421,8 +440,6 @@ class RoomController:
                     shadow.plan is not None
                     and shadow.kind in (DecisionKind.MPC, DecisionKind.FLOOR))
                 self.commissioning.after_cycle(t0_s, now_s, usable, tripped)
-                self.model = self.commissioning.acting_model()
-                self._phase_metric()
         return decision
 
     def _cycle_settings(self, supply: str, version: str | None = None) -> DecisionSettings:
@@ -467,6 +484,18 @@ class RoomController:
             log.exception("room %s: the shadow decision raised", self.name)
             return Decision(DecisionKind.ERROR, 0.0, f"shadow: {type(exc).__name__}")
 
+    def _excitation_duty(self, room_c: float, time_s: float) -> float | None:
+        """The excitation's duty at ``time_s`` around the thermostat's mean, where the room
+        (``room_c``, C) is inside the band with its margins; else None, and the thermostat
+        decides. Sets whether the excitation is in charge."""
+        excitation = None if self.commissioning is None else self.commissioning.excitation
+        self._exciting = excitation is not None and excitation.inside(room_c, time_s,
+                                                                      self.band)
+        if not self._exciting:
+            return None
+        assert excitation is not None
+        return excitation.duty(time_s, self._thermostat_mean)
+
     def _commissioning_decision(self, snapshot: Snapshot, thermostat_decision: Decision,
                                 shadow: Decision | None) -> Decision:
         """A commissioning cycle: the excitation's level where the room is inside the band
@@ -476,15 +505,13 @@ class RoomController:
         excitation = self.commissioning.excitation
         kind = DecisionKind.COMMISSIONING if shadow is None else DecisionKind.SHADOW
         room_c = snapshot.room_temperature_c
-        self._exciting = excitation is not None and excitation.inside(
-            room_c, snapshot.time_s, self.band)
-        if self._exciting:
+        excited = self._excitation_duty(room_c, snapshot.time_s)
+        if excited is not None:
             assert excitation is not None
-            level = excitation.level(snapshot.time_s)
-            duty = excitation.duty(snapshot.time_s, self._thermostat_mean)
-            why = (f"excitation level {level:.2f}, duty {duty:.2f} around the thermostat's "
-                   f"{self._thermostat_mean:.2f} ({room_c:.2f} C, at least "
-                   f"{excitation.margin_k:g} K inside the band)")
+            duty = excited
+            why = (f"excitation level {excitation.level(snapshot.time_s):.2f}, duty {duty:.2f} "
+                   f"around the thermostat's {self._thermostat_mean:.2f} ({room_c:.2f} C, at "
+                   f"least {excitation.margin_k:g} K inside the band)")
         elif excitation is None:
             duty, why = thermostat_decision.duty, "the thermostat records (excitation off)"
         elif math.isfinite(room_c):
@@ -586,14 +613,12 @@ class RoomController:
             if self.commissioning is None:
                 raise ConfigError(f"room {self.name} runs the models of its settings")
             self.commissioning.promote(version, now_s, actor, force)
-            self.model = self.commissioning.acting_model()
 
     def rollback(self, actor: str, now_s: float) -> None:
         with self._lock:
             if self.commissioning is None:
                 raise ConfigError(f"room {self.name} runs the models of its settings")
             self.commissioning.rollback(now_s, actor)
-            self.model = self.commissioning.acting_model()
 
     def training_finished(self, result: dict[str, Any] | None, failure: str | None,
                           now_s: float) -> None:
@@ -601,11 +626,9 @@ class RoomController:
         with self._lock:
             if self.commissioning is not None:
                 self.commissioning.job_finished(result, failure, now_s)
-                self.model = self.commissioning.acting_model()
                 outcome = ("failed" if failure is not None else "accepted"
                            if self.commissioning.state.phase == "shadow" else "rejected")
                 self.metrics.training_jobs.labels(self.name, outcome).inc()
-                self._phase_metric()
 
     # -- every minute --------------------------------------------------------------------------
     def run_minute(self, t_s: int, now_s: float) -> None:
@@ -632,15 +655,12 @@ class RoomController:
             duty = self._thermostat_duty(t_s, room_c, supply)
             self._thermostat_mean += (duty - self._thermostat_mean) * (
                 THERMOSTAT_PERIOD_S / THERMOSTAT_MEAN_S)
-            period = THERMOSTAT_PERIOD_S
-            excitation = None if self.commissioning is None else self.commissioning.excitation
             self._exciting = False
-            if (excitation is not None and supply != "off"
-                    and self.kind in (DecisionKind.COMMISSIONING, DecisionKind.SHADOW)):
-                self._exciting = excitation.inside(room_c, t_s, self.band)
-                if self._exciting:
-                    duty = excitation.duty(t_s, self._thermostat_mean)
-                    period = self.settings.pwm_period_s
+            if supply != "off" and self.kind in (DecisionKind.COMMISSIONING,
+                                                 DecisionKind.SHADOW):
+                excited = self._excitation_duty(room_c, t_s)
+                duty = duty if excited is None else excited
+            period = self.settings.pwm_period_s if self._exciting else THERMOSTAT_PERIOD_S
             self._publish(duty, "thermostat", period, now_s)
             self._publish_status(now_s)
 
@@ -860,17 +880,10 @@ class RoomController:
                 lifecycle=self._lifecycle_public(),
             )
 
-    def _phase_metric(self) -> None:
-        if self.commissioning is not None:
-            phase_now = self.commissioning.state.phase
-            for phase in PHASES:
-                self.metrics.phase.labels(self.name, phase).set(1 if phase == phase_now else 0)
-
     def _lifecycle_public(self) -> LifecyclePublic | None:
         if self.commissioning is None:
             return None
         state, excitation = self.commissioning.state, self.commissioning.excitation
-        self._phase_metric()
         return LifecyclePublic(
             phase=state.phase, since=sim_datetime(state.since_s), reason=state.reason,
             live=state.live, candidate=state.candidate, previous=state.previous,

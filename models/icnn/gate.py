@@ -100,10 +100,9 @@ def _ends(model: StepModel, grid: BaseGrid, steps: int, first_index: int
     """(start index, predicted, measured, start temperature) of every complete rollout of
     ``steps`` steps starting at or after grid index ``first_index`` (its history may lie
     before: the fit saw those readings as inputs, never as targets to predict)."""
-    samples = windows.rollout_samples(grid, model.step_minutes, model.schema, steps)
-    rows = np.flatnonzero(samples.start_index >= first_index)
-    chosen = samples.subset(rows)
-    if rows.size == 0:
+    chosen = windows.rollout_samples(grid, model.step_minutes, model.schema, steps,
+                                     starts=np.arange(first_index, len(grid)))
+    if chosen.size == 0:
         empty = np.zeros(0)
         return np.zeros(0, dtype=np.int64), empty, empty, empty
     predicted = windows.simulate(chosen, model.predict)[:, -1]
@@ -143,7 +142,7 @@ def judge(candidate: StepModel, grid: BaseGrid, settings: GateSettings | None = 
             c_predicted = c_predicted[np.isin(c_starts, common)]
         if starts.size == 0:
             continue
-        pick = _spread(starts.size, settings.max_starts)
+        pick = windows.evenly_spaced(starts.size, settings.max_starts)
         error = predicted[pick] - measured[pick]
         candidate_rmse = _rmse(error)
         persistence_rmse = _rmse(first[pick] - measured[pick])
@@ -157,12 +156,6 @@ def judge(candidate: StepModel, grid: BaseGrid, settings: GateSettings | None = 
                                    passed))
     return GateReport(*_verdict(scores, settings), candidate.step_minutes, start_s, end_s,
                       tuple(scores))
-
-
-def _spread(n: int, at_most: int) -> NDArray[np.int64]:
-    if n <= at_most:
-        return np.arange(n)
-    return np.unique(np.linspace(0, n - 1, at_most).round().astype(np.int64))
 
 
 def _verdict(scores: Sequence[HorizonScore], settings: GateSettings) -> tuple[bool, str]:

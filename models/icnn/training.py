@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 from torch import Tensor
 
 from models.icnn import features as ft
-from models.icnn import multistep, torch_factory
+from models.icnn import multistep, torch_factory, windows
 from models.icnn import torch_icnn as icnn
 from models.icnn.features import BaseGrid, TrainingSamples
 from models.icnn.fit_loop import ProgressCallback, calibration_rows, run_epochs
@@ -210,13 +210,6 @@ def horizon_steps(step_minutes: int, horizon_minutes: int) -> int | None:
     return horizon_minutes // step_minutes
 
 
-def _subsample(starts: NDArray[np.int64], max_starts: int | None) -> NDArray[np.int64]:
-    if max_starts is None or starts.size <= max_starts:
-        return starts
-    pick = np.linspace(0, starts.size - 1, int(max_starts)).round().astype(np.int64)
-    return starts[np.unique(pick)]
-
-
 def multi_step_metric(
     model: StepModel,
     grid: BaseGrid,
@@ -236,7 +229,7 @@ def multi_step_metric(
         return None, 0
     samples = multistep.rollout_samples(grid, model.step_minutes, model.schema, steps)
     rows = np.arange(samples.size) if mask is None else multistep.samples_inside(samples, mask)
-    rows = _subsample(rows, max_starts)
+    rows = rows[windows.evenly_spaced(rows.size, max_starts)]
     if rows.size == 0:
         return None, 0
     chosen = samples.subset(rows)

@@ -154,6 +154,14 @@ def samples_inside(samples: RolloutSamples, mask: BoolArray) -> NDArray[np.int64
     return np.flatnonzero(window_inside(mask, samples.start_index, before, after))
 
 
+def evenly_spaced(n: int, at_most: int | None) -> NDArray[np.int64]:
+    """Indices of at most ``at_most`` of ``n`` items, evenly spaced, first and last included
+    (all of them where ``at_most`` is None or not less than ``n``)."""
+    if at_most is None or n <= at_most:
+        return np.arange(n, dtype=np.int64)
+    return np.unique(np.linspace(0, n - 1, int(at_most)).round().astype(np.int64))
+
+
 # -- numeric rollouts ----------------------------------------------------------------------------
 Predict = Callable[[Array], Array]
 
