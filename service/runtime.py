@@ -206,6 +206,11 @@ class Runtime:
             except Exception:
                 log.exception("room %s: cycle %d failed", room.name, t0_s)
         self.metrics.site_cycle_seconds.observe(time.perf_counter() - started)
+        if self.training is not None:
+            try:
+                self.training.start_due(self.rooms, now_s)
+            except Exception:
+                log.exception("starting a training job at %d failed", t0_s)
 
     def run_minute(self, t_s: int, now_s: float) -> None:
         for room in list(self.rooms.values()):
@@ -215,9 +220,9 @@ class Runtime:
                 log.exception("room %s: minute %d failed", room.name, t_s)
         if self.training is not None:
             try:
-                self.training.tick(self.rooms, now_s)
+                self.training.collect(self.rooms, now_s)
             except Exception:
-                log.exception("the training jobs' minute %d failed", t_s)
+                log.exception("collecting the training job at %d failed", t_s)
 
     def maintenance(self, t_s: int, now_s: float) -> None:
         """Nightly: enforce the retention of the store."""

@@ -1,8 +1,9 @@
 """The site's training jobs: ``icnn-mpc commission`` in a process of its own, one at a time.
 
-:meth:`TrainingJobs.tick` (every minute) starts a job for the first commissioned room that is
-due (:meth:`service.controller.RoomController.training_due`), with the readings up to the
-site's clock, and collects a finished one: its printed JSON goes to the room's lifecycle
+:meth:`TrainingJobs.start_due` (every cycle) starts a job for the first commissioned room that
+is due (:meth:`service.controller.RoomController.training_due`), with the readings up to the
+site's clock; :meth:`TrainingJobs.collect` (every minute) collects a finished one: its printed
+JSON goes to the room's lifecycle
 (:meth:`~service.controller.RoomController.training_finished`). The job runs niced, under
 limits on CPU time and address space, and is stopped after ``timeout_s`` of wall time; a job
 that fails, is stopped or prints no result counts as failed, with its last lines of stderr
@@ -30,6 +31,8 @@ log = logging.getLogger(__name__)
 
 #: the job's printed result is read up to this size
 MAX_RESULT_BYTES = 1 << 20
+#: of a failed job's stderr, the last this many bytes are read (its last lines are logged)
+STDERR_TAIL_BYTES = 2000
 
 
 class TrainableRoom(Protocol):
@@ -94,10 +97,15 @@ class TrainingJobs:
             argv += ["--current", live]
         return argv
 
-    def tick(self, rooms: Mapping[str, TrainableRoom], now_s: float) -> None:
-        """Collect a finished job, or start one for a room that is due."""
+    def collect(self, rooms: Mapping[str, TrainableRoom], now_s: float) -> None:
+        """Collect the running job if it has finished (or stop it past its timeout)."""
         if self._job is not None:
             self._collect(rooms, now_s)
+
+    def start_due(self, rooms: Mapping[str, TrainableRoom], now_s: float) -> None:
+        """Start a job for the first room that is due, unless one runs (called at a cycle:
+        the data a job needs grow by a row a cycle)."""
+        if self._job is not None:
             return
         for room in rooms.values():
             if room.training_due(now_s):
@@ -153,8 +161,10 @@ class TrainingJobs:
         result = None
         job.stdout.seek(0)
         text = job.stdout.read(MAX_RESULT_BYTES)
-        job.stderr.seek(0)
-        tail = job.stderr.read()[-2000:].decode("utf-8", "replace").strip().splitlines()[-5:]
+        size = job.stderr.seek(0, os.SEEK_END)  # the end of a log of any length, read bounded
+        job.stderr.seek(max(0, size - STDERR_TAIL_BYTES))
+        text_tail = job.stderr.read(STDERR_TAIL_BYTES).decode("utf-8", "replace")
+        tail = text_tail.strip().splitlines()[-5:]
         job.stdout.close()
         job.stderr.close()
         self._job = None

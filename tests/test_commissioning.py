@@ -421,3 +421,38 @@ def test_a_site_commissions_itself_from_an_empty_store(tmp_path: Path) -> None:
     assert capacity == pytest.approx(0.39, abs=0.03)  # UMAR's panels, not the 0.25 default
     mpc = [c for c in run.cycles[first_mpc:] if c.kind == "mpc"]
     assert len(mpc) > 40 and max(c.duty for c in mpc) > 0.0
+
+
+def test_a_failed_training_job_is_reported_by_its_last_line(tmp_path: Path) -> None:
+    """A job that fails after writing megabytes to stderr: the room hears the exit status and
+    the log's last line."""
+    from service.trainer import TrainingJobs
+
+    job = tmp_path / "job.sh"
+    job.write_text("#!/bin/sh\nhead -c 5000000 /dev/zero | tr '\\0' x >&2\n"
+                   "printf '\\nthe last words\\n' >&2\nexit 3\n", encoding="utf-8")
+    job.chmod(0o755)
+
+    class Room:
+        name = "r1"
+        settings = RoomSettings(name="r1")
+
+        def __init__(self) -> None:
+            self.heard: list[tuple[object, str | None]] = []
+
+        def training_due(self, now_s: float) -> bool:
+            return True
+
+        def live_version(self) -> str | None:
+            return None
+
+        def training_finished(self, result: object, failure: str | None,
+                              now_s: float) -> None:
+            self.heard.append((result, failure))
+
+    room = Room()
+    jobs = TrainingJobs(TrainingSettings(timeout_s=60), tmp_path / "s.sqlite",
+                        tmp_path / "models", python=str(job))
+    jobs.run_blocking(room, float(JAN))
+    assert room.heard == [(None, "exit status 3: the last words")]
+    assert jobs.failed == 1 and jobs.running is None
