@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 from models.control.decision import RoomModel
 from models.control.excitation import Excitation
 from models.control.horizon import ONE_MODEL_STEPS, parse_steps
+from models.control.pulse import PulseChoice, SwingSample, choose_pulse_period, measuring_period_s
 from models.errors import ConfigError, DataError
 from models.icnn import gate
 from models.icnn.dataset import MeasurementTable, to_base_grid
@@ -40,6 +41,10 @@ SHADOW_HISTORY_S = 2 * SECONDS_PER_DAY
 #: grid rows a commissioned room keeps in memory: two days, more than any form it trains
 #: reads (the "mass" features' 36 hours), so a candidate plans from its first cycle
 HISTORY_PERIODS = 2 * SECONDS_PER_DAY // BASE_PERIOD_S
+#: the state table's key of the pulse-period evidence
+PULSE_KEY = "pulse"
+#: swing samples kept (the latest), enough for each period's median many times over
+MAX_PULSE_SAMPLES = 600
 
 
 def excitation_of(room: RoomSettings) -> Excitation | None:
@@ -120,6 +125,9 @@ class RoomCommissioning:
         self.candidate_model: RoomModel | None = None
         self._loaded: tuple[str | None, str | None] = (None, None)
         self._reports: dict[str, dict[str, Any]] = {}
+        #: the excitation's swing samples and the pulse period chosen from them
+        self.pulse_samples: list[SwingSample] = []
+        self.pulse_choice: PulseChoice | None = None
 
     # -- state -------------------------------------------------------------------------------
     def restore(self, now_s: float) -> None:
@@ -133,6 +141,7 @@ class RoomCommissioning:
                       "be read", self.room.name, exc)
             self.state = Lifecycle.start(int(now_s))
             return
+        self._restore_pulse()
         if stored is None:
             seed = None if self.excitation is None else self.excitation.seed
             self.change(Lifecycle.start(int(now_s)), now_s, "controller",
@@ -179,6 +188,85 @@ class RoomCommissioning:
             log.info("room %s: %s", self.room.name, reason)
         self.state = new
         self._load_models(now_s)
+
+    # -- the pulse period --------------------------------------------------------------------
+    def _restore_pulse(self) -> None:
+        try:
+            doc = self.store.state_doc(self.room.name, PULSE_KEY)
+        except StoreError as exc:
+            log.error("room %s: reading the pulse evidence failed: %s", self.room.name, exc)
+            return
+        if doc is None:
+            return
+        try:
+            self.pulse_samples = [SwingSample(int(p), float(d), float(k))
+                                  for p, d, k in doc.get("samples", [])][-MAX_PULSE_SAMPLES:]
+            chosen = doc.get("chosen")
+            if chosen is not None:
+                self.pulse_choice = PulseChoice(
+                    int(chosen["period_s"]),
+                    {int(p): float(v) for p, v in chosen.get("swing_k", {}).items()},
+                    {int(p): int(n) for p, n in chosen.get("samples", {}).items()},
+                    str(chosen.get("reason", "")))
+        except (TypeError, ValueError, KeyError, AttributeError) as exc:
+            log.error("room %s: the stored pulse evidence is unreadable (%s); measured anew",
+                      self.room.name, exc)
+            self.pulse_samples, self.pulse_choice = [], None
+
+    def measuring_pulse(self) -> bool:
+        """The excitation pulses at each candidate period in turn: commissioning, with two
+        candidates or more, and no period chosen yet."""
+        return (self.pulse_choice is None and self.settings.measures_pulse()
+                and self.state.phase == "commissioning")
+
+    def pulse_period_s(self) -> int:
+        """The pulse period of the room's valve commands now, s: the chosen one, else the
+        candidate being measured, else ``pwm_period_s``."""
+        if self.pulse_choice is not None:
+            return self.pulse_choice.period_s
+        if self.measuring_pulse():
+            return measuring_period_s(self.pulse_samples, self.settings.pulse_periods_s)
+        return self.room.pwm_period_s
+
+    def record_swing(self, sample: SwingSample, now_s: float) -> None:
+        """Keep a swing sample of the excitation and choose the period once the samples
+        suffice (stored, and audited when chosen)."""
+        if not self.measuring_pulse():
+            return
+        self.pulse_samples = [*self.pulse_samples, sample][-MAX_PULSE_SAMPLES:]
+        c = self.settings
+        self.pulse_choice = choose_pulse_period(self.pulse_samples, c.pulse_periods_s,
+                                                c.pulse_swing_k, c.pulse_min_samples)
+        doc: dict[str, Any] = {
+            "samples": [[s.period_s, round(s.duty, 4), round(s.swing_k, 4)]
+                        for s in self.pulse_samples]}
+        event = None
+        if self.pulse_choice is not None:
+            choice = self.pulse_choice
+            doc["chosen"] = {"period_s": choice.period_s, "reason": choice.reason,
+                             "swing_k": {str(p): round(v, 4) for p, v in choice.swing_k.items()},
+                             "samples": {str(p): n for p, n in choice.samples.items()}}
+            event = "pulse period"
+            log.info("room %s: %s", self.room.name, choice.reason)
+        try:
+            self.store.set_state_doc(self.room.name, PULSE_KEY, doc, now_s, event,
+                                     "" if self.pulse_choice is None else
+                                     self.pulse_choice.reason, "controller")
+        except StoreError as exc:
+            log.error("room %s: storing the pulse evidence failed: %s", self.room.name, exc)
+
+    def pulse_text(self) -> str:
+        """The pulse period in force and why, for an operator."""
+        if self.pulse_choice is not None:
+            return self.pulse_choice.reason
+        if self.measuring_pulse():
+            counts = {p: sum(1 for s in self.pulse_samples if s.period_s == p and s.pulsing())
+                      for p in self.settings.pulse_periods_s}
+            steady = sum(1 for s in self.pulse_samples if s.steady())
+            need = self.settings.pulse_min_samples
+            return ("pulse period being measured: pulsing samples " + ", ".join(
+                f"{p} s {n}/{need}" for p, n in counts.items()) + f", steady {steady}/{need}")
+        return f"pulses of {self.room.pwm_period_s} s (the setting)"
 
     # -- models ------------------------------------------------------------------------------
     def load(self, version: str) -> RoomModel:

@@ -27,6 +27,7 @@ from models.control.comfort import DEFAULT_PLANNING_MARGIN_K, ComfortBand
 from models.control.horizon import parse_steps
 from models.control.mpc import MPCSettings
 from models.control.offset import OffsetCorrection
+from models.control.pulse import PULSE_PERIODS_S
 from models.control.solvers import DEFAULT_SOLVER, SOLVERS
 from models.control.watchdog import DEFAULT_BUDGET_KH, ComfortWatchdog
 from models.errors import ConfigError
@@ -35,6 +36,7 @@ from models.room.changeover import parse_month_day
 from models.room.valve import DEFAULT_PWM_PERIOD_S
 from models.signals import SENSOR_NAMES
 from models.timebase import BASE_PERIOD_S
+from service.inputs import STALE_AFTER_INTERVALS
 from service.redact import ENV_PREFIX, read_secret_file, redact, secrets_from_environment
 from service.topics import Topics
 
@@ -182,13 +184,32 @@ class CommissioningSettings(_Section):
     #: a version plans with the panels' capacity its training job measured in the site's data
     #: (the most heat of one 20-minute period, per supply mode) instead of ``max_heat_kwh``
     estimate_capacity: bool = True
+    #: the pulse periods the excitation measures in turn, s (whole minutes dividing 1200): the
+    #: room's valve then pulses at the longest whose swing is within ``pulse_swing_k``
+    #: (models.control.pulse); fewer than two: ``pwm_period_s`` is kept
+    pulse_periods_s: list[int] = Field(default_factory=lambda: list(PULSE_PERIODS_S),
+                                       max_length=6)
+    #: the most a pulse may swing the room temperature, K (less than the thermostat's
+    #: hysteresis: a pulse should not move the room more than the rule it replaces)
+    pulse_swing_k: float = Field(0.4, gt=0, le=3)
+    #: pulsing samples each period needs (and steady ones in all) before the choice
+    pulse_min_samples: int = Field(6, ge=3, le=500)
 
     @model_validator(mode="after")
     def _holdout_inside(self) -> CommissioningSettings:
         if self.holdout_days >= self.min_days:
             raise ValueError(f"commissioning: holdout_days ({self.holdout_days:g}) must be less "
                              f"than min_days ({self.min_days:g})")
+        bad = [p for p in self.pulse_periods_s
+               if p < 60 or p % 60 or BASE_PERIOD_S % p]
+        if bad or len(set(self.pulse_periods_s)) != len(self.pulse_periods_s):
+            raise ValueError(f"commissioning: pulse_periods_s must be distinct whole minutes "
+                             f"dividing {BASE_PERIOD_S} s, got {self.pulse_periods_s}")
         return self
+
+    def measures_pulse(self) -> bool:
+        """The excitation measures the pulse period (two candidates or more)."""
+        return self.excitation and len(self.pulse_periods_s) >= 2
 
 
 class TrainingSettings(_Section):
@@ -235,8 +256,9 @@ class RoomSettings(_Section):
     #: model's recent one-step predictions added to every step ("constant") or integrated over
     #: each step's length ("integrating"); "off" plans with the model alone
     offset_correction: Literal["off", "constant", "integrating"] = "off"
-    #: usual time between two readings of a sensor; a reading is stale after twice that
-    sensor_interval_s: float = Field(60.0, gt=0, le=86400)
+    #: usual time between two readings of a sensor, s; a reading is stale after twice that.
+    #: "auto": learned per sensor from its traffic, between 1 and 10 minutes (service.inputs)
+    sensor_interval_s: Annotated[float, Field(gt=0, le=86400)] | Literal["auto"] = "auto"
     max_age_s: dict[str, float] = Field(default_factory=dict)
     forecast_max_age_s: float = Field(2 * BASE_PERIOD_S, gt=0, le=7 * 86400)
     comfort: ComfortSettings = ComfortSettings()
@@ -273,8 +295,13 @@ class RoomSettings(_Section):
     def topics(self, site: str) -> Topics:
         return Topics(self.base) if self.base else Topics.for_room(site, self.name)
 
-    def max_age_of(self, sensor: str) -> float:
-        return self.max_age_s.get(sensor, 2.0 * self.sensor_interval_s)
+    def max_age_of(self, sensor: str) -> float | None:
+        """The sensor's configured maximum age, s; None: learned from its traffic."""
+        if sensor in self.max_age_s:
+            return self.max_age_s[sensor]
+        if self.sensor_interval_s == "auto":
+            return None
+        return STALE_AFTER_INTERVALS * self.sensor_interval_s
 
     def comfort_band(self, timezone: str) -> ComfortBand:
         return ComfortBand(**self.comfort.model_dump(), timezone=timezone)

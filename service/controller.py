@@ -49,6 +49,7 @@ from models.control.decision import (
     one_step_prediction,
 )
 from models.control.offset import OneStepPrediction
+from models.control.pulse import SwingSample, detrended_swing_k
 from models.control.watchdog import WINDOW_S, MpcCycle
 from models.errors import ConfigError
 from models.room.changeover import Changeover, calendar_mode
@@ -84,6 +85,9 @@ log = logging.getLogger(__name__)
 #: history kept in memory: a day and an hour of grid rows (persistence forecast, warm start)
 HISTORY_PERIODS = 25 * 3600 // BASE_PERIOD_S + 1
 THERMOSTAT_PERIOD_S = 60
+#: how far the excitation's duty may move within a period (its mean moves every minute) for
+#: the period to count as one command's swing sample
+SAMPLE_DUTY_DRIFT = 0.05
 #: the time constant of the thermostat's mean duty that the excitation moves around, s
 THERMOSTAT_MEAN_S = 6 * 3600
 #: added to the solver's own time limit before the decision counts as hung, s (wall clock)
@@ -234,6 +238,9 @@ class RoomController:
         #: the thermostat's mean duty of the last hours (an exponential mean of its minute
         #: duties): what the excitation moves around
         self._thermostat_mean = 0.5
+        #: the command of the control period from t0, s: (t0, duty, pulse period), while it
+        #: alone drove the valve in every minute so far (a swing sample at the end)
+        self._pulse_window: tuple[int, float, int] | None = None
 
     @property
     def model(self) -> RoomModel | None:
@@ -307,13 +314,13 @@ class RoomController:
         valid_until_s = last.time_s + 2 * BASE_PERIOD_S  # as published by _publish, at the latest
         if last.mode != "mpc" or last.seq is None or valid_until_s <= now_s:
             return
-        wait_s = max(self.inputs.max_age_s[name] for name in REQUIRED_SENSORS)
+        wait_s = max(self.inputs.max_age(name) for name in REQUIRED_SENSORS)
         self._restored_until_s = min(valid_until_s, now_s + wait_s)
         self.kind, self.mode = DecisionKind.MPC, "mpc"
         self.reason = (f"restarted: the MPC command of {format_utc(last.time_s)} stays in force "
                        "until the next cycle")
         self.last_command = PublishedCommand(last.time_s, last.duty, "mpc",
-                                             self.settings.pwm_period_s, last.seq,
+                                             self._pulse_period_s(), last.seq,
                                              valid_until_s, True)
 
     def _restored_command_holds(self, now_s: float) -> bool:
@@ -375,6 +382,7 @@ class RoomController:
             self._feed_changeover(now_s)
             shadow_model = None
             if self.commissioning is not None:
+                self._sample_swing(t0_s, now_s)
                 self.commissioning.sync(now_s)
                 shadow_model = self.commissioning.shadow_model()
             problems = tuple(self.inputs.problems(now_s))
@@ -411,9 +419,10 @@ class RoomController:
             self._remember_watchdog(t0_s, decision.kind, decision.duty, decision.plan)
             self._remember_prediction(decision.kind, decision.plan)
             self.last_solve_ms = solve_ms
-            period = (self.settings.pwm_period_s if decision.mode == "mpc" or self._exciting
+            period = (self._pulse_period_s() if decision.mode == "mpc" or self._exciting
                       else THERMOSTAT_PERIOD_S)
             command = self._publish(decision.duty, decision.mode, period, now_s)
+            self._pulse_window = (t0_s, decision.duty, period)
             self.metrics.cycles.labels(self.name).inc()
             if decision.kind.is_fallback:
                 self.metrics.fallbacks.labels(self.name, decision.kind.value).inc()
@@ -660,9 +669,34 @@ class RoomController:
                                                  DecisionKind.SHADOW):
                 excited = self._excitation_duty(room_c, t_s)
                 duty = duty if excited is None else excited
-            period = self.settings.pwm_period_s if self._exciting else THERMOSTAT_PERIOD_S
+            period = (self._pulse_period_s() if self._exciting
+                      else THERMOSTAT_PERIOD_S)
+            window = self._pulse_window
+            if window is not None and not (period == window[2]
+                                           and abs(duty - window[1]) <= SAMPLE_DUTY_DRIFT):
+                self._pulse_window = None  # another command drove the valve
             self._publish(duty, "thermostat", period, now_s)
             self._publish_status(now_s)
+
+    def _pulse_period_s(self) -> int:
+        """The pulse period of the room's valve commands now, s."""
+        if self.commissioning is not None:
+            return self.commissioning.pulse_period_s()
+        return self.settings.pwm_period_s
+
+    def _sample_swing(self, t0_s: int, now_s: float) -> None:
+        """The control period before ``t0_s`` as a swing sample, where one command (the
+        excitation's, or the thermostat's holding the valve shut or open) drove the valve
+        throughout it (models.control.pulse)."""
+        window, self._pulse_window = self._pulse_window, None
+        if window is None or window[0] != t0_s - BASE_PERIOD_S:
+            return
+        start_s, duty, period_s = window
+        readings = self.inputs.readings("room_temperature", start_s, t0_s)
+        swing_k = detrended_swing_k([r.ts_s for r in readings], [r.value for r in readings])
+        if math.isfinite(swing_k):
+            assert self.commissioning is not None
+            self.commissioning.record_swing(SwingSample(period_s, duty, swing_k), now_s)
 
     def _floor_between_cycles(self, t_s: int, now_s: float) -> str | None:
         """The safety floor between two cycles: why the thermostat takes the room until the
@@ -844,12 +878,14 @@ class RoomController:
             signals = {}
             for name, age in ages.items():
                 latest = self.inputs.latest(name)
+                max_age = self.inputs.max_age(name)
+                interval = self.inputs.interval_s(name)
                 signals[name] = SignalPublic(
                     value=None if latest is None else latest.value,
                     age_s=None if age is None else round(age, 1),
-                    max_age_s=self.inputs.max_age_s[name],
-                    fresh=age is not None and age <= self.inputs.max_age_s[name],
-                )
+                    max_age_s=max_age, fresh=age is not None and age <= max_age,
+                    interval_s=None if interval is None else round(interval, 1),
+                    learned=self.inputs.learned(name))
             f_age = self.inputs.forecast_age_s(now_s)
             signals["forecast"] = SignalPublic(
                 value=None, age_s=None if f_age is None else round(f_age, 1),
@@ -877,10 +913,10 @@ class RoomController:
                 topics={"base": self.topics.base, "valve_command": self.topics.valve_command,
                         "status": self.topics.controller_status,
                         "availability": self.availability_topic},
-                lifecycle=self._lifecycle_public(),
+                lifecycle=self._lifecycle_public(now_s),
             )
 
-    def _lifecycle_public(self) -> LifecyclePublic | None:
+    def _lifecycle_public(self, now_s: float) -> LifecyclePublic | None:
         if self.commissioning is None:
             return None
         state, excitation = self.commissioning.state, self.commissioning.excitation
@@ -889,7 +925,9 @@ class RoomController:
             live=state.live, candidate=state.candidate, previous=state.previous,
             training_due=sim_datetime(state.training_due_s),
             shadow_cycles=state.shadow_cycles,
-            excitation_seed=None if excitation is None else excitation.seed)
+            excitation_seed=None if excitation is None else excitation.seed,
+            pulse_period_s=self._pulse_period_s(),
+            pulse=self.commissioning.pulse_text())
 
 
 def local_midnight_s(now_s: float, timezone: ZoneInfo) -> int:

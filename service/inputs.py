@@ -7,6 +7,10 @@ again (``duplicate``) or older than it (``out_of_order``): :data:`ACCEPTANCE_REA
 and logged by the caller. The grid row at ``t`` holds the latest temperatures at or before ``t``
 within their maximum age, the mean irradiance and the summed heat energy of the readings stamped
 in ``(t - 20 min, t]``.
+
+A sensor's maximum age is either configured, or learned from its traffic: twice the median
+interval between its recent accepted readings, that interval taken within
+:data:`LEARNED_INTERVAL_RANGE_S` (the lower end until two readings have come).
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from __future__ import annotations
 import math
 import threading
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Literal, get_args
 
@@ -34,6 +39,11 @@ REQUIRED_SENSORS = ("room_temperature", "neighbor_temperature", "ambient_tempera
 AcceptanceReason = Literal["future", "stale", "duplicate", "out_of_order", "not_finite",
                            "irregular"]
 ACCEPTANCE_REASONS: tuple[str, ...] = get_args(AcceptanceReason)
+#: the interval a learned maximum age assumes: at least the contract's minute, at most half a
+#: control period (a reading is then at most one period old when used), s
+LEARNED_INTERVAL_RANGE_S = (60.0, BASE_PERIOD_S / 2)
+#: a reading is stale after this many of its sensor's intervals
+STALE_AFTER_INTERVALS = 2.0
 
 
 @dataclass(frozen=True)
@@ -52,23 +62,27 @@ class ForecastReading:
 class RoomInputs:
     """The latest checked inputs of one room; thread-safe (MQTT thread writes, cycles read).
 
-    max_age_s : maximum age of each sensor's reading, s (simulated time)
+    max_age_s : maximum age of each sensor's reading, s (simulated time); None: learned from the
+        sensor's traffic (module docstring)
     forecast_max_age_s : a forecast received longer ago than this is not used
     future_tolerance_s : how far ahead of the controller's clock a timestamp may be, s
     """
 
-    def __init__(self, max_age_s: dict[str, float], forecast_max_age_s: float,
+    def __init__(self, max_age_s: Mapping[str, float | None], forecast_max_age_s: float,
                  future_tolerance_s: float = 60.0) -> None:
-        self.max_age_s = {name: float(max_age_s[name]) for name in SENSOR_NAMES}
+        self._configured_age_s = {name: None if max_age_s[name] is None
+                                  else float(max_age_s[name])  # type: ignore[arg-type]
+                                  for name in SENSOR_NAMES}
         self.forecast_max_age_s = forecast_max_age_s
         self.future_tolerance_s = future_tolerance_s
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()
         self._latest: dict[str, Reading] = {}
         self._recent: dict[str, deque[Reading]] = {n: deque(maxlen=256) for n in SENSOR_NAMES}
         # what a grid row can still use: a period of interval readings, an instant reading up to
         # its maximum age, and a period more for a cycle that runs late
-        self._keep_s = {n: max(BASE_PERIOD_S, self.max_age_s[n]) + BASE_PERIOD_S
-                        for n in SENSOR_NAMES}
+        longest = {n: STALE_AFTER_INTERVALS * LEARNED_INTERVAL_RANGE_S[1] if a is None else a
+                   for n, a in self._configured_age_s.items()}
+        self._keep_s = {n: max(BASE_PERIOD_S, longest[n]) + BASE_PERIOD_S for n in SENSOR_NAMES}
         self._forecast: ForecastReading | None = None
         self._supply: tuple[SupplyMode, float, float] | None = None
 
@@ -93,7 +107,7 @@ class RoomInputs:
             return "not_finite"
         with self._lock:
             last = self._latest.get(name)
-            why = self._plausible(ts_s, self.max_age_s[name], None if last is None else last.ts_s,
+            why = self._plausible(ts_s, self.max_age(name), None if last is None else last.ts_s,
                                   now_s)
             if why is None:
                 reading = Reading(value, ts_s, now_s)
@@ -135,14 +149,37 @@ class RoomInputs:
             return why
 
     # -- reading ---------------------------------------------------------------------------------
+    def learned(self, name: str) -> bool:
+        """The sensor's maximum age follows its traffic rather than a setting."""
+        return self._configured_age_s[name] is None
+
+    def max_age(self, name: str) -> float:
+        """The age beyond which the sensor's reading is stale now, s."""
+        configured = self._configured_age_s[name]
+        if configured is not None:
+            return configured
+        low, high = LEARNED_INTERVAL_RANGE_S
+        interval = self.interval_s(name)
+        return STALE_AFTER_INTERVALS * (low if interval is None else min(max(interval, low), high))
+
+    @property
+    def max_age_s(self) -> dict[str, float]:
+        """:meth:`max_age` of every sensor, s."""
+        return {name: self.max_age(name) for name in SENSOR_NAMES}
+
     def latest(self, name: str) -> Reading | None:
         with self._lock:
             return self._latest.get(name)
 
+    def readings(self, name: str, start_s: float, end_s: float) -> list[Reading]:
+        """The sensor's kept readings stamped in ``[start_s, end_s]``, oldest first."""
+        with self._lock:
+            return [r for r in self._recent[name] if start_s <= r.ts_s <= end_s]
+
     def fresh_value(self, name: str, now_s: float) -> float:
         """The latest reading if it is not older than its maximum age, else NaN."""
         reading = self.latest(name)
-        if reading is None or now_s - reading.ts_s > self.max_age_s[name]:
+        if reading is None or now_s - reading.ts_s > self.max_age(name):
             return math.nan
         return reading.value
 
@@ -158,16 +195,18 @@ class RoomInputs:
         ages = self.ages(now_s)
         for name in required:
             age = ages[name]
+            max_age = self.max_age(name)
             if age is None:
                 out.append(f"{name} missing")
-            elif age > self.max_age_s[name]:
-                text = (f"{name} {age / 60:.1f} min old (max {self.max_age_s[name] / 60:.1f} "
-                        "min)")
+            elif age > max_age:
+                text = f"{name} {age / 60:.1f} min old (max {max_age / 60:.1f} min)"
                 interval = self.interval_s(name)
-                if interval is not None and 2.0 * interval > self.max_age_s[name]:
-                    text += (f"; its readings come every {interval / 60:.1f} min: set the "
-                             f"room's sensor_interval_s = {math.ceil(interval):d} (or "
-                             f"max_age_s.{name})")
+                if interval is not None and STALE_AFTER_INTERVALS * interval > max_age:
+                    setting = (f"max_age_s.{name} = {math.ceil(STALE_AFTER_INTERVALS * interval):d}"
+                               if self.learned(name) else
+                               f"the room's sensor_interval_s = {math.ceil(interval):d} (or "
+                               f"max_age_s.{name})")
+                    text += f"; its readings come every {interval / 60:.1f} min: set {setting}"
                 out.append(text)
         return out
 
@@ -203,7 +242,7 @@ class RoomInputs:
                 best = math.nan
                 for r in reversed(self._recent[name]):
                     if r.ts_s <= t_s:
-                        if t_s - r.ts_s <= self.max_age_s[name]:
+                        if t_s - r.ts_s <= self.max_age(name):
                             best = r.value
                         break
                 values[name] = best

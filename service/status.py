@@ -27,12 +27,17 @@ class _Status(BaseModel):
 
 class SignalPublic(_Status):
     """One input signal: its latest value (None for the forecast, or before the first), the
-    latest reading's age and the age beyond which it is stale, s; fresh: age <= max_age_s."""
+    latest reading's age and the age beyond which it is stale, s; fresh: age <= max_age_s;
+    the median time between its recent readings, s, and whether max_age_s follows it."""
 
     value: float | None
     age_s: float | None = Field(description="age of the latest reading, simulated seconds")
     max_age_s: float
     fresh: bool
+    interval_s: float | None = Field(None, description="median time between recent readings, "
+                                     "simulated seconds (None: fewer than two)")
+    learned: bool = Field(False, description="max_age_s is twice the learned interval, not a "
+                          "setting")
 
 
 class OverridePublic(_Status):
@@ -77,8 +82,8 @@ class EnergyToday(_Status):
 
 class LifecyclePublic(_Status):
     """A commissioned room's lifecycle (``service.lifecycle``): the phase, since when and why,
-    the live and the candidate versions, when the next training job is due, and the
-    excitation's seed (None: off)."""
+    the live and the candidate versions, when the next training job is due, the
+    excitation's seed (None: off), and the pulse period of the valve's commands with why."""
 
     phase: str
     since: datetime
@@ -89,6 +94,10 @@ class LifecyclePublic(_Status):
     training_due: datetime | None
     shadow_cycles: int
     excitation_seed: int | None
+    pulse_period_s: int = Field(description="pulse period of the MPC's and the excitation's "
+                                "valve commands now, s")
+    pulse: str = Field(description="how the pulse period was chosen, or the measurement's "
+                       "progress")
 
 
 class RoomStatus(_Status):

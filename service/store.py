@@ -508,8 +508,12 @@ class Store:
     # -- the room's lifecycle (service.lifecycle) ----------------------------------------------
     def lifecycle(self, room: str) -> dict[str, Any] | None:
         """The room's stored lifecycle document, or None (none stored, or unreadable: logged)."""
-        rows = self._query("SELECT value FROM state WHERE room = ? AND key = 'lifecycle'",
-                           (room,))
+        return self.state_doc(room, "lifecycle")
+
+    def state_doc(self, room: str, key: str) -> dict[str, Any] | None:
+        """The room's stored document ``key`` of the state table, or None (none stored, or
+        unreadable: logged)."""
+        rows = self._query("SELECT value FROM state WHERE room = ? AND key = ?", (room, key))
         if not rows:
             return None
         try:
@@ -517,21 +521,26 @@ class Store:
         except (TypeError, ValueError):
             doc = None
         if not isinstance(doc, dict):
-            log.error("store: room %s: the stored lifecycle is not a JSON object; left out",
-                      room)
+            log.error("store: room %s: the stored %s is not a JSON object; left out", room, key)
             return None
         return doc
+
+    def set_state_doc(self, room: str, key: str, doc: dict[str, Any], now_s: float,
+                      event: str | None, reason: str = "", actor: str = "") -> None:
+        """Store the room's document ``key`` (JSON, finite numbers only) in the state table and
+        audit the change as ``event`` (None: not audited), in one transaction."""
+        text = json.dumps(doc, sort_keys=True, allow_nan=False)
+        with self._transaction() as db:
+            db.execute("INSERT OR REPLACE INTO state VALUES (?, ?, ?)", (room, key, text))
+            if event is not None:
+                db.execute("INSERT INTO audit (time_s, room, event, reason, actor) "
+                           "VALUES (?, ?, ?, ?, ?)", (now_s, room, event, reason[:500], actor))
 
     def set_lifecycle(self, room: str, doc: dict[str, Any], now_s: float, event: str | None,
                       reason: str = "", actor: str = "") -> None:
         """Store the room's lifecycle document and audit the change as ``event`` (None: a
         change of counters, not audited), in one transaction."""
-        text = json.dumps(doc, sort_keys=True, allow_nan=False)
-        with self._transaction() as db:
-            db.execute("INSERT OR REPLACE INTO state VALUES (?, 'lifecycle', ?)", (room, text))
-            if event is not None:
-                db.execute("INSERT INTO audit (time_s, room, event, reason, actor) "
-                           "VALUES (?, ?, ?, ?, ?)", (now_s, room, event, reason[:500], actor))
+        self.set_state_doc(room, "lifecycle", doc, now_s, event, reason, actor)
 
     # -- maintenance ---------------------------------------------------------------------------
     def prune(self, before_s: float) -> int:

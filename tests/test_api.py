@@ -50,7 +50,8 @@ def test_health_ready_and_status(api: tuple[TestClient, Runtime]) -> None:
     assert room["mode"] == "thermostat" and room["model_loaded"] is False
     assert room["kind"] is None  # no cycle yet
     assert room["signals"]["room_temperature"] == {"value": None, "age_s": None,
-                                                   "max_age_s": 120.0, "fresh": False}
+                                                   "max_age_s": 120.0, "fresh": False,
+                                                   "interval_s": None, "learned": True}
     assert room["topics"]["valve_command"] == "icnn-mpc/t/r1/valve/command"
     runtime.run_cycle(int(T0), T0)
     room = client.get("/status").json()["rooms"]["r1"]

@@ -406,10 +406,13 @@ def test_a_site_commissions_itself_from_an_empty_store(tmp_path: Path) -> None:
     assert (run.cycles[first_mpc].time_s - JAN) / 86400 < 5.0
     store = Store(tmp_path / "s.sqlite")
     doc = store.lifecycle("room")
+    evidence = store.state_doc("room", "pulse")
     events = [e.event for e in reversed(store.audit("room"))]
     store.close()
     assert doc is not None and doc["phase"] in ("mpc", "shadow")  # a retrained one may shadow
     assert doc["live"].endswith("-armax")
+    pulse = [e for e in events if e == "pulse period"]
+    events = [e for e in events if e != "pulse period"]
     assert events[:2] == ["lifecycle commissioning", "lifecycle shadow"]
     assert set(events) == {"lifecycle commissioning", "lifecycle shadow", "lifecycle mpc"}
     # retraining: a candidate shadows again after the first MPC phase, while the live acts
@@ -421,6 +424,47 @@ def test_a_site_commissions_itself_from_an_empty_store(tmp_path: Path) -> None:
     assert capacity == pytest.approx(0.39, abs=0.03)  # UMAR's panels, not the 0.25 default
     mpc = [c for c in run.cycles[first_mpc:] if c.kind == "mpc"]
     assert len(mpc) > 40 and max(c.duty for c in mpc) > 0.0
+    # with January's warm supply UMAR's air swings about 0.6 K in a 20-minute pulse (0.3 K in
+    # July): the room measures it and pulses at 600 s
+    assert pulse == ["pulse period"] and evidence is not None, evidence
+    assert evidence["chosen"]["period_s"] == 600, evidence["chosen"]
+    assert 0.45 < evidence["chosen"]["swing_k"]["1200"] < 0.8
+
+
+@pytest.mark.slow  # five simulated days, minute by minute
+def test_a_fast_room_pulses_at_the_period_its_swing_allows(tmp_path: Path) -> None:
+    """A population room whose light air swings about 1 K within a 20-minute pulse: while it
+    commissions, the excitation pulses at 1200, 600 and 300 s in turn, the controller chooses
+    300 s from the swing it measured (stored and audited once), and the excitation's pulses
+    then open the valve four times in every 20 minutes."""
+    from service.backtest.loop import BacktestSpec, run_backtest
+    from service.simroom.device import WeatherSource
+
+    params = replace(draw_rooms(13, seed=29)[1].params, mode="cooling")
+    room = RoomSettings(name="room", supply_mode="cooling",
+                        commissioning={"min_days": 30, "holdout_days": 1,
+                                       "pulse_min_samples": 3})
+    spec = BacktestSpec(controller="commissioned", start_s=parse_utc("2021-07-05"), days=5,
+                        room=room, params=params, warmup_days=0.1, registry=tmp_path / "m")
+    run = run_backtest(spec, WeatherSource(None, 1), store_path=tmp_path / "s.sqlite")
+    store = Store(tmp_path / "s.sqlite")
+    evidence = store.state_doc("room", "pulse")
+    chosen_at = [e.time_s for e in store.audit("room") if e.event == "pulse period"]
+    store.close()
+    assert evidence is not None and evidence["chosen"]["period_s"] == 300, evidence
+    assert evidence["chosen"]["swing_k"]["1200"] > 0.8 and len(chosen_at) == 1
+    m = run.minutes
+    edges = []  # valve openings per excitation cycle with a duty that switches it
+    for c in run.cycles:
+        if c.time_s <= chosen_at[0] or "excitation level" not in c.reason or \
+                not 0.2 <= c.duty <= 0.8:
+            continue
+        inside = (m.time_s > c.time_s) & (m.time_s <= c.time_s + BASE_PERIOD_S)
+        if not m.commanded[inside].all():
+            continue
+        open_ = m.open_fraction[inside] > 0.5
+        edges.append(int(np.sum(open_[1:] & ~open_[:-1]) + open_[0]))
+    assert len(edges) >= 3 and np.median(edges) == 4, edges
 
 
 def test_a_failed_training_job_is_reported_by_its_last_line(tmp_path: Path) -> None:

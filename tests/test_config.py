@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from models.errors import ConfigError
-from service.config import load_settings
+from service.config import RoomSettings, load_settings
 
 GOOD = """
 site = "nest"
@@ -53,7 +53,8 @@ def test_the_file_is_read_and_the_environment_wins(tmp_path: Path,
     room = s.rooms[0]
     assert room.topics(s.site).base == "icnn-mpc/nest/bedroom-1"
     assert room.comfort_band(s.timezone).lower_c == 21.5
-    assert room.max_age_of("room_temperature") == 120.0
+    assert room.max_age_of("room_temperature") is None  # learned from the traffic
+    assert RoomSettings(name="r", sensor_interval_s=300).max_age_of("room_temperature") == 600.0
     assert s.availability_topic == "icnn-mpc/nest/controller/availability"
     assert s.token() is None
 

@@ -271,12 +271,14 @@ def test_the_dashboard_in_chromium(mosquitto_broker: Broker, demo_models: list[P
         tmp_path / "controller.toml", broker_port=mosquitto_broker.port, api_port=api_port,
         store=tmp_path / "store.sqlite", site="dash",
         rooms=[{"name": "umar", "base": BASE, "models": [str(p) for p in demo_models],
-                "max_heat_kwh": 0.25, "sensor_interval_s": 360}])
+                "max_heat_kwh": 0.25}])
     recorder = Recorder(mosquitto_broker.host, mosquitto_broker.port, [f"{BASE}/valve/command"])
     page = Page(*found, Path(tempfile.mkdtemp(dir=tmp_path)), tmp_path / "chromedriver.log")
     clock = TimeBase.now("2021-07-10T00:00:00Z", SPEED)
+    # a gateway every 5 minutes, and no interval in the settings: the controller learns it
     room = Process(["sim-room", "--port", str(mosquitto_broker.port), "--base", BASE,
-                    "--seed", "3", *clock.args()], tmp_path / "sim-room.log")
+                    "--seed", "3", "--publish-interval", "300", *clock.args()],
+                   tmp_path / "sim-room.log")
     serve = Serve(config, clock, api_port, tmp_path / "serve.log")
     try:
         serve.wait_healthy()
@@ -316,6 +318,8 @@ def _check_live_page(page: Page, serve: Serve) -> None:
              and page.text("[data-room=umar] [data-field=reason]").startswith("mpc:"), 40,
              "the page to show the MPC in charge", every_s=0.2)
     wait_for(lambda: page.count("temperature", "predicted") >= 6, 10, "the plan on the plot")
+    assert page.text("[data-room=umar] tr[data-signal=room_temperature] td.max") == \
+        "10 min (learned: every 5 min)"
     assert d.execute_script("return window.__loadedOnce;") == "yes"
     # the plot has data: the history since the start, the band, the plan and the inputs
     assert page.count("temperature", "measured") >= 20

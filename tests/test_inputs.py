@@ -111,3 +111,42 @@ def test_a_stale_reading_of_a_slow_gateway_says_which_setting_to_change() -> Non
                          "300 (or max_age_s.room_temperature)")
     stopped = next(p for p in problems if p.startswith("ambient_temperature"))
     assert "sensor_interval_s" not in stopped
+
+
+def _learning() -> RoomInputs:
+    return RoomInputs(dict.fromkeys(("room_temperature", "neighbor_temperature",
+                                     "ambient_temperature", "solar_irradiance", "heat_energy")),
+                      forecast_max_age_s=2400.0, future_tolerance_s=60.0)
+
+
+def test_a_learned_maximum_age_follows_a_five_minute_gateway() -> None:
+    """With no interval configured, a sensor read every 5 minutes is stale after 10: the cycle
+    at :00 uses the reading of :55 (with 2 minutes it would have fallen back), and the row holds
+    it; before two readings the contract's minute applies."""
+    inputs = _learning()
+    assert inputs.max_age("room_temperature") == 120.0 and inputs.learned("room_temperature")
+    for k in range(6):
+        ts = T0 - 1800 + 300 * k
+        assert inputs.accept_sensor("room_temperature", 23.0 + 0.1 * k, ts, ts + 2) is None
+    assert inputs.interval_s("room_temperature") == 300.0
+    assert inputs.max_age("room_temperature") == 600.0
+    assert inputs.problems(T0 + 240, ("room_temperature",)) == []
+    assert inputs.grid_row(T0).room_temperature == pytest.approx(23.5)
+    stale = inputs.problems(T0 - 300 + 601, ("room_temperature",))
+    assert stale == ["room_temperature 10.0 min old (max 10.0 min)"]
+
+
+def test_a_learned_interval_is_capped_at_half_a_period_and_the_problem_names_the_setting() -> None:
+    """Readings every 15 minutes are not trusted for 30: the learned interval stops at 10
+    minutes, and the stale reading's problem names max_age_s, the setting that would accept it."""
+    inputs = _learning()
+    for k in range(4):
+        ts = T0 + 900 * k
+        assert inputs.accept_sensor("ambient_temperature", 20.0, ts, ts) is None
+    assert inputs.max_age("ambient_temperature") == 2 * BASE_PERIOD_S / 2
+    now = T0 + 2700 + 1300
+    (problem,) = inputs.problems(now, ("ambient_temperature",))
+    assert problem.endswith("its readings come every 15.0 min: set "
+                            "max_age_s.ambient_temperature = 1800")
+    # a reading older than the learned age on arrival is refused as stale
+    assert inputs.accept_sensor("ambient_temperature", 20.0, now - 1300, now) == "stale"

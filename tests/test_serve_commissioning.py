@@ -153,9 +153,15 @@ def test_a_room_without_a_model_commissions_itself_to_the_mpc(
     # MPC commands reached the device after the shadow
     commands = [json.loads(p) for p, _ in recorder.on("/valve/command")]
     assert any(c["mode"] == "mpc" and parse_utc(c["ts"]) >= first_mpc_s for c in commands)
-    # the excitation's commands: the thermostat's mode and renewal, the MPC's pulse period
-    excitation = [c for c in commands if c["mode"] == "thermostat" and c["period_s"] == 1200]
+    # the excitation's commands: the thermostat's mode and renewal, the pulse periods it
+    # measures in turn (the thermostat's own are minute commands)
+    excitation = [c for c in commands if c["mode"] == "thermostat" and c["period_s"] > 60]
     assert len({round(c["duty"], 2) for c in excitation} - {0.0, 1.0}) >= 5
+    assert {c["period_s"] for c in excitation} == {1200, 600, 300}
+    # the period chosen from the measured swing is the MPC's
+    chosen = status["lifecycle"]
+    assert chosen["pulse"].startswith("pulses of "), chosen["pulse"]
+    assert {c["period_s"] for c in commands if c["mode"] == "mpc"} == {chosen["pulse_period_s"]}
     assert all(parse_utc(c["valid_until"]) - parse_utc(c["ts"]) == 120 for c in excitation)
     assert (first_mpc_s - clock.start_s) / 86400 < 5.0
     print(f"commissioned: MPC from {format_utc(first_mpc_s)}, live {live}, "

@@ -348,13 +348,14 @@
     v.lifecycle.textContent = lc ? `${lc.phase} since ${fmtFull(ms(lc.since))}`
       + (lc.live ? `, live ${lc.live}` : "") + (lc.candidate ? `, in shadow ${lc.candidate}` : "")
       + (lc.training_due ? `, next training ${fmtFull(ms(lc.training_due))}` : "")
+      + `; ${lc.pulse}`
       : "off: the models of the settings";
     v.lifecycle.dataset.phase = lc ? lc.phase : "";
 
     for (const [sig, x] of Object.entries(s.signals)) {
       let cells = v.signalCells.get(sig);
       if (!cells) {
-        cells = { value: el("td"), age: el("td", { class: "age" }), max: el("td"),
+        cells = { value: el("td"), age: el("td", { class: "age" }), max: el("td", { class: "max" }),
           fresh: el("td") };
         v.signalCells.set(sig, cells);
         v.signalRows.append(el("tr", { "data-signal": sig }, el("td", { text: sig }),
@@ -364,7 +365,9 @@
         : `${fmtNum(x.value, sig === "heat_energy" ? 4 : 2)} ${SENSOR_UNITS[sig] ?? ""}`;
       cells.age.textContent = fmtAge(x.age_s);
       cells.age.dataset.ageS = x.age_s === null ? "" : String(x.age_s);
-      cells.max.textContent = fmtAge(x.max_age_s);
+      cells.max.textContent = fmtAge(x.max_age_s) + (x.learned ? (x.interval_s === null
+        ? " (learned)" : ` (learned: every ${fmtAge(x.interval_s)})`) : "");
+      cells.max.dataset.learned = String(Boolean(x.learned));
       cells.fresh.textContent = x.age_s === null ? "missing" : x.fresh ? "fresh" : "stale";
       cells.fresh.className = x.fresh ? "fresh" : "stale";
     }
