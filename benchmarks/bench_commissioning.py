@@ -113,6 +113,7 @@ def run_room(job: dict[str, Any]) -> dict[str, Any]:
     store = Store(folder / "commissioned.sqlite")
     doc = store.lifecycle("room") or {}
     out["lifecycle"] = {k: doc.get(k) for k in ("phase", "live", "previous", "reason")}
+    out["pulse"] = (store.state_doc("room", "pulse") or {}).get("chosen")
     out["events"] = [f"{format_utc(e.time_s)} {e.event}: {e.reason}"[:300]
                      for e in reversed(store.audit("room", 100))]
     store.close()
@@ -214,7 +215,8 @@ def main() -> int:
         for result in pool.map(run_room, jobs):
             a = result.get("after")
             say(f"{result['room']} {result['climate']} {result['season']}: MPC from day "
-                f"{result['mpc_day']}, live {result['lifecycle'].get('live')}; after: " +
+                f"{result['mpc_day']}, live {result['lifecycle'].get('live')}, pulses "
+                f"{(result['pulse'] or {}).get('period_s', 'not chosen')}; after: " +
                 ("-" if a is None else
                  f"{a['commissioned']['violation_kh']:.2f} K h / "
                  f"{a['commissioned']['energy_kwh']:.1f} kWh against the thermostat's "
