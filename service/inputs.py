@@ -171,6 +171,21 @@ class RoomInputs:
         with self._lock:
             return self._latest.get(name)
 
+    def due(self, t_s: float) -> list[str]:
+        """The instant sensors whose next reading, by their cadence, is stamped at or before
+        ``t_s`` and has not come: their latest is older than ``t_s`` by at least one interval
+        (less a second) and by less than two (a sensor silent longer is not waited for)."""
+        out = []
+        with self._lock:
+            for name in INSTANT_SENSORS:
+                latest = self._latest.get(name)
+                interval = self.interval_s(name)
+                if latest is None or interval is None:
+                    continue
+                if interval - 1.0 <= t_s - latest.ts_s < 2.0 * interval:
+                    out.append(name)
+        return out
+
     def readings(self, name: str, start_s: float, end_s: float) -> list[Reading]:
         """The sensor's kept readings stamped in ``[start_s, end_s]``, oldest first."""
         with self._lock:

@@ -42,6 +42,10 @@ RETAINED_COMMAND_SETTLE_S = 0.5
 #: the least solve time limit a room's share of the site cycle budget gives, wall s (a search
 #: cut there still returns its best plan and its proven gap, status time_limit)
 MIN_SOLVE_SHARE_S = 0.1
+#: a cycle waits at most this long for the readings due at its instant, simulated s, and at
+#: most READING_GRACE_WALL_S wall s (``Runtime.await_due_readings``)
+READING_GRACE_S = 60.0
+READING_GRACE_WALL_S = 1.0
 
 
 def load_room_model(room: RoomSettings) -> RoomModel | None:
@@ -190,6 +194,7 @@ class Runtime:
         own ``solve_time_limit_s`` or its even share of what is left of ``site_cycle_budget_s``,
         whichever is less (at least :data:`MIN_SOLVE_SHARE_S`).
         """
+        self.await_due_readings(t0_s, now_s)
         started = time.perf_counter()
         deadline = started + self.settings.site_cycle_budget_s
         rooms = list(self.rooms.values())
@@ -211,6 +216,24 @@ class Runtime:
                 self.training.start_due(self.rooms, now_s)
             except Exception:
                 log.exception("starting a training job at %d failed", t0_s)
+
+    def await_due_readings(self, t0_s: int, now_s: float) -> dict[str, list[str]]:
+        """Wait until every room's readings stamped at ``t0_s`` that its sensors' cadence makes
+        due have come (:meth:`RoomInputs.due`), for at most :data:`READING_GRACE_S` simulated
+        s after ``t0_s`` and :data:`READING_GRACE_WALL_S` wall s; returns those still missing
+        by room. A gateway's readings of :00 reach the broker just after the wake-up, and at
+        an accelerated clock even a millisecond is simulated seconds."""
+        budget_s = min(READING_GRACE_WALL_S,
+                       (t0_s + READING_GRACE_S - now_s) / max(self.clock.speed, 1e-9))
+        deadline = time.monotonic() + budget_s
+        while True:
+            missing = {name: due for name, room in self.rooms.items()
+                       if (due := room.inputs.due(t0_s))}
+            if not missing or time.monotonic() >= deadline:
+                if missing:
+                    log.debug("cycle %d: not come in time: %s", t0_s, missing)
+                return missing
+            time.sleep(0.002)
 
     def run_minute(self, t_s: int, now_s: float) -> None:
         for room in list(self.rooms.values()):

@@ -544,3 +544,39 @@ def test_a_july_start_is_not_locked_into_heating(tmp_path: Path) -> None:
     restarted.rooms["r"].restore(t + 60)
     assert restarted.rooms["r"].supply_mode(t + 60) == "heating"
     restarted.stop()
+
+
+def test_a_cycle_waits_briefly_for_the_readings_due_at_its_instant(tmp_path: Path) -> None:
+    """A gateway reading every minute: the :00 readings that arrive 50 ms after the wake-up
+    make the cycle's row; a cycle that runs late does not wait, and a sensor silent for two
+    intervals is not waited for."""
+    import threading
+
+    runtime = _create(Settings(site="t", store=StoreSettings(path=tmp_path / "s.sqlite"),
+                               rooms=[RoomSettings(name="r0", commissioning={"enabled": False})]))
+    inputs = runtime.rooms["r0"].inputs
+    t0 = int(T0) + 1200
+    sensors = ("room_temperature", "neighbor_temperature", "ambient_temperature")
+    for k in range(4, 0, -1):
+        for name in sensors:
+            assert inputs.accept_sensor(name, 20.0, t0 - 60 * k, t0 - 60 * k) is None
+    assert inputs.due(t0) == list(sensors)
+
+    def late() -> None:
+        for name in sensors:
+            inputs.accept_sensor(name, 23.0, t0, t0 + 2)
+
+    timer = threading.Timer(0.05, late)
+    timer.start()
+    runtime.run_cycle(t0, t0 + 1.0)
+    timer.join()
+    row = runtime.store.readings("r0", t0, t0)[0]
+    assert row.room_temperature == 23.0 and row.ambient_temperature == 23.0
+    # late by more than the grace: no wait, the reading of a minute before makes the row
+    t1 = t0 + 1200
+    for name in sensors:
+        assert inputs.accept_sensor(name, 21.0, t1 - 60, t1 - 60) is None
+    assert runtime.await_due_readings(t1, t1 + 61.0) == {"r0": list(sensors)}
+    # silent for two intervals: not due
+    assert inputs.due(t1 + 120) == []
+    runtime.store.close()
