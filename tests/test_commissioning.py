@@ -322,6 +322,8 @@ def test_the_models_command_lists_promotes_and_rolls_back(
     listed = json.loads(capsys.readouterr().out)
     assert [(v["version"], v["accepted"]) for v in listed["versions"]] == [(good, True),
                                                                           (bad, False)]
+    # serve has not run the room: no phase start is made up
+    assert listed["since"] is None and listed["reason"].startswith("no lifecycle stored yet")
     assert main(["models", "promote", "r1", bad, *now]) == 2  # rejected by the gate
     assert "rejected by the gate" in capsys.readouterr().err
     assert main(["models", "promote", "r1", good, *now, "--actor", "alice"]) == 0

@@ -68,8 +68,12 @@ def run(args: argparse.Namespace) -> int:
         elif args.action == "rollback":
             lifecycle.rollback(now, actor)
         state = lifecycle.state
-        out = {"room": room.name, "phase": state.phase, "since": format_utc(state.since_s),
-               "reason": state.reason, "live": state.live, "candidate": state.candidate,
+        stored = store.lifecycle(room.name) is not None
+        out = {"room": room.name, "phase": state.phase,
+               "since": format_utc(state.since_s) if stored else None,
+               "reason": state.reason if stored else
+               "no lifecycle stored yet: serve has not run this room",
+               "live": state.live, "candidate": state.candidate,
                "previous": state.previous,
                "versions": summary(registry.versions(room.name), state.live, state.candidate)}
         print(json.dumps(out, indent=2))
