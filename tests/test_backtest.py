@@ -32,6 +32,7 @@ from service.config import RoomSettings
 from service.controller import RoomController
 from service.runtime import load_room_model
 from service.simroom.device import WeatherSource
+from service.store import Store
 from service.topics import Topics, valve_command_payload
 
 START = "2021-07-10"
@@ -311,6 +312,17 @@ def test_backtest_command_writes_kpi_and_figure(tmp_path: Path,
     assert json.loads((out / "kpi.json").read_text())["cycles"] == 36
     assert main(["backtest", "--controller", "mpc", "--start", START, "--days", "1",
                  "--out", str(out)]) == 2
+    # a room that commissions itself, its store kept beside the figures
+    assert main(["backtest", "--controller", "commissioned", "--start", START, "--days", "0.5",
+                 "--warmup-days", "0.1", "--forms", "armax", "--out", str(out / "c")]) == 0
+    capsys.readouterr()
+    store = Store(out / "c" / "store.sqlite")
+    doc, decisions = store.lifecycle("room"), store.decisions("room", 0, 2**40)
+    store.close()
+    assert doc is not None and doc["phase"] == "commissioning"
+    assert any("excitation level" in d.reason for d in decisions)
+    assert main(["backtest", "--controller", "thermostat", "--start", START, "--days", "1",
+                 "--forms", "armax", "--out", str(out)]) == 2
 
 
 def test_the_oracle_plans_with_the_mpcs_margin() -> None:

@@ -36,10 +36,19 @@ def register(subparsers: Any) -> None:
         ),
     )
     parser.add_argument("--controller", required=True,
-                        choices=("mpc", "thermostat", "thermostat-fixed", "oracle"),
+                        choices=("mpc", "thermostat", "thermostat-fixed", "oracle",
+                                 "commissioned"),
                         help="thermostat: the controller without a model (the band-following "
                         "thermostat); thermostat-fixed: the gateway's thermostat on one "
-                        "setpoint all day, no controller")
+                        "setpoint all day, no controller; commissioned: a room without a "
+                        "model that commissions itself from an empty store (store and model "
+                        "versions in --out)")
+    parser.add_argument("--forms", default=None, metavar="FORM[,FORM]",
+                        help="commissioned: what the training jobs train (default: the "
+                        "service's, armax and picnn-mass)")
+    parser.add_argument("--min-days", dest="min_days", type=float, default=None,
+                        help="commissioned: days of data before the first training job "
+                        "(default: the service's, 7)")
     parser.add_argument("--model", action="append", default=[], metavar="FILE",
                         help="model artifact (repeatable: a 20-minute and a 180-minute model for "
                         "the paper's horizon); needed by mpc, sets the oracle's horizon")
@@ -118,6 +127,20 @@ def run(args: argparse.Namespace) -> int:
             room_fields[key] = getattr(args, key)
     if args.safety_floor is not None:
         room_fields["safety_floor"] = args.safety_floor == "on"
+    commissioned = args.controller == "commissioned"
+    if commissioned:
+        if args.model:
+            raise CommandError("--controller commissioned trains its own models; leave out "
+                               "--model")
+        c: dict[str, Any] = {}
+        if args.forms is not None:
+            c["forms"] = [f.strip() for f in args.forms.split(",") if f.strip()]
+        if args.min_days is not None:
+            c["min_days"] = args.min_days
+            c["holdout_days"] = min(2.0, args.min_days / 2.0)
+        room_fields["commissioning"] = c
+    elif args.forms is not None or args.min_days is not None:
+        raise CommandError("--forms and --min-days belong to --controller commissioned")
     try:
         room = RoomSettings(**room_fields)
     except ValidationError as exc:
@@ -129,18 +152,22 @@ def run(args: argparse.Namespace) -> int:
         controller=args.controller, start_s=parse_utc(args.start), days=args.days, room=room,
         params=RoomParameters.from_file(args.room) if args.room else RoomParameters(),
         forecast=args.forecast, events=args.events, seed=args.seed,
-        warmup_days=args.warmup_days, oracle_pwm_period_s=args.oracle_pwm_period)
+        warmup_days=args.warmup_days, oracle_pwm_period_s=args.oracle_pwm_period,
+        registry=args.out / "models" if commissioned else None)
     weather = WeatherSource(args.weather, args.seed)
     kpi = backtest_to(spec, weather, model, args.out, label=args.controller,
-                      extra={"weather": weather.description})
+                      extra={"weather": weather.description},
+                      store_path=args.out / "store.sqlite" if commissioned else None)
     print(json.dumps({k: kpi[k] for k in KPI_KEYS}, indent=2))
     print(f"backtest: wrote {args.out / 'kpi.json'} and {args.out / 'run.png'}", file=sys.stderr)
     return 0
 
 
 def backtest_to(spec: BacktestSpec, weather: WeatherSource, model: RoomModel | None, out: Path,
-                *, label: str, extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Run one backtest with progress on stderr and write its outputs into ``out``."""
+                *, label: str, extra: dict[str, Any] | None = None,
+                store_path: Path | None = None) -> dict[str, Any]:
+    """Run one backtest with progress on stderr and write its outputs into ``out``
+    (``store_path``: keep the controller's store there, else a temporary file)."""
     from service.backtest.figures import plot_run
     from service.backtest.kpi import closed_loop_figures, write_outputs
     from service.backtest.loop import run_backtest
@@ -152,7 +179,10 @@ def backtest_to(spec: BacktestSpec, weather: WeatherSource, model: RoomModel | N
               f"heating {k['heating_energy_kwh']:.2f} kWh, fallback {k['fallback_fraction']}, "
               f"solve p95 {k['solve_time_ms']['p95']} ms", file=sys.stderr, flush=True)
 
-    result = run_backtest(spec, weather, model, progress=progress)
+    if store_path is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        store_path.unlink(missing_ok=True)  # from an empty store
+    result = run_backtest(spec, weather, model, progress=progress, store_path=store_path)
     kpi = write_outputs(result, out, extra)
     plot_run(result, kpi, out / "run.png", label)
     return kpi
