@@ -181,6 +181,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--population-seed", type=int, default=11)
     parser.add_argument("--rooms", type=int, default=8)
+    parser.add_argument("--only", default=None, metavar="ROOM[,ROOM]",
+                        help="of those rooms, run only these (e.g. room00,room03)")
     parser.add_argument("--climates", default="basel,synthetic")
     parser.add_argument("--days", type=float, default=42.0)
     parser.add_argument("--after-days", type=float, default=28.0)
@@ -198,6 +200,9 @@ def main() -> int:
         parser.error(f"--climates: unknown {unknown}; known: {sorted(CLIMATES)}")
     population = [r for r in draw_rooms(3 * args.rooms, seed=args.population_seed)
                   if r.climate != "payerne"][:args.rooms]
+    if args.only is not None:
+        wanted = set(args.only.split(","))
+        population = [r for r in population if r.name in wanted]
     jobs = []
     for room in population:
         for climate in climates:
