@@ -42,9 +42,10 @@ RETAINED_COMMAND_SETTLE_S = 0.5
 #: the least solve time limit a room's share of the site cycle budget gives, wall s (a search
 #: cut there still returns its best plan and its proven gap, status time_limit)
 MIN_SOLVE_SHARE_S = 0.1
-#: a cycle waits at most this long for the readings due at its instant, simulated s, and at
-#: most READING_GRACE_WALL_S wall s (``Runtime.await_due_readings``)
-READING_GRACE_S = 60.0
+#: a cycle waits at most this long for the readings due at its instant, simulated s (a fifth
+#: of the period, less than a 5-minute gateway's interval), and at most READING_GRACE_WALL_S
+#: wall s (``Runtime.await_due_readings``)
+READING_GRACE_S = 240.0
 READING_GRACE_WALL_S = 1.0
 
 

@@ -551,6 +551,7 @@ def test_a_cycle_waits_briefly_for_the_readings_due_at_its_instant(tmp_path: Pat
     make the cycle's row; a cycle that runs late does not wait, and a sensor silent for two
     intervals is not waited for."""
     import threading
+    import time
 
     runtime = _create(Settings(site="t", store=StoreSettings(path=tmp_path / "s.sqlite"),
                                rooms=[RoomSettings(name="r0", commissioning={"enabled": False})]))
@@ -576,7 +577,9 @@ def test_a_cycle_waits_briefly_for_the_readings_due_at_its_instant(tmp_path: Pat
     t1 = t0 + 1200
     for name in sensors:
         assert inputs.accept_sensor(name, 21.0, t1 - 60, t1 - 60) is None
-    assert runtime.await_due_readings(t1, t1 + 61.0) == {"r0": list(sensors)}
+    started = time.monotonic()
+    assert runtime.await_due_readings(t1, t1 + 241.0) == {"r0": list(sensors)}
+    assert time.monotonic() - started < 0.5  # the 1 s a cycle on time could wait: not waited
     # silent for two intervals: not due
     assert inputs.due(t1 + 120) == []
     runtime.store.close()
