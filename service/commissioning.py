@@ -22,7 +22,13 @@ from numpy.typing import NDArray
 from models.control.decision import RoomModel
 from models.control.excitation import Excitation
 from models.control.horizon import ONE_MODEL_STEPS, parse_steps
-from models.control.pulse import PulseChoice, SwingSample, choose_pulse_period, measuring_period_s
+from models.control.pulse import (
+    PulseChoice,
+    SwingSample,
+    choose_pulse_period,
+    measuring_period_s,
+    pulsing_counts,
+)
 from models.errors import ConfigError, DataError
 from models.icnn import gate
 from models.icnn.dataset import MeasurementTable, to_base_grid
@@ -260,8 +266,7 @@ class RoomCommissioning:
         if self.pulse_choice is not None:
             return self.pulse_choice.reason
         if self.measuring_pulse():
-            counts = {p: sum(1 for s in self.pulse_samples if s.period_s == p and s.pulsing())
-                      for p in self.settings.pulse_periods_s}
+            counts = pulsing_counts(self.pulse_samples, self.settings.pulse_periods_s)
             steady = sum(1 for s in self.pulse_samples if s.steady())
             need = self.settings.pulse_min_samples
             return ("pulse period being measured: pulsing samples " + ", ".join(

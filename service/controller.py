@@ -689,13 +689,14 @@ class RoomController:
         excitation's, or the thermostat's holding the valve shut or open) drove the valve
         throughout it (models.control.pulse)."""
         window, self._pulse_window = self._pulse_window, None
-        if window is None or window[0] != t0_s - BASE_PERIOD_S:
+        assert self.commissioning is not None
+        if (window is None or window[0] != t0_s - BASE_PERIOD_S
+                or not self.commissioning.measuring_pulse()):
             return
         start_s, duty, period_s = window
         readings = self.inputs.readings("room_temperature", start_s, t0_s)
         swing_k = detrended_swing_k([r.ts_s for r in readings], [r.value for r in readings])
         if math.isfinite(swing_k):
-            assert self.commissioning is not None
             self.commissioning.record_swing(SwingSample(period_s, duty, swing_k), now_s)
 
     def _floor_between_cycles(self, t_s: int, now_s: float) -> str | None:
@@ -913,10 +914,10 @@ class RoomController:
                 topics={"base": self.topics.base, "valve_command": self.topics.valve_command,
                         "status": self.topics.controller_status,
                         "availability": self.availability_topic},
-                lifecycle=self._lifecycle_public(now_s),
+                lifecycle=self._lifecycle_public(),
             )
 
-    def _lifecycle_public(self, now_s: float) -> LifecyclePublic | None:
+    def _lifecycle_public(self) -> LifecyclePublic | None:
         if self.commissioning is None:
             return None
         state, excitation = self.commissioning.state, self.commissioning.excitation

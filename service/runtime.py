@@ -227,9 +227,12 @@ class Runtime:
         budget_s = min(READING_GRACE_WALL_S,
                        (t0_s + READING_GRACE_S - now_s) / max(self.clock.speed, 1e-9))
         deadline = time.monotonic() + budget_s
+        waiting = list(self.rooms)
         while True:
-            missing = {name: due for name, room in self.rooms.items()
-                       if (due := room.inputs.due(t0_s))}
+            # a room whose due readings came is not due again for this instant
+            missing = {name: due for name in waiting
+                       if (due := self.rooms[name].inputs.due(t0_s))}
+            waiting = list(missing)
             if not missing or time.monotonic() >= deadline:
                 if missing:
                     log.debug("cycle %d: not come in time: %s", t0_s, missing)

@@ -78,15 +78,21 @@ def detrended_swing_k(times_s: ArrayLike, temperatures_c: ArrayLike) -> float:
     return float(math.sqrt(12.0) * np.std(y - chord))
 
 
+def pulsing_counts(samples: Sequence[SwingSample], candidates: Sequence[int]) -> dict[int, int]:
+    """The number of pulsing samples of each candidate period."""
+    counts = {int(p): 0 for p in candidates}
+    for s in samples:
+        if s.pulsing() and s.period_s in counts:
+            counts[s.period_s] += 1
+    return counts
+
+
 def measuring_period_s(samples: Sequence[SwingSample],
                        candidates: Sequence[int] = PULSE_PERIODS_S) -> int:
     """The candidate the excitation pulses at next: the one with the fewest pulsing samples so
     far, the longest of those tied (each gets its samples, however rarely the excitation
     acts)."""
-    counts = {int(p): 0 for p in candidates}
-    for s in samples:
-        if s.pulsing() and s.period_s in counts:
-            counts[s.period_s] += 1
+    counts = pulsing_counts(samples, candidates)
     return min(counts, key=lambda p: (counts[p], -p))
 
 
