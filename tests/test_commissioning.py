@@ -15,7 +15,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from models.control.comfort import ComfortBand
-from models.control.excitation import LEVELS, PERIODS_PER_DAY, Excitation
+from models.control.excitation import LEVELS, PERIODS_PER_DAY, Excitation, centred_duty
 from models.errors import ConfigError
 from models.icnn import armax, gate
 from models.icnn.artifact import save
@@ -92,13 +92,22 @@ def test_the_excitation_is_a_seeded_multilevel_signal_of_the_time() -> None:
         t0 = JAN + k * BASE_PERIOD_S
         open_minutes = sum(x.minute_duty(t0 + 60 * m) for m in range(20))
         assert open_minutes == round(20 * x.level(t0))
-    # the valve's duty moves around the thermostat's mean by the amplitude, and on average
-    # (levels -1, -1/3, 1/3, 1 equally likely) delivers about that mean
+    # the valve's duty moves by the amplitude around a centre whose four duties (levels -1,
+    # -1/3, 1/3, 1, equally likely) average the thermostat's mean, also near closed or open,
+    # where the duties clip: the excitation delivers the thermostat's heat
     times = [JAN + k * BASE_PERIOD_S for k in range(30 * PERIODS_PER_DAY)]
-    duties = np.array([x.duty(t, 0.4) for t in times])
-    assert set(np.round(duties, 4)) <= {0.0, round(0.4 - 0.5 / 3, 4), round(0.4 + 0.5 / 3, 4),
-                                         0.9}
-    assert abs(float(np.mean(duties)) - 0.4) < 0.06
+    for mean in (0.0, 0.05, 0.1, 0.4, 0.5, 0.9, 0.97, 1.0):
+        centre = centred_duty(mean, x.amplitude)
+        four = [min(1.0, max(0.0, centre + x.amplitude * (2 * level - 1))) for level in LEVELS]
+        assert float(np.mean(four)) == pytest.approx(mean, abs=1e-6)
+        duties = np.array([x.duty(t, mean) for t in times])
+        assert set(np.round(duties, 6)) <= set(np.round(four, 6))
+        assert abs(float(np.mean(duties)) - mean) < 0.06
+    # where no duty clips the mean is the centre; around 0.4 the lowest level clips at 0, so
+    # the others move down (without it they would deliver 0.425)
+    assert centred_duty(0.5, 0.5) == pytest.approx(0.5)
+    assert centred_duty(0.5, 0.25) == pytest.approx(0.5) and centred_duty(0.4, 0.25) == 0.4
+    assert centred_duty(0.4, 0.5) == pytest.approx(0.4 - 0.1 / 3)
     assert x.duty(JAN, math.nan) == pytest.approx(
         min(1.0, max(0.0, 0.5 + 0.5 * (2 * x.level(JAN) - 1))))
 

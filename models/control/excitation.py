@@ -63,13 +63,16 @@ class Excitation:
         return _day_levels(self.seed, day, self.min_periods, self.max_periods)[period]
 
     def duty(self, time_s: float, mean_duty: float) -> float:
-        """The valve's duty in [0, 1] at ``time_s``: the thermostat's recent ``mean_duty``
-        moved by ``amplitude`` times the level's place in [-1, 1] (levels 0, 1/3, 2/3, 1: -1,
-        -1/3, +1/3, +1), clipped. Around the thermostat's mean, the excitation puts into the
-        room, and into its mass, about the heat the thermostat would have: the segments move
-        the valve, not the room's store of heat."""
+        """The valve's duty in [0, 1] at ``time_s``: a centre moved by ``amplitude`` times the
+        level's place in [-1, 1] (levels 0, 1/3, 2/3, 1: -1, -1/3, +1/3, +1), clipped. The
+        centre is the one whose four clipped duties average the thermostat's recent
+        ``mean_duty`` (:func:`centred_duty`; the mean itself away from 0 and 1): the
+        excitation puts into the room, and into its mass, the heat the thermostat would have,
+        also where the thermostat keeps the valve mostly open or shut. The segments move the
+        valve, not the room's store of heat."""
         mean = min(1.0, max(0.0, mean_duty)) if math.isfinite(mean_duty) else 0.5
-        return min(1.0, max(0.0, mean + self.amplitude * (2.0 * self.level(time_s) - 1.0)))
+        centre = centred_duty(mean, self.amplitude)
+        return min(1.0, max(0.0, centre + self.amplitude * _place(self.level(time_s))))
 
     def minute_duty(self, time_s: float) -> float:
         """1.0 (open) or 0.0 for the minute starting at ``time_s``: a level ``d`` opens the
@@ -87,6 +90,36 @@ class Excitation:
         lower, upper = band.bounds(times)
         return (float(lower.max()) + self.margin_k <= room_c
                 <= float(upper.min()) - self.margin_k)
+
+
+def _place(level: float) -> float:
+    """A level's place in [-1, 1]."""
+    return 2.0 * level - 1.0
+
+
+def centred_duty(mean_duty: float, amplitude: float) -> float:
+    """The centre ``c`` whose duties ``clip(c + amplitude * place, 0, 1)`` over the four levels'
+    places average ``mean_duty`` (in [0, 1]); ``mean_duty`` itself where no duty clips. The
+    average grows with ``c``, continuously, so bisection finds it to 1e-9."""
+    places = [_place(level) for level in LEVELS]
+
+    def average(centre: float) -> float:
+        return sum(min(1.0, max(0.0, centre + amplitude * x)) for x in places) / len(places)
+
+    if abs(average(mean_duty) - mean_duty) < 1e-12:
+        return mean_duty
+    low, high = mean_duty - amplitude, mean_duty + amplitude
+    if average(low) >= mean_duty:
+        return low
+    if average(high) <= mean_duty:
+        return high
+    while high - low > 1e-9:
+        middle = 0.5 * (low + high)
+        if average(middle) < mean_duty:
+            low = middle
+        else:
+            high = middle
+    return 0.5 * (low + high)
 
 
 @lru_cache(maxsize=64)
