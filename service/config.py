@@ -28,6 +28,7 @@ from models.control.horizon import parse_steps
 from models.control.mpc import MPCSettings
 from models.control.offset import OffsetCorrection
 from models.control.pulse import PULSE_PERIODS_S
+from models.control.shortfall import DEFAULT_MEMORY_S
 from models.control.solvers import DEFAULT_SOLVER, SOLVERS
 from models.control.watchdog import DEFAULT_BUDGET_KH, ComfortWatchdog
 from models.errors import ConfigError
@@ -249,6 +250,10 @@ class RoomSettings(_Section):
     #: the safety floor (models.control.decision.safety_floor): outside the band, at least the
     #: thermostat's duty on the supply's side, the valve closed on the other
     safety_floor: bool = True
+    #: for this long after the panels fell short (a full-duty period outside the band on the
+    #: supply's side that ended further out), the floor keeps at least the thermostat's duty, h
+    #: (models.control.shortfall; 0: not at all; at most the day the controller keeps)
+    shortfall_memory_h: float = Field(DEFAULT_MEMORY_S / 3600, ge=0, le=24)
     #: the comfort watchdog's budget, K h per 24 h: discomfort the MPC may leave with capacity
     #: unused before the thermostat takes over (models.control.watchdog); 0 turns it off
     comfort_watchdog_kh: float = Field(DEFAULT_BUDGET_KH, ge=0, le=1000)

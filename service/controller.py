@@ -192,7 +192,7 @@ class RoomController:
         self.decision_settings = DecisionSettings(
             settings.planning_band(timezone), settings.mpc_settings(),
             settings.comfort_watchdog(timezone), band if settings.safety_floor else None,
-            settings.offset())
+            settings.offset(), round(settings.shortfall_memory_h * 3600))
         self.inputs = RoomInputs({n: settings.max_age_of(n) for n in SENSOR_NAMES},
                                  settings.forecast_max_age_s, future_tolerance_s=60.0 + speed)
         self.thermostat = Thermostat(band, open_margin_k=settings.thermostat.open_margin_k,
@@ -210,6 +210,9 @@ class RoomController:
         #: the first-step predictions of the last day's plans whose first move was applied, by
         #: the step's end (what the offset correction measures the model's errors by)
         self._one_step: dict[int, OneStepPrediction] = {}
+        #: the duty each of the last day's cycles applied, by grid instant (the panels'
+        #: shortfall, models.control.shortfall)
+        self._applied: dict[int, float] = {}
         #: what decided the latest cycle (or handed over since); None before the first
         self.kind: DecisionKind | None = None
         self.mode: Literal["mpc", "thermostat"] = "thermostat"
@@ -281,6 +284,7 @@ class RoomController:
                     self._remember_watchdog(record.time_s, DecisionKind(record.kind),
                                             record.duty, record.plan)
                     self._remember_prediction(DecisionKind(record.kind), record.plan)
+                    self._applied[record.time_s] = record.duty
                 self.override = self.store.overrides().get(self.name)
                 last = self.store.last_decision(self.name)
                 self._seq_next, self._seq_end = self.store.reserve_seq(self.name)
@@ -378,6 +382,8 @@ class RoomController:
                 del self._mpc_cycles[old]
             for old in [t for t in self._one_step if t < t0_s - WINDOW_S]:
                 del self._one_step[old]
+            for old in [t for t in self._applied if t < t0_s - WINDOW_S]:
+                del self._applied[old]
             self._expire_override(now_s)
             self._feed_changeover(now_s)
             shadow_model = None
@@ -394,7 +400,8 @@ class RoomController:
                 override_reason=None if self.override is None else self.override.reason,
                 mpc_cycles=tuple(self._mpc_cycles.values()),
                 watchdog_holding=self._watchdog_holding,
-                one_step_predictions=tuple(self._one_step.values()))
+                one_step_predictions=tuple(self._one_step.values()),
+                applied_duties=tuple(self._applied.items()))
             thermostat = copy.copy(self.thermostat)
             # a candidate shadows before the command where no model acts (its plan is the
             # cycle's), after it where one does (its command does not wait for the shadow)
@@ -423,6 +430,7 @@ class RoomController:
                       else THERMOSTAT_PERIOD_S)
             command = self._publish(decision.duty, decision.mode, period, now_s)
             self._pulse_window = (t0_s, decision.duty, period)
+            self._applied[t0_s] = decision.duty
             self.metrics.cycles.labels(self.name).inc()
             if decision.kind.is_fallback:
                 self.metrics.fallbacks.labels(self.name, decision.kind.value).inc()

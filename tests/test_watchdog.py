@@ -330,3 +330,38 @@ def test_the_decision_step_checks_the_watchdog_before_it_solves() -> None:
     few = Snapshot(t0, history, float(history.room_temperature_c[-1]), forecast, "heating",
                    mpc_cycles=cycles[:2])
     assert decide(few, RoomModel(hz), settings, Thermostat(cold), _no_heat).mode == "mpc"
+
+
+def test_for_a_day_after_the_panels_fell_short_the_floor_keeps_the_thermostats_duty(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A room whose panels lost ground at full duty below the band (the floor's 1.0): back
+    inside the band, short of the thermostat's opening threshold, the MPC's shut valve gives
+    way to the thermostat's 1.0, also after a restart (the applied duties are the recorded
+    decisions'), until a day after the last such period; then the MPC's duty stands."""
+    from models.control.decision import DecisionKind
+
+    real_decide = decide
+    monkeypatch.setattr(controller_module, "decide", lambda s, m, st, th: real_decide(
+        s, m, st, th, _no_heat))
+    settings = _room(tmp_path, budget_kh=0.0, safety_floor=True)
+    t = NOON_S - 40 * P
+    runtime = _start(settings, t)
+    cold = [_cycle(runtime, t + k * P, 21.0 - 0.02 * k) for k in range(40)]
+    assert [d.kind for d in cold[-5:]] == [DecisionKind.FLOOR] * 5
+    t += 40 * P
+    back = _cycle(runtime, t, 22.3)
+    assert (back.kind, back.duty) == (DecisionKind.FLOOR, 1.0) and "fell short" in back.reason
+    runtime.store.close()
+    runtime = _start(settings, t + P)
+    again = _cycle(runtime, t + P, 22.3)
+    assert (again.kind, again.duty) == (DecisionKind.FLOOR, 1.0), again.reason
+    last_short_end_s = t - P  # the last cold period that lost ground: [t - 2 P, t - P]
+    t += 2 * P
+    kinds = []
+    while t <= last_short_end_s + 24 * 3600 + P:
+        d = _cycle(runtime, t, 22.3)
+        kinds.append((t - last_short_end_s < 24 * 3600, d.kind, d.duty))
+        t += P
+    assert [k for k in kinds if k[0] and k != (True, DecisionKind.FLOOR, 1.0)] == []
+    assert [k[1:] for k in kinds if not k[0]] == [(DecisionKind.MPC, 0.0)] * 2
+    runtime.store.close()

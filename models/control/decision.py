@@ -16,8 +16,9 @@ records the :class:`Decision`. The first check that applies decides:
 
 Otherwise the plan's first move becomes the duty (:func:`models.room.valve.duty_from_heat`),
 under the safety floor where it is on (:func:`safety_floor`, kind ``floor`` where it changed the
-duty). What decided is the decision's :class:`DecisionKind`; its reason is prose for a person,
-and nothing reads state out of it.
+duty; for a day after the panels fell short, :mod:`models.control.shortfall`, at least the
+thermostat's duty). What decided is the decision's :class:`DecisionKind`; its reason is prose
+for a person, and nothing reads state out of it.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from numpy.typing import NDArray
 from models.control.comfort import ComfortBand
 from models.control.mpc import MPCProblem, MPCSettings, MPCSolution, SolveStatus
 from models.control.offset import OffsetCorrection, OneStepPrediction, shift_band
+from models.control.shortfall import DEFAULT_MEMORY_S, latest_shortfall
 from models.control.solvers import DEFAULT_SOLVER, solve
 from models.control.watchdog import ComfortWatchdog, MpcCycle
 from models.errors import DataError
@@ -106,6 +108,8 @@ class Snapshot:
     watchdog_holding : the watchdog decided the latest cycle that either it or the MPC decided
     one_step_predictions : the first-step predictions of the recent plans whose first move was
         applied (what the offset correction measures the model's errors by)
+    applied_duties : (grid instant, duty in [0, 1]) of the last day's cycles as they went out,
+        whoever decided them (what the safety floor finds the panels' shortfall in)
     """
 
     time_s: int
@@ -118,6 +122,7 @@ class Snapshot:
     mpc_cycles: tuple[MpcCycle, ...] = ()
     watchdog_holding: bool = False
     one_step_predictions: tuple[OneStepPrediction, ...] = ()
+    applied_duties: tuple[tuple[int, float], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -136,6 +141,8 @@ class DecisionSettings:
     watchdog : the comfort watchdog on the occupants' band, or None (off)
     floor_band : the occupants' band of the safety floor (:func:`safety_floor`), or None (off)
     offset : offset-free planning (:mod:`models.control.offset`), or None (off)
+    shortfall_memory_s : how long after the panels fell short the floor keeps at least the
+        thermostat's duty, s (:mod:`models.control.shortfall`; 0: not at all)
     """
 
     comfort: ComfortBand = field(default_factory=ComfortBand)
@@ -143,6 +150,7 @@ class DecisionSettings:
     watchdog: ComfortWatchdog | None = None
     floor_band: ComfortBand | None = None
     offset: OffsetCorrection | None = None
+    shortfall_memory_s: int = DEFAULT_MEMORY_S
 
 
 @dataclass(frozen=True)
@@ -309,7 +317,8 @@ def decide(
     reason = f"mpc: {solution.status.value}{offset_note}"
     kind = DecisionKind.MPC
     if settings.floor_band is not None:
-        floored, why = safety_floor(duty, snapshot, settings.floor_band)
+        floored, why = safety_floor(duty, snapshot, settings.floor_band, thermostat,
+                                    settings.shortfall_memory_s)
         if why is not None:
             kind, duty, reason = DecisionKind.FLOOR, floored, f"floor: {why} ({reason})"
     return Decision(kind, duty, reason, _plan(problem, solution, offset), degraded)
@@ -329,16 +338,20 @@ def band_excursion(room_c: float, time_s: int, supply: SupplyState,
     return (above, below) if supply == "cooling" else (below, above)
 
 
-def safety_floor(duty: float, snapshot: Snapshot, band: ComfortBand
-                 ) -> tuple[float, str | None]:
+def safety_floor(duty: float, snapshot: Snapshot, band: ComfortBand,
+                 thermostat: Thermostat | None = None,
+                 shortfall_memory_s: int = 0) -> tuple[float, str | None]:
     """The MPC's ``duty`` (in [0, 1]) under the safety floor; returns (duty, why it changed or
     None where it stands).
 
     With the measured room temperature outside ``band`` on the side the supply acts on
     (:func:`band_excursion`), the duty is what the thermostat commands there: open, 1.0 (its
     opening threshold lies inside the band). Outside on the other side the valve closes. The
-    floor holds for this cycle only: back inside the band, the MPC's duty stands. Without a
-    finite reading, or with the supply off, the duty stands.
+    floor holds for this cycle only: back inside the band, the MPC's duty stands, except that
+    for ``shortfall_memory_s`` after the panels fell short (:mod:`models.control.shortfall`,
+    found in ``snapshot.applied_duties``) the duty is at least what ``thermostat`` commands
+    (stepped here: it keeps its hysteresis). Without a finite reading, or with the supply off,
+    the duty stands.
     """
     t_c, supply = snapshot.room_temperature_c, snapshot.supply_mode
     acting_edge, other_edge = band_excursion(t_c, snapshot.time_s, supply, band)
@@ -346,7 +359,21 @@ def safety_floor(duty: float, snapshot: Snapshot, band: ComfortBand
         return 1.0, f"{t_c:.2f} C {acting_edge}, the thermostat's duty 1.00"
     if other_edge is not None and duty > 0.0:
         return 0.0, f"{t_c:.2f} C {other_edge} in {supply}: valve closed"
-    return duty, None
+    if (thermostat is None or shortfall_memory_s <= 0 or supply == "off"
+            or acting_edge is not None or other_edge is not None or not math.isfinite(t_c)):
+        return duty, None
+    history_c = dict(zip(snapshot.history.time_s.tolist(),
+                         snapshot.history.room_temperature_c.tolist(), strict=True))
+    short = latest_shortfall(snapshot.time_s, dict(snapshot.applied_duties), history_c, band,
+                             supply, shortfall_memory_s)
+    if short is None:
+        return duty, None
+    wanted = thermostat.step(t_c, snapshot.time_s, supply_mode=supply)
+    if duty >= wanted:
+        return duty, None
+    hours = (snapshot.time_s - short.time_s) / 3600.0
+    return wanted, (f"{short.describe()} {hours:.1f} h ago, the thermostat's duty "
+                    f"{wanted:.2f}")
 
 
 def _thermostat(snapshot: Snapshot, thermostat: Thermostat, kind: DecisionKind, reason: str,

@@ -94,6 +94,10 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--safety-floor", dest="safety_floor", choices=("on", "off"),
                         default=None, help="the MPC's safety floor (default: the service's "
                         "room default, on)")
+    parser.add_argument("--shortfall-memory", dest="shortfall_memory_h", type=float,
+                        default=None, metavar="H", help="how long after the panels fell short "
+                        "the floor keeps the thermostat's duty, h (default: the service's room "
+                        "default, 24; 0: not at all)")
     parser.add_argument("--offset-correction", dest="offset_correction",
                         choices=("off", "constant", "integrating"), default=None,
                         help="offset-free planning from the model's recent one-step errors "
@@ -122,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
                                    "solver": args.solver}
     for key in ("max_heat_kwh", "input_weight", "slack_weight", "slack_linear_weight",
                 "pwm_period_s", "planning_margin_k", "comfort_watchdog_kh",
-                "offset_correction"):
+                "offset_correction", "shortfall_memory_h"):
         if getattr(args, key) is not None:
             room_fields[key] = getattr(args, key)
     if args.safety_floor is not None:
