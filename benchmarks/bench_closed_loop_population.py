@@ -6,8 +6,9 @@ is simulated (synthetic weather, seed 1), picnn-mpc and picnn-mass 20/180 are tr
 ``train``'s defaults, and the hottest and the coldest five days of the Basel typical year are
 backtested with perfect forecasts by the thermostats (``thermostat``, ``thermostat-fixed``), the
 oracle, and the MPCs: ``picnn-mpc-m0`` (no planning margin), ``picnn-mpc``, ``picnn-mass`` (the
-margin), ``-wd`` (and the comfort watchdog) and ``-floor`` (and the safety floor, as the service
-runs). Runs without ``-wd`` or ``-floor`` have that guard off, as in the paper.
+margin), ``-wd`` (and the comfort watchdog), ``-floor`` (and the safety floor with its day's
+memory of the panels falling short, as the service runs) and ``-floor0`` (the floor without
+that memory). Runs without ``-wd`` or ``-floor`` have that guard off, as in the paper.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_closed_loop_population.py \\
         [--rooms room01,room07,room13,room16,room19] [--workers 2] \\
@@ -40,22 +41,25 @@ from service.backtest.experiment import find_periods
 REPO = Path(__file__).resolve().parents[1]
 WEATHER_DIR = REPO.parent / "shared" / "data" / "weather"
 #: controller -> (networks, planning margin K or None for the default, comfort watchdog,
-#: safety floor, offset correction or None for off); None networks: no model
-CONTROLLERS: dict[str, tuple[str | None, float | None, bool, bool, str | None]] = {
-    "thermostat": (None, None, False, False, None),
-    "thermostat-fixed": (None, None, False, False, None),
-    "oracle": ("mpc", None, False, False, None),  # the networks only set its horizon
-    "picnn-mpc-m0": ("mpc", 0.0, False, False, None),
-    "picnn-mpc": ("mpc", None, False, False, None),
-    "picnn-mpc-wd": ("mpc", None, True, False, None),
-    "picnn-mpc-floor": ("mpc", None, True, True, None),
-    "picnn-mpc-oc": ("mpc", None, True, True, "constant"),
-    "picnn-mpc-oci": ("mpc", None, True, True, "integrating"),
-    "picnn-mass": ("mass", None, False, False, None),
-    "picnn-mass-wd": ("mass", None, True, False, None),
-    "picnn-mass-floor": ("mass", None, True, True, None),
-    "picnn-mass-oc": ("mass", None, True, True, "constant"),
-    "picnn-mass-oci": ("mass", None, True, True, "integrating"),
+#: safety floor, offset correction or None for off, the floor's memory of a shortfall of the
+#: panels, h, or None for the default)
+CONTROLLERS: dict[str, tuple[str | None, float | None, bool, bool, str | None, float | None]] = {
+    "thermostat": (None, None, False, False, None, None),
+    "thermostat-fixed": (None, None, False, False, None, None),
+    "oracle": ("mpc", None, False, False, None, None),  # the networks only set its horizon
+    "picnn-mpc-m0": ("mpc", 0.0, False, False, None, None),
+    "picnn-mpc": ("mpc", None, False, False, None, None),
+    "picnn-mpc-wd": ("mpc", None, True, False, None, None),
+    "picnn-mpc-floor0": ("mpc", None, True, True, None, 0.0),
+    "picnn-mpc-floor": ("mpc", None, True, True, None, None),
+    "picnn-mpc-oc": ("mpc", None, True, True, "constant", None),
+    "picnn-mpc-oci": ("mpc", None, True, True, "integrating", None),
+    "picnn-mass": ("mass", None, False, False, None, None),
+    "picnn-mass-wd": ("mass", None, True, False, None, None),
+    "picnn-mass-floor0": ("mass", None, True, True, None, 0.0),
+    "picnn-mass-floor": ("mass", None, True, True, None, None),
+    "picnn-mass-oc": ("mass", None, True, True, "constant", None),
+    "picnn-mass-oci": ("mass", None, True, True, "integrating", None),
 }
 PERIOD_OF_SEASON = {"cooling": "basel-hot", "heating": "basel-cold"}
 
@@ -96,7 +100,7 @@ def run_season(room: str, params: dict[str, Any], season: str, start_s: int, day
     capacity = capacity_from_data(load_base_grid(data).grid.heat_energy_kwh, season)
     runs: dict[str, Any] = {}
     for name in controllers:
-        variant, margin, watchdog, floor, offset = CONTROLLERS[name]
+        variant, margin, watchdog, floor, offset, memory_h = CONTROLLERS[name]
         out = folder / name
         if not (out / "kpi.json").is_file():
             kind = name if name in ("thermostat", "thermostat-fixed", "oracle") else "mpc"
@@ -114,6 +118,8 @@ def run_season(room: str, params: dict[str, Any], season: str, start_s: int, day
                 args += ["--safety-floor", "on" if floor else "off"]
             if offset is not None:
                 args += ["--offset-correction", offset]
+            if memory_h is not None:
+                args += ["--shortfall-memory", str(memory_h)]
             cli(args, folder / f"backtest-{name}.log")
         kpi = json.loads((out / "kpi.json").read_text())
         runs[name] = {

@@ -83,8 +83,9 @@ def run_room(job: dict[str, Any]) -> dict[str, Any]:
     wall = time.perf_counter()
     runs = {}
     for kind in ("commissioned", "thermostat"):
-        room = RoomSettings(name="room", commissioning={"enabled": kind == "commissioned",
-                                                        "forms": job["forms"]})
+        room = RoomSettings(name="room", steps=job["steps"],
+                            commissioning={"enabled": kind == "commissioned",
+                                           "forms": job["forms"]})
         spec = BacktestSpec(controller=kind, start_s=start_s, days=job["days"], room=room,
                             params=params, warmup_days=0.1, seed=job["seed"],
                             registry=folder / "models")
@@ -191,6 +192,9 @@ def main() -> int:
                         help="what commissioning trains (the service's default adds picnn-mass "
                         "from 14 days; its training takes minutes per job, so the benchmark "
                         "leaves it out unless asked)")
+    parser.add_argument("--steps", default=None, metavar="20:N",
+                        help="the rooms' MPC horizon (the setting `steps`; default: the "
+                        "service's, 21 steps of 20 minutes for one model)")
     parser.add_argument("--out", type=Path, default=REPO / "out" / "commissioning.json")
     parser.add_argument("--work", type=Path, default=REPO / "out" / "commissioning")
     args = parser.parse_args()
@@ -211,6 +215,7 @@ def main() -> int:
                          "weather": None if weather is None else str(weather),
                          "seed": room.seed, "days": args.days, "after_days": args.after_days,
                          "forms": [f.strip() for f in args.forms.split(",") if f.strip()],
+                         "steps": args.steps,
                          "folder": str(args.work / f"{room.name}-{climate}")})
     say(f"{len(jobs)} room-climates of population seed {args.population_seed}, "
         f"{args.workers} at a time, {args.days:g} days each")
@@ -229,7 +234,7 @@ def main() -> int:
                  f"{a['thermostat']['energy_kwh']:.1f} kWh") +
                 f" ({result['wall_s']:.0f} s)")
             results.append(result)
-    doc = {"population_seed": args.population_seed, "days": args.days,
+    doc = {"population_seed": args.population_seed, "days": args.days, "steps": args.steps,
            "after_days": args.after_days, "climates": climates,
            "wall_s": round(time.perf_counter() - started, 1), "results": results,
            "judgement": judge(results)}
