@@ -63,11 +63,13 @@ from service.config import RoomSettings
 from service.inputs import REQUIRED_SENSORS, RoomInputs
 from service.lifecycle import PHASES
 from service.metrics import Metrics
+from service.pulse_watch import PulseWatch
 from service.status import (
     CommandPublic,
     EnergyToday,
     LifecyclePublic,
     OverridePublic,
+    PulseSwingPublic,
     RoomStatus,
     SignalPublic,
     sim_datetime,
@@ -176,6 +178,15 @@ class RoomController:
                 metrics.phase.labels(self.name, phase).set_function(
                     _phase_is(commissioning, phase))
         self.settings = settings
+        pulse = settings.commissioning
+        #: how much the pulses of hand-placed models swing the room (None: a commissioned room,
+        #: which measures its own, or one without models)
+        self.pulse_watch = (PulseWatch(store, self.name, settings.pwm_period_s,
+                                       pulse.pulse_swing_k, pulse.pulse_min_samples)
+                            if commissioning is None and settings.models else None)
+        if self.pulse_watch is not None:
+            metrics.pulse_swing.labels(self.name).set_function(
+                _swing_of(self.pulse_watch))
         self.topics = settings.topics(site)
         self.timezone = ZoneInfo(timezone)
         self._model = model
@@ -272,6 +283,8 @@ class RoomController:
         with self._lock:
             if self.commissioning is not None:
                 self.commissioning.restore(now_s)
+            if self.pulse_watch is not None:
+                self.pulse_watch.restore()
             since = int(now_s) - self.history_periods * BASE_PERIOD_S
             last = None
             try:
@@ -387,8 +400,8 @@ class RoomController:
             self._expire_override(now_s)
             self._feed_changeover(now_s)
             shadow_model = None
+            self._sample_swing(t0_s, now_s)
             if self.commissioning is not None:
-                self._sample_swing(t0_s, now_s)
                 self.commissioning.sync(now_s)
                 shadow_model = self.commissioning.shadow_model()
             problems = tuple(self.inputs.problems(now_s))
@@ -693,19 +706,25 @@ class RoomController:
         return self.settings.pwm_period_s
 
     def _sample_swing(self, t0_s: int, now_s: float) -> None:
-        """The control period before ``t0_s`` as a swing sample, where one command (the
-        excitation's, or the thermostat's holding the valve shut or open) drove the valve
-        throughout it (models.control.pulse)."""
+        """The control period before ``t0_s`` as a swing sample, where one command drove the
+        valve throughout it (models.control.pulse): the excitation's, or the thermostat's
+        holding the valve shut or open, while a commissioned room measures its pulse; the
+        MPC's or the thermostat's in a room of hand-placed models (its pulse watch)."""
         window, self._pulse_window = self._pulse_window, None
-        assert self.commissioning is not None
-        if (window is None or window[0] != t0_s - BASE_PERIOD_S
-                or not self.commissioning.measuring_pulse()):
+        measuring = (self.commissioning.measuring_pulse() if self.commissioning is not None
+                     else self.pulse_watch is not None)
+        if window is None or window[0] != t0_s - BASE_PERIOD_S or not measuring:
             return
         start_s, duty, period_s = window
         readings = self.inputs.readings("room_temperature", start_s, t0_s)
         swing_k = detrended_swing_k([r.ts_s for r in readings], [r.value for r in readings])
-        if math.isfinite(swing_k):
-            self.commissioning.record_swing(SwingSample(period_s, duty, swing_k), now_s)
+        if not math.isfinite(swing_k):
+            return
+        sample = SwingSample(period_s, duty, swing_k)
+        if self.commissioning is not None:
+            self.commissioning.record_swing(sample, now_s)
+        elif self.pulse_watch is not None:
+            self.pulse_watch.record(sample, now_s)
 
     def _floor_between_cycles(self, t_s: int, now_s: float) -> str | None:
         """The safety floor between two cycles: why the thermostat takes the room until the
@@ -923,6 +942,8 @@ class RoomController:
                         "status": self.topics.controller_status,
                         "availability": self.availability_topic},
                 lifecycle=self._lifecycle_public(),
+                pulse_swing=None if self.pulse_watch is None else PulseSwingPublic.of(
+                    self.pulse_watch.report()),
             )
 
     def _lifecycle_public(self) -> LifecyclePublic | None:
@@ -937,6 +958,11 @@ class RoomController:
             excitation_seed=None if excitation is None else excitation.seed,
             pulse_period_s=self._pulse_period_s(),
             pulse=self.commissioning.pulse_text())
+
+
+def _swing_of(watch: PulseWatch) -> Callable[[], float]:
+    """The gauge of a room's measured pulse swing, K (NaN while not measured)."""
+    return lambda: watch.report().swing_k
 
 
 def local_midnight_s(now_s: float, timezone: ZoneInfo) -> int:

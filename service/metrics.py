@@ -60,6 +60,9 @@ class Metrics:
         self.phase = Gauge("icnn_mpc_lifecycle_phase", "1 for a commissioned room's phase "
                            "(commissioning, shadow, mpc), 0 for the others", ["room", "phase"],
                            registry=r)
+        self.pulse_swing = Gauge("icnn_mpc_pulse_swing_kelvin", "How much the valve's pulses "
+                                 "swing a room of hand-placed models, K (NaN until measured)",
+                                 ["room"], registry=r)
         self.training_jobs = Counter("icnn_mpc_training_jobs", "Training jobs finished, by "
                                      "outcome (accepted: a candidate shadows)",
                                      ["room", "outcome"], registry=r)

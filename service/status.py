@@ -8,11 +8,13 @@ temperatures C, energies kWh, ages and periods seconds, duties in [0, 1].
 
 from __future__ import annotations
 
+import math
 from datetime import UTC, datetime
 
 from pydantic import BaseModel, ConfigDict, Field
 
 from models.control.decision import Plan
+from models.control.pulse import SwingReport
 from service.store import Override
 
 
@@ -100,6 +102,28 @@ class LifecyclePublic(_Status):
                        "progress")
 
 
+class PulseSwingPublic(_Status):
+    """How much the valve's pulses swing a room of hand-placed models (service.pulse_watch):
+    its pulse period, s, the swing measured, K (null until enough samples), the samples it
+    rests on, the tolerance, K, whether the swing is within it, and the sentence to read."""
+
+    period_s: int
+    swing_k: float | None
+    pulsing_samples: int
+    steady_samples: int
+    tolerance_k: float
+    within: bool | None
+    text: str
+
+    @classmethod
+    def of(cls, report: SwingReport) -> PulseSwingPublic:
+        return cls(period_s=report.period_s,
+                   swing_k=None if math.isnan(report.swing_k) else round(report.swing_k, 3),
+                   pulsing_samples=report.pulsing_samples,
+                   steady_samples=report.steady_samples, tolerance_k=report.tolerance_k,
+                   within=report.within, text=report.text())
+
+
 class RoomStatus(_Status):
     """One room now: who is in charge (``mode``, ``kind``) and why (``reason``), the supply,
     the override, every input signal by name (and ``forecast``), the latest plan
@@ -126,6 +150,9 @@ class RoomStatus(_Status):
     topics: dict[str, str]
     lifecycle: LifecyclePublic | None = Field(
         None, description="null for a room that runs hand-placed models, or plain thermostat")
+    pulse_swing: PulseSwingPublic | None = Field(
+        None, description="how much the pulses swing a room of hand-placed models; null for a "
+        "commissioned room (its lifecycle's pulse) or one without models")
 
 
 class Ready(_Status):

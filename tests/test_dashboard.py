@@ -303,6 +303,9 @@ def _check_live_page(page: Page, serve: Serve) -> None:
     # a room with hand-placed models does not commission itself, and the page says so
     assert page.text("[data-room=umar] [data-field=lifecycle]") == \
         "off: the models of the settings"
+    # and it measures how much its models' pulses swing it (none yet while it warms up)
+    assert page.text("[data-room=umar] [data-field=pulse]").startswith(
+        "pulses of 1200 s: swing being measured")
     age = "[data-room=umar] tr[data-signal=room_temperature] td.age"
     ages = {page.attr(age, "data-age-s")}
     clocks = {page.attr("#clock", "data-now")}

@@ -1,26 +1,33 @@
-"""The pulse period chosen from the room's swing: the swing of one period, the choice, and the
-choice on a population of rooms against their true swing."""
+"""The pulse period chosen from the room's swing: the swing of one period, the choice, the
+choice on a population of rooms against their true swing, and the pulse watch of a room of
+hand-placed models."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from models.control.pulse import (
     PULSE_PERIODS_S,
+    SwingReport,
     SwingSample,
     caused_swing_k,
     choose_pulse_period,
     detrended_swing_k,
     measuring_period_s,
+    swing_report,
 )
 from models.room.plant import Room, RoomParameters, RoomState, WeatherSample
 from models.room.population import draw_rooms
 from models.room.valve import pwm_open_fraction
 from models.timebase import BASE_PERIOD_S
+from service.config import RoomSettings, Settings, StoreSettings
+
+from mpc_cases import random_pair_files
 
 T0 = 1_625_097_600  # 2021-07-01T00:00:00Z
 TOLERANCE_K = 0.4
@@ -125,3 +132,97 @@ def test_the_choice_on_a_population_matches_the_rooms_true_swing() -> None:
             assert truth[chosen] <= 1.25 * TOLERANCE_K, (k, truth, chosen)
     assert chosen_periods[0] == 1200  # UMAR's room in July keeps the pulse its models learned
     assert len(set(chosen_periods)) == 3, chosen_periods  # the population needs all three
+
+
+# -- the pulse watch of hand-placed models --------------------------------------------------------
+def _watched_room(tmp_path: Path, params: RoomParameters, monkeypatch: pytest.MonkeyPatch,
+                  days: float, start_s: int = T0) -> tuple[Settings, list[SwingReport]]:
+    """A room of hand-placed models whose MPC (a stand-in) commands a random level each cycle
+    at the default 1200 s pulses, on the simulated room ``params``, its readings every minute
+    with 0.05 K of noise; the watch's report after each cycle."""
+    from models.control.decision import Decision, DecisionKind
+    from service import controller as controller_module
+    from service.clock import SimClock
+    from service.runtime import Runtime
+
+    rng = np.random.default_rng(3)
+    monkeypatch.setattr(controller_module, "decide", lambda s, m, st, th: Decision(
+        DecisionKind.MPC, float(rng.choice([0.0, 1.0 / 3.0, 0.5, 2.0 / 3.0, 1.0])),
+        "mpc: stand-in"))
+    settings = Settings(site="t", store=StoreSettings(path=tmp_path / "s.sqlite"), rooms=[
+        RoomSettings(name="r", models=random_pair_files(tmp_path), supply_mode="cooling")])
+    runtime = Runtime.create(settings, SimClock(start_s, 1.0, 0.0, wall_time=lambda: 0.0),
+                             connect=False)
+    controller = runtime.rooms["r"]
+    controller.restore(start_s)
+    plant = Room(params, initial=RoomState.uniform(24.0))
+    reports = []
+    duty, t = 0.0, start_s
+    while t < start_s + days * 86400:
+        w = _weather(t)
+        values = {"room_temperature": plant.state.air_c + 0.05 * rng.normal(),
+                  "neighbor_temperature": 24.0, "ambient_temperature": w.ambient_temperature_c,
+                  "solar_irradiance": w.solar_irradiance_w_m2}
+        for name, value in values.items():
+            controller.inputs.accept_sensor(name, value, t, t)
+        if t % BASE_PERIOD_S == 0:
+            decision = controller.run_cycle(t, t + 0.5)
+            assert decision is not None
+            duty = decision.duty
+            reports.append(controller.pulse_watch.report())
+        else:
+            controller.run_minute(t, t + 0.5)
+        plant.step(pwm_open_fraction(duty, 1200, t, t + 60), w, t)
+        t += 60
+    runtime.store.close()
+    return settings, reports
+
+
+def test_a_room_of_hand_placed_models_reports_how_much_its_pulses_swing_it(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two days: UMAR's room at 1200 s is within the tolerance, a light population room (2 K
+    at 1200 s and duty 0.5) is not, and its report says which shorter periods to try; the
+    report is in /status and the metrics, and a restart goes on from the stored samples."""
+    light = draw_rooms(13, seed=29)[1].params
+    for params, within in ((RoomParameters(), True), (light, False)):
+        folder = tmp_path / str(within)
+        folder.mkdir()
+        settings, reports = _watched_room(folder, params, monkeypatch, 2.0)
+        assert reports[0].within is None and "being measured" in reports[0].text()
+        last = reports[-1]
+        assert last.period_s == 1200 and last.within is within, last
+        assert last.pulsing_samples >= 6 and last.steady_samples >= 6
+        if within:
+            assert last.swing_k < 0.4 and "within 0.4 K" in last.text()
+        else:
+            assert last.swing_k > 0.8
+            assert "more than 0.4 K: a shorter pwm_period_s (600 s or 300 s)" in last.text()
+    # the status and the metrics of the light room; a restart keeps its samples
+    from service.clock import SimClock
+    from service.runtime import Runtime
+
+    runtime = Runtime.create(settings, SimClock(T0 + 3 * 86400, 1.0, 0.0,
+                                                wall_time=lambda: 0.0), connect=False)
+    room = runtime.rooms["r"]
+    room.restore(T0 + 3 * 86400)
+    status = room.status(T0 + 3 * 86400, None)
+    assert status.lifecycle is None and status.pulse_swing is not None
+    assert status.pulse_swing.within is False
+    assert status.pulse_swing.swing_k == pytest.approx(last.swing_k, abs=1e-3)
+    assert status.pulse_swing.pulsing_samples == last.pulsing_samples
+    assert runtime.metrics.registry.get_sample_value(
+        "icnn_mpc_pulse_swing_kelvin", {"room": "r"}) == pytest.approx(last.swing_k, abs=1e-3)
+    runtime.store.close()
+
+
+def test_the_swing_report_waits_for_its_samples() -> None:
+    steady = [SwingSample(1200, 0.0, 0.05)] * 5
+    pulsing = [SwingSample(1200, 0.5, 0.5)] * 6
+    assert swing_report(steady + pulsing, 1200, 0.4, 6).within is None
+    report = swing_report([*steady, SwingSample(1200, 1.0, 0.05), *pulsing], 1200, 0.4, 6)
+    assert report.within is False and report.swing_k == pytest.approx(math.sqrt(0.25 - 0.0025))
+    # samples of another period are not this one's
+    assert swing_report([*steady, *steady, *[SwingSample(600, 0.5, 0.1)] * 6], 1200, 0.4,
+                        6).within is None
+    assert "no shorter period" in swing_report(
+        [*steady, *steady, *[SwingSample(300, 0.5, 0.9)] * 6], 300, 0.4, 6).text()

@@ -130,3 +130,48 @@ def choose_pulse_period(samples: Sequence[SwingSample], candidates: Sequence[int
         reason = (f"pulses of {chosen} s: no period keeps the swing within {tolerance_k:g} K; "
                   f"the least swing (measured {measured})")
     return PulseChoice(chosen, swings, counts, reason)
+
+
+@dataclass(frozen=True)
+class SwingReport:
+    """How much a room's pulses of ``period_s`` swing it: the caused swing, K (NaN until
+    ``min_samples`` pulsing and steady samples exist), the pulsing and steady samples it rests
+    on, and the tolerance it is judged against, K."""
+
+    period_s: int
+    swing_k: float
+    pulsing_samples: int
+    steady_samples: int
+    tolerance_k: float
+
+    @property
+    def within(self) -> bool | None:
+        """The swing is within the tolerance; None while not measured."""
+        return None if math.isnan(self.swing_k) else self.swing_k <= self.tolerance_k
+
+    def text(self) -> str:
+        """For an operator: the swing, and what to do where it is too large."""
+        head = f"pulses of {self.period_s} s"
+        if self.within is None:
+            return (f"{head}: swing being measured (pulsing samples {self.pulsing_samples}, "
+                    f"steady {self.steady_samples})")
+        measured = (f"{head} swing the room {self.swing_k:.2f} K ({self.pulsing_samples} "
+                    f"samples)")
+        if self.within:
+            return f"{measured}, within {self.tolerance_k:g} K"
+        shorter = [p for p in PULSE_PERIODS_S if p < self.period_s]
+        hint = (f"a shorter pwm_period_s ({' or '.join(f'{p} s' for p in shorter)}), with "
+                "models trained on data recorded at it, suits this room better"
+                if shorter else "no shorter period is offered")
+        return f"{measured}, more than {self.tolerance_k:g} K: {hint}"
+
+
+def swing_report(samples: Sequence[SwingSample], period_s: int, tolerance_k: float,
+                 min_samples: int) -> SwingReport:
+    """The swing pulses of ``period_s`` cause (:func:`caused_swing_k`), once ``min_samples``
+    pulsing samples of it and as many steady ones exist."""
+    swing_k, pulsing = caused_swing_k(samples, period_s)
+    steady = sum(1 for s in samples if s.steady())
+    if pulsing < min_samples or steady < min_samples:
+        swing_k = math.nan
+    return SwingReport(int(period_s), swing_k, pulsing, steady, float(tolerance_k))

@@ -258,7 +258,7 @@
     const facts = el("dl", { class: "facts" },
       fact("Valve now", "duty"), fact("Supply", "supply"), fact("Next cycle", "next"),
       fact("Last solve", "solve"), fact("Cooling today", "energy"), fact("Model", "model"),
-      fact("Commissioning", "lifecycle"));
+      fact("Commissioning", "lifecycle"), fact("Pulses", "pulse"));
     v.tempChart = svgEl("svg", { class: "chart temperature", "data-chart": "temperature",
       role: "img", "aria-label": "room temperature and comfort band" });
     v.dutyChart = svgEl("svg", { class: "chart duty", "data-chart": "duty", role: "img",
@@ -351,6 +351,9 @@
       + `; ${lc.pulse}`
       : "off: the models of the settings";
     v.lifecycle.dataset.phase = lc ? lc.phase : "";
+    const ps = s.pulse_swing;
+    v.pulse.textContent = ps ? ps.text : lc ? lc.pulse : "";
+    v.pulse.dataset.within = ps && ps.within !== null ? String(ps.within) : "";
 
     for (const [sig, x] of Object.entries(s.signals)) {
       let cells = v.signalCells.get(sig);
