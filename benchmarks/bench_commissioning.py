@@ -9,16 +9,27 @@ climate two backtests of ``--days`` days, from a store that holds nothing:
   defaults (commissioning, excitation, training jobs of ``icnn-mpc commission`` in their own
   processes, gate, shadow, weekly retraining), and ``max_heat_kwh`` left at its default: the
   capacity comes from the site's own data; ``--forms`` (default ``armax``) is what it trains;
-- ``thermostat``: the same controller with commissioning off (the band-following thermostat).
+- ``thermostat``: the same controller with commissioning off (the band-following thermostat);
+- with ``--baselines``: ``thermostat-fixed`` (the gateway's thermostat on one setpoint all day)
+  and ``oracle`` (the MPC's problem planned on the true room); with ``--without-floor`` the
+  commissioned controller again with its safety floor off.
+
+A season of evidence: ``--season cooling --start 2021-05-01 --days 150`` (or ``heating``,
+``2021-11-01``, ``--days 150``), ``--after-days`` as long, ``--baselines
+thermostat-fixed,oracle --without-floor``; the models are the site's own first weeks.
 
 Reports per room: the day the MPC took over, the form the gate chose and its validation
 figures, the comfort (K h) and energy of the ``--after-days`` after the MPC took over against
 the thermostat's over the same days, and the commissioning weeks' comfort against the
 thermostat's (what the excitation cost). Targets (docs/commissioning.md): MPC within 14 days in
-every room; after it, comfort at most the thermostat's + 0.1 K h per week.
+every room; after it, comfort at most the thermostat's + 0.1 K h per week; over a season, the
+energy targets too (at or below the thermostat's, 15 % below the fixed setpoint's, within 5 %
+of the oracle's), and the share of the cycles the floor, the watchdog or a fallback decided.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_commissioning.py \\
-        [--population-seed 11] [--rooms 8] [--climates basel,synthetic] [--days 42] \\
+        [--population-seed 11] [--rooms 8] [--only room00,room03] [--climates basel,synthetic] \\
+        [--days 42] [--after-days 28] [--season heating --start 2021-11-01] \\
+        [--baselines thermostat-fixed,oracle] [--without-floor] [--steps 20:21] \\
         [--workers 2] [--out out/commissioning.json] [--work out/commissioning]
 
 Writes JSON and a plot beside it; progress goes to stderr.
@@ -62,9 +73,33 @@ def _window_figures(run: Any, start_s: int, end_s: int, band: Any) -> dict[str, 
             "days": round((end_s - start_s) / 86400, 2)}
 
 
+def _cycle_shares(run: Any, start_s: int, end_s: int) -> dict[str, float]:
+    """The share of the cycles in (start_s, end_s] that each kind decided (mpc, floor,
+    comfort_watchdog, the fallbacks)."""
+    picked = [c.kind for c in run.cycles if start_s < c.time_s <= end_s]
+    return {k: round(picked.count(k) / len(picked), 4) for k in sorted(set(picked))}
+
+
+def _live_capacity_kwh(folder: Path, season: str) -> float | None:
+    """The capacity the commissioned room's live version measured in ``season``, kWh per
+    20 minutes (None: no live version)."""
+    from service.registry import Registry
+    from service.store import Store
+
+    store = Store(folder / "commissioned.sqlite")
+    live = (store.lifecycle("room") or {}).get("live")
+    store.close()
+    for v in Registry(folder / "models").versions("room"):
+        if v.name == live:
+            value = (v.report.get("capacity_kwh") or {}).get(season)
+            return None if value is None else float(value)
+    return None
+
+
 def run_room(job: dict[str, Any]) -> dict[str, Any]:
-    """Both backtests of one room and climate; the commissioned one's store and versions stay
-    in the room's work folder."""
+    """The backtests of one room and climate (the commissioned controller, the thermostat,
+    and the baselines asked for); the commissioned one's store and versions stay in the
+    room's work folder."""
     from models.room.plant import RoomParameters
     from models.timebase import format_utc, parse_utc
     from service.backtest.loop import BacktestSpec, run_backtest
@@ -77,19 +112,32 @@ def run_room(job: dict[str, Any]) -> dict[str, Any]:
     shutil.rmtree(folder, ignore_errors=True)
     folder.mkdir(parents=True)
     params = RoomParameters(**job["params"])
-    season = "cooling" if params.mode == "cooling" else "heating"
-    start_s = parse_utc(START[season])
+    season = job["season"] or ("cooling" if params.mode == "cooling" else "heating")
+    start_s = parse_utc(job["start"] or START[season])
     weather = WeatherSource(job["weather"], job["seed"])
     wall = time.perf_counter()
     runs = {}
-    for kind in ("commissioned", "thermostat"):
+    kinds = ["commissioned", "thermostat", *job["baselines"]]
+    if job["without_floor"]:
+        kinds.insert(1, "commissioned-no-floor")
+    for kind in kinds:
+        commissioning = kind.startswith("commissioned")
+        fields: dict[str, Any] = {}
+        if kind == "commissioned-no-floor":
+            fields["safety_floor"] = False
+        if kind == "oracle":  # plans with the capacity the site's own data gave the MPC
+            fields["max_heat_kwh"] = _live_capacity_kwh(folder, season) or 0.25
         room = RoomSettings(name="room", steps=job["steps"],
-                            commissioning={"enabled": kind == "commissioned",
-                                           "forms": job["forms"]})
-        spec = BacktestSpec(controller=kind, start_s=start_s, days=job["days"], room=room,
-                            params=params, warmup_days=0.1, seed=job["seed"],
-                            registry=folder / "models")
+                            commissioning={"enabled": commissioning, "forms": job["forms"]},
+                            **fields)
+        spec = BacktestSpec(controller="commissioned" if commissioning else kind,
+                            start_s=start_s, days=job["days"], room=room, params=params,
+                            warmup_days=0.1, seed=job["seed"],
+                            registry=folder / ("models" if kind == "commissioned"
+                                               else f"models-{kind}"))
         runs[kind] = run_backtest(spec, weather, store_path=folder / f"{kind}.sqlite")
+        say(f"{job['name']} {job['climate']} {season}: {kind} done "
+            f"({time.perf_counter() - wall:.0f} s)")
     band = RoomSettings(name="room").comfort_band("Europe/Zurich")
     commissioned = runs["commissioned"]
     took_over = next((c.time_s for c in commissioned.cycles if c.kind in MPC_KINDS), None)
@@ -98,19 +146,20 @@ def run_room(job: dict[str, Any]) -> dict[str, Any]:
                            "start": format_utc(start_s), "days": job["days"],
                            "wall_s": round(time.perf_counter() - wall, 1)}
     out["mpc_day"] = None if took_over is None else round((took_over - start_s) / 86400, 2)
-    kinds: dict[str, int] = {}
+    counted: dict[str, int] = {}
     for c in commissioned.cycles:
-        kinds[c.kind] = kinds.get(c.kind, 0) + 1
-    out["cycles"] = kinds
+        counted[c.kind] = counted.get(c.kind, 0) + 1
+    out["cycles"] = counted
     before_end = took_over if took_over is not None else end_s
     out["commissioning"] = {
         "commissioned": _window_figures(commissioned, start_s, before_end, band),
         "thermostat": _window_figures(runs["thermostat"], start_s, before_end, band)}
     if took_over is not None:
         after_end = min(end_s, took_over + round(job["after_days"] * 86400))
-        out["after"] = {
-            "commissioned": _window_figures(commissioned, took_over, after_end, band),
-            "thermostat": _window_figures(runs["thermostat"], took_over, after_end, band)}
+        out["after"] = {kind: _window_figures(run, took_over, after_end, band)
+                        for kind, run in runs.items()}
+        out["after_cycles"] = {kind: _cycle_shares(run, took_over, after_end)
+                               for kind, run in runs.items() if kind.startswith("commissioned")}
     store = Store(folder / "commissioned.sqlite")
     doc = store.lifecycle("room") or {}
     out["lifecycle"] = {k: doc.get(k) for k in ("phase", "live", "previous", "reason")}
@@ -141,12 +190,29 @@ def judge(results: list[dict[str, Any]]) -> dict[str, Any]:
         if a["commissioned"]["violation_kh"] <= a["thermostat"]["violation_kh"] + 0.1 * weeks:
             comfort_ok.append(r)
     key = [f"{r['room']}-{r['climate']}" for r in results]
-    return {"room_climates": len(results),
-            "mpc_within_14_days": [f"{r['room']}-{r['climate']}" for r in within_14],
-            "mpc_within_7_days": [f"{r['room']}-{r['climate']}" for r in within_7],
-            "comfort_at_or_below_thermostat_plus_0.1_kh_per_week":
-                [f"{r['room']}-{r['climate']}" for r in comfort_ok],
-            "all": key}
+    out: dict[str, Any] = {
+        "room_climates": len(results),
+        "mpc_within_14_days": [f"{r['room']}-{r['climate']}" for r in within_14],
+        "mpc_within_7_days": [f"{r['room']}-{r['climate']}" for r in within_7],
+        "comfort_at_or_below_thermostat_plus_0.1_kh_per_week":
+            [f"{r['room']}-{r['climate']}" for r in comfort_ok],
+        "all": key}
+
+    def hits(test: Any) -> list[str] | str:
+        try:
+            return [f"{r['room']}-{r['climate']}" for r in results
+                    if r.get("after") and test(r["after"])]
+        except KeyError as missing:
+            return f"not run ({missing})"
+
+    # the season's energy targets (docs/decisions.md): against both thermostats and the oracle
+    out["energy_at_or_below_thermostat"] = hits(
+        lambda a: a["commissioned"]["energy_kwh"] <= a["thermostat"]["energy_kwh"])
+    out["energy_15pct_below_fixed_setpoint"] = hits(
+        lambda a: a["commissioned"]["energy_kwh"] <= 0.85 * a["thermostat-fixed"]["energy_kwh"])
+    out["energy_within_5pct_of_oracle"] = hits(
+        lambda a: a["commissioned"]["energy_kwh"] <= 1.05 * a["oracle"]["energy_kwh"])
+    return out
 
 
 def plot(results: list[dict[str, Any]], path: Path) -> None:
@@ -195,6 +261,20 @@ def main() -> int:
     parser.add_argument("--steps", default=None, metavar="20:N",
                         help="the rooms' MPC horizon (the setting `steps`; default: the "
                         "service's, 21 steps of 20 minutes for one model)")
+    parser.add_argument("--season", choices=("cooling", "heating"), default=None,
+                        help="run every room in this season (rooms whose panels serve the "
+                        "other only are left out); default: the season each room's panels "
+                        "serve, heating for rooms that serve both")
+    parser.add_argument("--start", default=None, metavar="YYYY-MM-DD",
+                        help=f"first day (default: {START['heating']} in heating, "
+                        f"{START['cooling']} in cooling)")
+    parser.add_argument("--baselines", default="",
+                        help="more baselines over the same days, of thermostat-fixed (one "
+                        "setpoint all day) and oracle (the MPC's problem on the true room, "
+                        "with the capacity the commissioned room measured)")
+    parser.add_argument("--without-floor", action="store_true",
+                        help="also the commissioned controller with the safety floor off, so "
+                        "that the floor's share shows")
     parser.add_argument("--out", type=Path, default=REPO / "out" / "commissioning.json")
     parser.add_argument("--work", type=Path, default=REPO / "out" / "commissioning")
     args = parser.parse_args()
@@ -207,6 +287,12 @@ def main() -> int:
     if args.only is not None:
         wanted = set(args.only.split(","))
         population = [r for r in population if r.name in wanted]
+    if args.season is not None:
+        population = [r for r in population if r.params.mode in ("auto", args.season)]
+    baselines = [b.strip() for b in args.baselines.split(",") if b.strip()]
+    unknown = sorted(set(baselines) - {"thermostat-fixed", "oracle"})
+    if unknown:
+        parser.error(f"--baselines: unknown {unknown}; known: thermostat-fixed, oracle")
     jobs = []
     for room in population:
         for climate in climates:
@@ -215,7 +301,8 @@ def main() -> int:
                          "weather": None if weather is None else str(weather),
                          "seed": room.seed, "days": args.days, "after_days": args.after_days,
                          "forms": [f.strip() for f in args.forms.split(",") if f.strip()],
-                         "steps": args.steps,
+                         "steps": args.steps, "season": args.season, "start": args.start,
+                         "baselines": baselines, "without_floor": args.without_floor,
                          "folder": str(args.work / f"{room.name}-{climate}")})
     say(f"{len(jobs)} room-climates of population seed {args.population_seed}, "
         f"{args.workers} at a time, {args.days:g} days each")
@@ -235,6 +322,7 @@ def main() -> int:
                 f" ({result['wall_s']:.0f} s)")
             results.append(result)
     doc = {"population_seed": args.population_seed, "days": args.days, "steps": args.steps,
+           "season": args.season, "start": args.start, "baselines": baselines,
            "after_days": args.after_days, "climates": climates,
            "wall_s": round(time.perf_counter() - started, 1), "results": results,
            "judgement": judge(results)}
