@@ -125,6 +125,8 @@ def run_room(job: dict[str, Any]) -> dict[str, Any]:
         fields: dict[str, Any] = {}
         if kind == "commissioned-no-floor":
             fields["safety_floor"] = False
+        if job["shortfall_memory_h"] is not None:
+            fields["shortfall_memory_h"] = job["shortfall_memory_h"]
         if kind == "oracle":  # plans with the capacity the site's own data gave the MPC
             fields["max_heat_kwh"] = _live_capacity_kwh(folder, season) or 0.25
         room = RoomSettings(name="room", steps=job["steps"],
@@ -275,6 +277,9 @@ def main() -> int:
     parser.add_argument("--without-floor", action="store_true",
                         help="also the commissioned controller with the safety floor off, so "
                         "that the floor's share shows")
+    parser.add_argument("--shortfall-memory", type=float, default=None, metavar="H",
+                        help="the rooms' shortfall_memory_h (default: the service's, 24; 0: "
+                        "the safety floor without its memory of panels that fell short)")
     parser.add_argument("--out", type=Path, default=REPO / "out" / "commissioning.json")
     parser.add_argument("--work", type=Path, default=REPO / "out" / "commissioning")
     args = parser.parse_args()
@@ -303,6 +308,7 @@ def main() -> int:
                          "forms": [f.strip() for f in args.forms.split(",") if f.strip()],
                          "steps": args.steps, "season": args.season, "start": args.start,
                          "baselines": baselines, "without_floor": args.without_floor,
+                         "shortfall_memory_h": args.shortfall_memory,
                          "folder": str(args.work / f"{room.name}-{climate}")})
     say(f"{len(jobs)} room-climates of population seed {args.population_seed}, "
         f"{args.workers} at a time, {args.days:g} days each")
