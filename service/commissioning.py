@@ -28,6 +28,9 @@ from models.control.pulse import (
     choose_pulse_period,
     measuring_period_s,
     pulsing_counts,
+    samples_from_doc,
+    samples_to_doc,
+    steady_count,
 )
 from models.errors import ConfigError, DataError
 from models.icnn import gate
@@ -205,8 +208,7 @@ class RoomCommissioning:
         if doc is None:
             return
         try:
-            self.pulse_samples = [SwingSample(int(p), float(d), float(k))
-                                  for p, d, k in doc.get("samples", [])][-MAX_PULSE_SAMPLES:]
+            self.pulse_samples = samples_from_doc(doc.get("samples", []))[-MAX_PULSE_SAMPLES:]
             chosen = doc.get("chosen")
             if chosen is not None:
                 self.pulse_choice = PulseChoice(
@@ -243,9 +245,7 @@ class RoomCommissioning:
         c = self.settings
         self.pulse_choice = choose_pulse_period(self.pulse_samples, c.pulse_periods_s,
                                                 c.pulse_swing_k, c.pulse_min_samples)
-        doc: dict[str, Any] = {
-            "samples": [[s.period_s, round(s.duty, 4), round(s.swing_k, 4)]
-                        for s in self.pulse_samples]}
+        doc: dict[str, Any] = {"samples": samples_to_doc(self.pulse_samples)}
         event = None
         if self.pulse_choice is not None:
             choice = self.pulse_choice
@@ -267,7 +267,7 @@ class RoomCommissioning:
             return self.pulse_choice.reason
         if self.measuring_pulse():
             counts = pulsing_counts(self.pulse_samples, self.settings.pulse_periods_s)
-            steady = sum(1 for s in self.pulse_samples if s.steady())
+            steady = steady_count(self.pulse_samples)
             need = self.settings.pulse_min_samples
             return ("pulse period being measured: pulsing samples " + ", ".join(
                 f"{p} s {n}/{need}" for p, n in counts.items()) + f", steady {steady}/{need}")

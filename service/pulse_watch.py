@@ -15,7 +15,13 @@ from __future__ import annotations
 import logging
 from collections import deque
 
-from models.control.pulse import SwingReport, SwingSample, swing_report
+from models.control.pulse import (
+    SwingReport,
+    SwingSample,
+    samples_from_doc,
+    samples_to_doc,
+    swing_report,
+)
 from service.store import Store, StoreError
 
 log = logging.getLogger(__name__)
@@ -47,8 +53,7 @@ class PulseWatch:
             log.error("room %s: reading the pulse watch failed: %s", self.room, exc)
             return
         try:
-            for p, d, k in (doc or {}).get("samples", []):
-                self.samples.append(SwingSample(int(p), float(d), float(k)))
+            self.samples.extend(samples_from_doc((doc or {}).get("samples", [])))
         except (TypeError, ValueError) as exc:
             log.error("room %s: the stored pulse watch is unreadable (%s); starting afresh",
                       self.room, exc)
@@ -61,8 +66,7 @@ class PulseWatch:
         if sample.period_s != self.period_s and not sample.steady():
             return
         self.samples.append(sample)
-        doc = {"samples": [[s.period_s, round(s.duty, 4), round(s.swing_k, 4)]
-                           for s in self.samples]}
+        doc = {"samples": samples_to_doc(self.samples)}
         try:
             self.store.set_state_doc(self.room, WATCH_KEY, doc, now_s, None)
         except StoreError as exc:

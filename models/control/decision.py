@@ -91,6 +91,10 @@ class GridHistory:
         n = len(self)
         return self.end_s - BASE_PERIOD_S * np.arange(n - 1, -1, -1, dtype=np.int64)
 
+    def room_temperature_by_instant(self) -> dict[int, float]:
+        """The measured room temperature by grid instant (UTC epoch s), C; NaN where missing."""
+        return dict(zip(self.time_s.tolist(), self.room_temperature_c.tolist(), strict=True))
+
 
 @dataclass(frozen=True, eq=False)
 class Snapshot:
@@ -272,9 +276,8 @@ def decide(
         return _thermostat(snapshot, thermostat, DecisionKind.SIGNALS,
                            "signals: " + "; ".join(snapshot.signal_problems))
     if settings.watchdog is not None:
-        history_c = dict(zip(snapshot.history.time_s.tolist(),
-                             snapshot.history.room_temperature_c.tolist(), strict=True))
-        verdict = settings.watchdog.verdict(snapshot.time_s, snapshot.mpc_cycles, history_c,
+        verdict = settings.watchdog.verdict(snapshot.time_s, snapshot.mpc_cycles,
+                                            snapshot.history.room_temperature_by_instant(),
                                             snapshot.watchdog_holding)
         if verdict is not None:
             return _thermostat(snapshot, thermostat, DecisionKind.COMFORT_WATCHDOG, verdict)
@@ -298,10 +301,9 @@ def decide(
     try:
         problem = MPCProblem.build(horizon, window, settings.comfort, mpc_settings)
         if settings.offset is not None:
-            measured = dict(zip(snapshot.history.time_s.tolist(),
-                                snapshot.history.room_temperature_c.tolist(), strict=True))
             disturbance, samples = settings.offset.disturbance_k(
-                snapshot.time_s, snapshot.one_step_predictions, measured)
+                snapshot.time_s, snapshot.one_step_predictions,
+                snapshot.history.room_temperature_by_instant())
             offset = settings.offset.per_step_k(disturbance, horizon.end_offsets_s)
             lower, upper = shift_band(problem.lower_c, problem.upper_c, offset)
             problem = MPCProblem(horizon, window, lower, upper, mpc_settings)
@@ -362,10 +364,9 @@ def safety_floor(duty: float, snapshot: Snapshot, band: ComfortBand,
     if (thermostat is None or shortfall_memory_s <= 0 or supply == "off"
             or acting_edge is not None or other_edge is not None or not math.isfinite(t_c)):
         return duty, None
-    history_c = dict(zip(snapshot.history.time_s.tolist(),
-                         snapshot.history.room_temperature_c.tolist(), strict=True))
-    short = latest_shortfall(snapshot.time_s, dict(snapshot.applied_duties), history_c, band,
-                             supply, shortfall_memory_s)
+    short = latest_shortfall(snapshot.time_s, dict(snapshot.applied_duties),
+                             snapshot.history.room_temperature_by_instant(), band, supply,
+                             shortfall_memory_s)
     if short is None:
         return duty, None
     wanted = thermostat.step(t_c, snapshot.time_s, supply_mode=supply)

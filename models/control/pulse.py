@@ -87,6 +87,22 @@ def pulsing_counts(samples: Sequence[SwingSample], candidates: Sequence[int]) ->
     return counts
 
 
+def steady_count(samples: Sequence[SwingSample]) -> int:
+    """The number of samples whose valve did not switch (the baseline's)."""
+    return sum(1 for s in samples if s.steady())
+
+
+def samples_to_doc(samples: Sequence[SwingSample]) -> list[list[float]]:
+    """The samples as JSON rows ``[period_s, duty, swing_k]`` (the store's state document)."""
+    return [[s.period_s, round(s.duty, 4), round(s.swing_k, 4)] for s in samples]
+
+
+def samples_from_doc(rows: Sequence[Sequence[float]]) -> list[SwingSample]:
+    """The samples of :func:`samples_to_doc`'s rows; TypeError or ValueError where a row is not
+    one."""
+    return [SwingSample(int(p), float(d), float(k)) for p, d, k in rows]
+
+
 def measuring_period_s(samples: Sequence[SwingSample],
                        candidates: Sequence[int] = PULSE_PERIODS_S) -> int:
     """The candidate the excitation pulses at next: the one with the fewest pulsing samples so
@@ -117,7 +133,7 @@ def choose_pulse_period(samples: Sequence[SwingSample], candidates: Sequence[int
     counts: dict[int, int] = {}
     for period in ordered:
         swings[period], counts[period] = caused_swing_k(samples, period)
-    steady = sum(1 for s in samples if s.steady())
+    steady = steady_count(samples)
     if min(counts.values()) < min_samples or steady < min_samples:
         return None
     within = [p for p in ordered if swings[p] <= tolerance_k]
@@ -171,7 +187,7 @@ def swing_report(samples: Sequence[SwingSample], period_s: int, tolerance_k: flo
     """The swing pulses of ``period_s`` cause (:func:`caused_swing_k`), once ``min_samples``
     pulsing samples of it and as many steady ones exist."""
     swing_k, pulsing = caused_swing_k(samples, period_s)
-    steady = sum(1 for s in samples if s.steady())
+    steady = steady_count(samples)
     if pulsing < min_samples or steady < min_samples:
         swing_k = math.nan
     return SwingReport(int(period_s), swing_k, pulsing, steady, float(tolerance_k))
