@@ -15,7 +15,9 @@ interval between its recent accepted readings, that interval taken within
 
 from __future__ import annotations
 
+import itertools
 import math
+import statistics
 import threading
 from collections import deque
 from collections.abc import Mapping
@@ -78,6 +80,8 @@ class RoomInputs:
         self._lock = threading.RLock()
         self._latest: dict[str, Reading] = {}
         self._recent: dict[str, deque[Reading]] = {n: deque(maxlen=256) for n in SENSOR_NAMES}
+        #: interval_s of each sensor, computed when its recent readings change
+        self._interval_s: dict[str, float | None] = {n: None for n in SENSOR_NAMES}
         # what a grid row can still use: a period of interval readings, an instant reading up to
         # its maximum age, and a period more for a cycle that runs late
         longest = {n: STALE_AFTER_INTERVALS * LEARNED_INTERVAL_RANGE_S[1] if a is None else a
@@ -116,6 +120,8 @@ class RoomInputs:
                 recent.append(reading)
                 while recent[0].ts_s < ts_s - self._keep_s[name]:
                     recent.popleft()
+                gaps = [b.ts_s - a.ts_s for a, b in itertools.pairwise(recent)]
+                self._interval_s[name] = float(statistics.median(gaps)) if gaps else None
             return why
 
     def accept_forecast(self, payload: WeatherForecastPayload,
@@ -229,10 +235,7 @@ class RoomInputs:
         """The median time between the sensor's recent accepted readings, s (None with fewer
         than two)."""
         with self._lock:
-            stamps = [r.ts_s for r in self._recent[name]]
-        if len(stamps) < 2:
-            return None
-        return float(np.median(np.diff(stamps)))
+            return self._interval_s[name]
 
     def forecast(self, now_s: float) -> WeatherForecast | None:
         with self._lock:

@@ -280,6 +280,23 @@ def test_thermostat_bounds_cache_matches_the_band() -> None:
         Thermostat(hysteresis_k=-1.0)
 
 
+def test_local_hour_follows_each_zones_daylight_saving_time() -> None:
+    """The band's local hour is the zone's wall clock across both changes of the year, for
+    two zones whose changes fall on different days (the offsets are looked up per zone)."""
+    from datetime import UTC, datetime
+    from zoneinfo import ZoneInfo
+
+    rng = np.random.default_rng(5)
+    for zone in ("Europe/Zurich", "America/New_York", "Europe/Zurich"):
+        band = ComfortBand(timezone=zone)
+        for day in ("2021-03-13", "2021-03-27", "2021-10-30", "2021-11-06"):
+            times = parse_utc(day) + 60 * rng.integers(0, 3 * 1440, size=200)
+            expected = [(lambda d: d.hour + d.minute / 60)(
+                datetime.fromtimestamp(int(t), tz=UTC).astimezone(ZoneInfo(zone)))
+                for t in times]
+            np.testing.assert_allclose(band.local_hour(times), expected, atol=1e-9)
+
+
 # -- parameters --------------------------------------------------------------------------------
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 from datetime import UTC, datetime
+from functools import lru_cache
 from zoneinfo import ZoneInfo
 
 import numpy as np
@@ -19,6 +20,13 @@ from models.errors import ConfigError
 
 #: How far inside the band the MPC plans unless a room says otherwise, K (see ``tightened``).
 DEFAULT_PLANNING_MARGIN_K = 0.2
+
+
+@lru_cache(maxsize=65536)
+def _utc_offset_s(timezone: str, hour_key: int) -> float:
+    """The UTC offset of ``timezone`` in the UTC hour starting at ``hour_key * 3600``, s."""
+    local = datetime.fromtimestamp(hour_key * 3600.0, tz=UTC).astimezone(ZoneInfo(timezone))
+    return local.utcoffset().total_seconds()  # type: ignore[union-attr]
 
 
 @dataclass(frozen=True)
@@ -55,20 +63,11 @@ class ComfortBand:
     def local_hour(self, time_s: ArrayLike) -> NDArray[np.float64]:
         """Hour of local time in [0, 24) for UTC epoch seconds ``time_s``, any shape."""
         t = np.asarray(time_s, dtype=np.float64)
-        zone = ZoneInfo(self.timezone)
         flat = t.ravel()
         # The UTC offset changes at most twice a year: look it up once per distinct hour.
         hour_keys = np.floor(flat / 3600.0)
         keys, inverse = np.unique(hour_keys, return_inverse=True)
-        offsets = np.array(
-            [
-                datetime.fromtimestamp(k * 3600.0, tz=UTC)
-                .astimezone(zone)
-                .utcoffset()
-                .total_seconds()  # type: ignore[union-attr]
-                for k in keys
-            ]
-        )
+        offsets = np.array([_utc_offset_s(self.timezone, int(k)) for k in keys])
         local_s = flat + offsets[inverse]
         hours: NDArray[np.float64] = (np.mod(local_s, 86400.0) / 3600.0).reshape(t.shape)
         return hours

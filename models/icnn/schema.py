@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any, Literal
 
 import numpy as np
@@ -204,8 +205,10 @@ def mass_feature_names() -> tuple[str, ...]:
     return tuple(f"mass_{tau:g}h_minus_ambient" for tau in MASS_TIME_CONSTANTS_H)
 
 
+@lru_cache(maxsize=64)
 def levels_mass(step_minutes: int) -> FeatureSchema:
-    """The ``levels-mass`` schema of a model of ``step_minutes`` (its window is in hours)."""
+    """The ``levels-mass`` schema of a model of ``step_minutes`` (its window is in hours); one
+    shared, immutable instance per value."""
     kappa = mass_weights(int(step_minutes))
     names = (*_LEVEL_CONTEXT, *_LEVEL_LAGS, *mass_feature_names(), *_LEVEL_TAIL)
     return FeatureSchema(
