@@ -31,8 +31,12 @@ of the oracle's), and the share of the cycles the floor, the watchdog or a fallb
         [--days 42] [--after-days 28] [--season heating --start 2021-11-01] \\
         [--baselines thermostat-fixed,oracle] [--without-floor] [--steps 20:21] \\
         [--workers 2] [--out out/commissioning.json] [--work out/commissioning]
+    .venv/bin/python benchmarks/bench_commissioning.py --judge out/commissioning.json \\
+        --out out/rejudged.json
 
-Writes JSON and a plot beside it; progress goes to stderr.
+Writes JSON and a plot beside it (comfort, the day the MPC took over, and with baselines the
+energy of each controller against the band-following thermostat's); progress goes to stderr.
+``--judge`` runs nothing: it judges and plots an earlier run's results again.
 """
 
 from __future__ import annotations
@@ -214,6 +218,13 @@ def judge(results: list[dict[str, Any]]) -> dict[str, Any]:
         lambda a: a["commissioned"]["energy_kwh"] <= 0.85 * a["thermostat-fixed"]["energy_kwh"])
     out["energy_within_5pct_of_oracle"] = hits(
         lambda a: a["commissioned"]["energy_kwh"] <= 1.05 * a["oracle"]["energy_kwh"])
+    # whether the fixed setpoint's target is within reach at all: the oracle's own saving
+    out["oracle_15pct_below_fixed_setpoint"] = hits(
+        lambda a: a["oracle"]["energy_kwh"] <= 0.85 * a["thermostat-fixed"]["energy_kwh"])
+    # the band-following thermostat's comfort target, without the floor (its share)
+    out["comfort_without_floor_at_or_below_thermostat_plus_0.1_kh_per_week"] = hits(
+        lambda a: a["commissioned-no-floor"]["violation_kh"]
+        <= a["thermostat"]["violation_kh"] + 0.1 * a["commissioned"]["days"] / 7.0)
     return out
 
 
@@ -225,7 +236,23 @@ def plot(results: list[dict[str, Any]], path: Path) -> None:
 
     labels = [f"{r['room']}\n{r['climate']}" for r in results]
     x = np.arange(len(results))
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(max(8, len(results) * 0.8), 7))
+    others = [k for k in ("commissioned", "commissioned-no-floor", "thermostat-fixed", "oracle")
+              if any(k in (r.get("after") or {}) for r in results)]
+    fig, axes = plt.subplots(3 if len(others) > 1 else 2, 1,
+                             figsize=(max(8, len(results) * 0.8), 10 if len(others) > 1 else 7))
+    ax1, ax2 = axes[0], axes[1]
+    if len(others) > 1:  # energy against the band-following thermostat's, per controller
+        ax3 = axes[2]
+        width = 0.8 / len(others)
+        for i, kind in enumerate(others):
+            ratio = [100.0 * (a[kind]["energy_kwh"] / a["thermostat"]["energy_kwh"] - 1.0)
+                     if a and kind in a and a["thermostat"]["energy_kwh"] > 0 else 0.0
+                     for a in (r.get("after") for r in results)]
+            ax3.bar(x - 0.4 + width * (i + 0.5), ratio, width, label=kind)
+        ax3.axhline(0.0, color="black", linewidth=0.8)
+        ax3.set_ylabel("energy against the\nband-following thermostat, %")
+        ax3.set_xticks(x, labels, fontsize=7)
+        ax3.legend(fontsize=7)
     after = [r.get("after") for r in results]
     ax1.bar(x - 0.2, [a["thermostat"]["violation_kh"] if a else 0 for a in after], 0.4,
             label="thermostat")
@@ -278,11 +305,22 @@ def main() -> int:
                         help="also the commissioned controller with the safety floor off, so "
                         "that the floor's share shows")
     parser.add_argument("--shortfall-memory", type=float, default=None, metavar="H",
-                        help="the rooms' shortfall_memory_h (default: the service's, 24; 0: "
+                        help="the rooms' shortfall_memory_h (default: the service's, 48; 0: "
                         "the safety floor without its memory of panels that fell short)")
     parser.add_argument("--out", type=Path, default=REPO / "out" / "commissioning.json")
+    parser.add_argument("--judge", type=Path, default=None, metavar="JSON",
+                        help="run nothing: judge and plot the results of an earlier run again "
+                        "(written to --out)")
     parser.add_argument("--work", type=Path, default=REPO / "out" / "commissioning")
     args = parser.parse_args()
+    if args.judge is not None:
+        doc = json.loads(args.judge.read_text())
+        doc["judgement"] = judge(doc["results"])
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(doc, indent=2) + "\n")
+        plot(doc["results"], args.out.with_suffix(".png"))
+        print(json.dumps(doc["judgement"], indent=2))
+        return 0
     climates = [c.strip() for c in args.climates.split(",") if c.strip()]
     unknown = sorted(set(climates) - set(CLIMATES))
     if unknown:
