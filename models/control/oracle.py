@@ -245,37 +245,72 @@ class OracleProblem(PlanCost):
         panel = W_PER_KWH_PER_PERIOD * np.array(
             [ka * p.panel_to_air_fraction, km * (1.0 - p.panel_to_air_fraction), 0.0])
         ex = self.exogenous
+        minutes_of = [periods * BASE_PERIOD_S // STEP_S for periods in self.step_periods.tolist()]
+        total = sum(minutes_of)
+        # what the weather and the occupants add per sub-step, minute by minute (M,)
+        amb, ghi, factor = ex.ambient_c[:total], ex.solar_w_m2[:total], ex.solar_factor[:total]
+        solar_w = p.solar_aperture_m2 * ghi * factor
+        solar_air_w = p.solar_to_air_fraction * solar_w
+        inflow = np.stack([
+            ka * (ua_ao * amb + solar_air_w + ex.internal_w[:total]),
+            km * (ua_mo * amb + solar_w - solar_air_w),
+            kn * (ua_no * amb + p.neighbor_solar_aperture_m2 * ghi * factor
+                  + p.neighbor_internal_gain_w)], axis=1)
+        # a minute of `substeps` sub-steps in one regime, x -> A^s x + (I + A + .. A^(s-1)) b
+        steps = p.substeps
+        powers, sums = [], []
+        for m in matrices:
+            power, total_sum = np.eye(3), np.zeros((3, 3))
+            for _ in range(steps):
+                total_sum += power
+                power = m @ power
+            powers.append(power)
+            sums.append(total_sum)
+        minute_inflow = [(inflow + kn * np.array([0.0, 0.0, c])) @ sums[r].T
+                         for r, c in enumerate(conditioning_const)]
+        minute_panel = [sums[r] @ panel for r in range(3)]
+        # the nominal trajectory in scalars: it decides the neighbour's regime in every sub-step
+        a = [[float(v) for v in row] for row in base]
+        a22 = (a[2][2], a[2][2] - kn * n_k, a[2][2])
+        pa, pm = float(panel[0]), float(panel[1])
+        n0, n1, n2 = self.state.air_c, self.state.mass_c, self.state.neighbor_c
         x = np.zeros((3, 1 + n))
-        x[:, 0] = (self.state.air_c, self.state.mass_c, self.state.neighbor_c)
-        weights = np.concatenate([[1.0], u_nom])
+        x[:, 0] = (n0, n1, n2)
         end = np.zeros((n, 1 + n))
         mean = np.zeros((n, 1 + n))
         regimes = bytearray()
         minute = 0
-        for k, periods in enumerate(self.step_periods.tolist()):
-            minutes = periods * BASE_PERIOD_S // STEP_S
+        for k, minutes in enumerate(minutes_of):
             acc = np.zeros(1 + n)
+            u_k = float(u_nom[k])
             for _ in range(minutes):
-                t_amb = float(ex.ambient_c[minute])
-                ghi = float(ex.solar_w_m2[minute])
-                factor = float(ex.solar_factor[minute])
-                solar_w = p.solar_aperture_m2 * ghi * factor
-                solar_air_w = p.solar_to_air_fraction * solar_w
-                c_air = ka * (ua_ao * t_amb + solar_air_w + float(ex.internal_w[minute]))
-                c_mass = km * (ua_mo * t_amb + solar_w - solar_air_w)
-                c_nb = kn * (ua_no * t_amb + p.neighbor_solar_aperture_m2 * ghi * factor
-                             + p.neighbor_internal_gain_w)
-                for _ in range(p.substeps):
-                    nb = float(x[2] @ weights)
-                    demand = n_k * (nb - n_set) * -n_sign
+                c_air, c_mass, c_nb = (float(v) for v in inflow[minute])
+                first = -1
+                same = True
+                for _ in range(steps):
+                    demand = n_k * (n2 - n_set) * -n_sign
                     regime = (_REGIME_OFF if demand <= 0.0 else
                               _REGIME_LINEAR if demand < n_max else _REGIME_SATURATED)
                     regimes.append(regime)
-                    x = matrices[regime] @ x
-                    x[0, 0] += c_air
-                    x[1, 0] += c_mass
-                    x[2, 0] += c_nb + kn * conditioning_const[regime]
-                    x[:, 1 + k] += panel
+                    if first < 0:
+                        first = regime
+                    elif regime != first:
+                        same = False
+                    n0, n1, n2 = (
+                        a[0][0] * n0 + a[0][1] * n1 + a[0][2] * n2 + c_air + pa * u_k,
+                        a[1][0] * n0 + a[1][1] * n1 + c_mass + pm * u_k,
+                        a[2][0] * n0 + a22[regime] * n2 + c_nb
+                        + kn * conditioning_const[regime])
+                if same:
+                    x = powers[first] @ x
+                    x[:, 0] += minute_inflow[first][minute]
+                    x[:, 1 + k] += minute_panel[first]
+                else:  # the regime changes within the minute: sub-step by sub-step
+                    for regime in regimes[-steps:]:
+                        x = matrices[regime] @ x
+                        x[:, 0] += inflow[minute]
+                        x[2, 0] += kn * conditioning_const[regime]
+                        x[:, 1 + k] += panel
                 acc += x[0]
                 minute += 1
             end[k] = x[0]
