@@ -252,8 +252,9 @@ class RoomSettings(_Section):
     safety_floor: bool = True
     #: for this long after the panels fell short (a full-duty period outside the band on the
     #: supply's side that ended further out), the floor keeps at least the thermostat's duty, h
-    #: (models.control.shortfall; 0: not at all; at most the day the controller keeps)
-    shortfall_memory_h: float = Field(DEFAULT_MEMORY_S / 3600, ge=0, le=24)
+    #: (models.control.shortfall; 0: not at all; at most a week: the controller keeps that
+    #: long a record of readings and duties)
+    shortfall_memory_h: float = Field(DEFAULT_MEMORY_S / 3600, ge=0, le=168)
     #: the comfort watchdog's budget, K h per 24 h: discomfort the MPC may leave with capacity
     #: unused before the thermostat takes over (models.control.watchdog); 0 turns it off
     comfort_watchdog_kh: float = Field(DEFAULT_BUDGET_KH, ge=0, le=1000)

@@ -221,9 +221,10 @@ class RoomController:
         #: the first-step predictions of the last day's plans whose first move was applied, by
         #: the step's end (what the offset correction measures the model's errors by)
         self._one_step: dict[int, OneStepPrediction] = {}
-        #: the duty each of the last day's cycles applied, by grid instant (the panels'
-        #: shortfall, models.control.shortfall)
+        #: the duty each cycle applied over the shortfall memory (at least a day), by grid
+        #: instant (the panels' shortfall, models.control.shortfall)
         self._applied: dict[int, float] = {}
+        self._applied_s = max(WINDOW_S, self.decision_settings.shortfall_memory_s)
         #: what decided the latest cycle (or handed over since); None before the first
         self.kind: DecisionKind | None = None
         self.mode: Literal["mpc", "thermostat"] = "thermostat"
@@ -275,6 +276,8 @@ class RoomController:
         need = 0 if self.model is None else self.model.horizon.history_periods + 2
         if self.commissioning is not None:
             need = max(need, COMMISSIONED_HISTORY_PERIODS)
+        # the shortfall memory judges the periods it remembers against measured readings
+        need = max(need, self.decision_settings.shortfall_memory_s // BASE_PERIOD_S + 2)
         return max(HISTORY_PERIODS, need)
 
     # -- start-up ------------------------------------------------------------------------------
@@ -292,12 +295,14 @@ class RoomController:
                     self._history[row.time_s] = row
                     # the running mean of the supply's change-over starts from the record
                     self.changeover.update(row.ambient_temperature, row.time_s)
-                for record in self.store.decisions(self.name, int(now_s) - WINDOW_S,
+                for record in self.store.decisions(self.name, int(now_s) - self._applied_s,
                                                    int(now_s)):
+                    self._applied[record.time_s] = record.duty
+                    if record.time_s < int(now_s) - WINDOW_S:
+                        continue
                     self._remember_watchdog(record.time_s, DecisionKind(record.kind),
                                             record.duty, record.plan)
                     self._remember_prediction(DecisionKind(record.kind), record.plan)
-                    self._applied[record.time_s] = record.duty
                 self.override = self.store.overrides().get(self.name)
                 last = self.store.last_decision(self.name)
                 self._seq_next, self._seq_end = self.store.reserve_seq(self.name)
@@ -395,7 +400,7 @@ class RoomController:
                 del self._mpc_cycles[old]
             for old in [t for t in self._one_step if t < t0_s - WINDOW_S]:
                 del self._one_step[old]
-            for old in [t for t in self._applied if t < t0_s - WINDOW_S]:
+            for old in [t for t in self._applied if t < t0_s - self._applied_s]:
                 del self._applied[old]
             self._expire_override(now_s)
             self._feed_changeover(now_s)

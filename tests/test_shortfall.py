@@ -19,7 +19,7 @@ from models.control.decision import (
     decide,
 )
 from models.control.mpc import MPCProblem, MPCSettings, MPCSolution, SolveStatus, solution_from_plan
-from models.control.shortfall import latest_shortfall
+from models.control.shortfall import DEFAULT_MEMORY_S, latest_shortfall
 from models.room.thermostat import Thermostat
 from models.timebase import BASE_PERIOD_S
 
@@ -50,9 +50,9 @@ def test_a_shortfall_is_a_full_duty_period_that_lost_ground_outside_the_band(sup
     temps = {t0 + k * P: edge + out * (0.5 + 0.1 * k) for k in range(4)}
     duties = {t0: 1.0, t0 + P: 1.0, t0 + 2 * P: 1.0}
     assert latest_shortfall(NOON_S, duties, temps, BAND, supply).time_s == t0 + 2 * P
-    assert latest_shortfall(t0 + 2 * P + 24 * 3600, duties, temps, BAND,
+    assert latest_shortfall(t0 + 2 * P + DEFAULT_MEMORY_S, duties, temps, BAND,
                             supply) is not None
-    assert latest_shortfall(t0 + 3 * P + 24 * 3600, duties, temps, BAND,
+    assert latest_shortfall(t0 + 3 * P + DEFAULT_MEMORY_S, duties, temps, BAND,
                             supply) is None
     # a missing reading judges nothing
     assert latest_shortfall(NOON_S, {t0: 1.0}, {t0: edge + out}, BAND, supply) is None
@@ -87,7 +87,8 @@ def test_for_a_day_after_a_shortfall_the_mpc_gives_at_least_the_thermostats_duty
     settings = DecisionSettings(BAND, mpc, floor_band=BAND)
     short_s = NOON_S - 9 * P
     temps = {short_s: edge + out * 0.3, short_s + P: edge + out * 0.5}
-    n = max(hz.history_periods, 75)  # a day and an hour, as the controller keeps
+    # the readings over the memory and more, as the controller keeps
+    n = max(hz.history_periods, DEFAULT_MEMORY_S // P + 2)
 
     def cycle(t_s: int, room_c: float, applied: dict[int, float], thermostat: Thermostat,
               settings: DecisionSettings = settings) -> tuple[DecisionKind, float, str]:
@@ -108,13 +109,14 @@ def test_for_a_day_after_a_shortfall_the_mpc_gives_at_least_the_thermostats_duty
     # past its closing threshold (1 K inside) it closes, and the MPC's duty stands
     assert cycle(NOON_S + 2 * P, edge - out * 1.1, applied, thermostat)[:2] == (
         DecisionKind.MPC, pytest.approx(0.2))
-    # the memory: a day after the period ended, the MPC's duty stands again
-    late = short_s + P + 24 * 3600
+    # the memory: once it has passed since the period ended, the MPC's duty stands again
+    late = short_s + P + DEFAULT_MEMORY_S
     assert cycle(late - P, edge - out * 0.3, applied, Thermostat(BAND, mode=supply))[1] == 1.0
     assert cycle(late + P, edge - out * 0.3, applied,
                  Thermostat(BAND, mode=supply))[:2] == (DecisionKind.MPC, pytest.approx(0.2))
     # no shortfall (the valve was not open throughout), or the memory off: the MPC's duty
-    for other, memory in (({short_s: 0.9}, 24 * 3600), (applied, 0)):
+    for other, memory in (({short_s: 0.9}, DEFAULT_MEMORY_S), (applied, 0)):
         kind, duty, _ = cycle(NOON_S, edge - out * 0.3, other, Thermostat(BAND, mode=supply),
                               replace(settings, shortfall_memory_s=memory))
         assert (kind, duty) == (DecisionKind.MPC, pytest.approx(0.2))
+

@@ -332,14 +332,17 @@ def test_the_decision_step_checks_the_watchdog_before_it_solves() -> None:
     assert decide(few, RoomModel(hz), settings, Thermostat(cold), _no_heat).mode == "mpc"
 
 
-def test_for_a_day_after_the_panels_fell_short_the_floor_keeps_the_thermostats_duty(
+def test_for_the_memory_after_the_panels_fell_short_the_floor_keeps_the_thermostats_duty(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A room whose panels lost ground at full duty below the band (the floor's 1.0): back
     inside the band, short of the thermostat's opening threshold, the MPC's shut valve gives
-    way to the thermostat's 1.0, also after a restart (the applied duties are the recorded
-    decisions'), until a day after the last such period; then the MPC's duty stands."""
+    way to the thermostat's 1.0, also after restarts (the applied duties are the recorded
+    decisions', also those older than the watchdog's day), until the shortfall memory has
+    passed since the last such period; then the MPC's duty stands."""
     from models.control.decision import DecisionKind
+    from models.control.shortfall import DEFAULT_MEMORY_S
 
+    assert DEFAULT_MEMORY_S > 24 * 3600
     real_decide = decide
     monkeypatch.setattr(controller_module, "decide", lambda s, m, st, th: real_decide(
         s, m, st, th, _no_heat))
@@ -358,10 +361,16 @@ def test_for_a_day_after_the_panels_fell_short_the_floor_keeps_the_thermostats_d
     last_short_end_s = t - P  # the last cold period that lost ground: [t - 2 P, t - P]
     t += 2 * P
     kinds = []
-    while t <= last_short_end_s + 24 * 3600 + P:
+    restarted_late = False
+    while t <= last_short_end_s + DEFAULT_MEMORY_S + P:
+        if not restarted_late and t - last_short_end_s > 30 * 3600:
+            runtime.store.close()
+            runtime = _start(settings, t)
+            restarted_late = True
         d = _cycle(runtime, t, 22.3)
-        kinds.append((t - last_short_end_s < 24 * 3600, d.kind, d.duty))
+        kinds.append((t - last_short_end_s < DEFAULT_MEMORY_S, d.kind, d.duty))
         t += P
+    assert restarted_late
     assert [k for k in kinds if k[0] and k != (True, DecisionKind.FLOOR, 1.0)] == []
     assert [k[1:] for k in kinds if not k[0]] == [(DecisionKind.MPC, 0.0)] * 2
     runtime.store.close()

@@ -16,9 +16,9 @@ records the :class:`Decision`. The first check that applies decides:
 
 Otherwise the plan's first move becomes the duty (:func:`models.room.valve.duty_from_heat`),
 under the safety floor where it is on (:func:`safety_floor`, kind ``floor`` where it changed the
-duty; for a day after the panels fell short, :mod:`models.control.shortfall`, at least the
-thermostat's duty). What decided is the decision's :class:`DecisionKind`; its reason is prose
-for a person, and nothing reads state out of it.
+duty; for the shortfall memory after the panels fell short, :mod:`models.control.shortfall`,
+at least the thermostat's duty). What decided is the decision's :class:`DecisionKind`; its
+reason is prose for a person, and nothing reads state out of it.
 """
 
 from __future__ import annotations
@@ -112,8 +112,9 @@ class Snapshot:
     watchdog_holding : the watchdog decided the latest cycle that either it or the MPC decided
     one_step_predictions : the first-step predictions of the recent plans whose first move was
         applied (what the offset correction measures the model's errors by)
-    applied_duties : (grid instant, duty in [0, 1]) of the last day's cycles as they went out,
-        whoever decided them (what the safety floor finds the panels' shortfall in)
+    applied_duties : (grid instant, duty in [0, 1]) of the cycles of the shortfall memory (at
+        least a day) as they went out, whoever decided them (what the safety floor finds the
+        panels' shortfall in)
     """
 
     time_s: int

@@ -25,7 +25,7 @@ from models.control.watchdog import FULL_DUTY
 from models.timebase import BASE_PERIOD_S
 
 #: how long the floor keeps the thermostat's duty after a shortfall, s
-DEFAULT_MEMORY_S = 24 * 3600
+DEFAULT_MEMORY_S = 48 * 3600
 
 
 @dataclass(frozen=True)

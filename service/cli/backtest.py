@@ -97,7 +97,7 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--shortfall-memory", dest="shortfall_memory_h", type=float,
                         default=None, metavar="H", help="how long after the panels fell short "
                         "the floor keeps the thermostat's duty, h (default: the service's room "
-                        "default, 24; 0: not at all)")
+                        "default, 48; 0: not at all)")
     parser.add_argument("--offset-correction", dest="offset_correction",
                         choices=("off", "constant", "integrating"), default=None,
                         help="offset-free planning from the model's recent one-step errors "
