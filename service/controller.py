@@ -250,9 +250,11 @@ class RoomController:
         self._seen_command: ValveCommandPayload | None = None
         #: the excitation is in charge of the valve (commissioning, inside the band)
         self._exciting = False
-        #: the thermostat's mean duty of the last hours (an exponential mean of its minute
-        #: duties): what the excitation moves around
-        self._thermostat_mean = 0.5
+        #: the thermostat's mean duty of the last hours (the mean of its minute duties since
+        #: the start, an exponential one once THERMOSTAT_MEAN_S have passed): what the
+        #: excitation moves around, and it waits until the mean spans THERMOSTAT_MEAN_S
+        self._thermostat_mean = 0.0
+        self._thermostat_minutes = 0
         #: the command of the control period from t0, s: (t0, duty, pulse period), while it
         #: alone drove the valve in every minute so far (a swing sample at the end)
         self._pulse_window: tuple[int, float, int] | None = None
@@ -519,13 +521,18 @@ class RoomController:
             log.exception("room %s: the shadow decision raised", self.name)
             return Decision(DecisionKind.ERROR, 0.0, f"shadow: {type(exc).__name__}")
 
+    def _thermostat_mean_ready(self) -> bool:
+        """The thermostat's mean duty spans THERMOSTAT_MEAN_S of its minutes (since the
+        start or a restart): before, the excitation would move around a guess."""
+        return self._thermostat_minutes * THERMOSTAT_PERIOD_S >= THERMOSTAT_MEAN_S
+
     def _excitation_duty(self, room_c: float, time_s: float) -> float | None:
         """The excitation's duty at ``time_s`` around the thermostat's mean, where the room
         (``room_c``, C) is inside the band with its margins; else None, and the thermostat
         decides. Sets whether the excitation is in charge."""
         excitation = None if self.commissioning is None else self.commissioning.excitation
-        self._exciting = excitation is not None and excitation.inside(room_c, time_s,
-                                                                      self.band)
+        self._exciting = (excitation is not None and self._thermostat_mean_ready()
+                          and excitation.inside(room_c, time_s, self.band))
         if not self._exciting:
             return None
         assert excitation is not None
@@ -549,6 +556,11 @@ class RoomController:
                    f"least {excitation.margin_k:g} K inside the band)")
         elif excitation is None:
             duty, why = thermostat_decision.duty, "the thermostat records (excitation off)"
+        elif not self._thermostat_mean_ready():
+            duty, why = thermostat_decision.duty, (
+                f"the thermostat keeps the band while its mean duty is measured "
+                f"({self._thermostat_minutes * THERMOSTAT_PERIOD_S / 3600:.1f} of "
+                f"{THERMOSTAT_MEAN_S / 3600:g} h)")
         elif math.isfinite(room_c):
             duty, why = thermostat_decision.duty, (
                 f"the thermostat keeps the band ({room_c:.2f} C, within "
@@ -688,8 +700,9 @@ class RoomController:
             room_c = self.inputs.fresh_value("room_temperature", now_s)
             supply = self.supply_mode(now_s)
             duty = self._thermostat_duty(t_s, room_c, supply)
-            self._thermostat_mean += (duty - self._thermostat_mean) * (
-                THERMOSTAT_PERIOD_S / THERMOSTAT_MEAN_S)
+            self._thermostat_minutes += 1
+            self._thermostat_mean += (duty - self._thermostat_mean) * max(
+                1.0 / self._thermostat_minutes, THERMOSTAT_PERIOD_S / THERMOSTAT_MEAN_S)
             self._exciting = False
             if supply != "off" and self.kind in (DecisionKind.COMMISSIONING,
                                                  DecisionKind.SHADOW):

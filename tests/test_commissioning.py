@@ -128,6 +128,39 @@ def test_the_excitation_acts_only_inside_the_band_with_its_margin() -> None:
         Excitation(seed=1, min_periods=3, max_periods=2)
 
 
+def test_the_excitation_waits_for_the_thermostats_own_mean(tmp_path: Path) -> None:
+    """A room without a model, from its start (or a restart): the thermostat decides until
+    its mean duty spans six hours of its own minutes, and the excitation then moves the valve
+    around that mean (shut at 23.0 C at noon: 0), not around a guess."""
+    from test_watchdog import _cycle, _start
+
+    settings = Settings(site="t", store=StoreSettings(path=tmp_path / "s.sqlite"),
+                        rooms=[RoomSettings(name="r", supply_mode="heating")])
+    noon = JAN + 11 * 3600  # 12:00 in Zurich
+
+    def period(runtime: Runtime, t_s: int) -> str:
+        """The cycle at ``t_s`` (room at 23.0 C), then the period's minutes."""
+        decision = _cycle(runtime, t_s, 23.0)
+        room = runtime.rooms["r"]
+        for k in range(BASE_PERIOD_S // 60):  # the controller's minute runs at a cycle's too
+            minute_s = t_s + 60 * k
+            if k:
+                assert room.inputs.accept_sensor("room_temperature", 23.0, minute_s - 30,
+                                                 minute_s) is None
+            room.run_minute(minute_s, minute_s + 1.0)
+        return decision.reason
+
+    for restart in (False, True):
+        start = noon - 19 * BASE_PERIOD_S + restart * 86400
+        runtime = _start(settings, start)
+        reasons = [period(runtime, start + k * BASE_PERIOD_S) for k in range(19)]
+        runtime.store.close()
+        assert all("mean duty is measured" in r for r in reasons[:18]), reasons[:18]
+        assert "6.0 of 6 h" not in reasons[17] and "5.7 of 6 h" in reasons[17]
+        assert "excitation level" in reasons[18], reasons[18]
+        assert "around the thermostat's 0.00" in reasons[18], reasons[18]
+
+
 # -- the gate, on a population of rooms ----------------------------------------------------------
 @pytest.fixture(scope="module")
 def population_grids() -> list[tuple[str, BaseGrid]]:
@@ -442,7 +475,7 @@ def test_a_site_commissions_itself_from_an_empty_store(tmp_path: Path) -> None:
     assert 0.45 < evidence["chosen"]["swing_k"]["1200"] < 0.8
 
 
-@pytest.mark.slow  # five simulated days, minute by minute
+@pytest.mark.slow  # seven simulated days, minute by minute
 def test_a_fast_room_pulses_at_the_period_its_swing_allows(tmp_path: Path) -> None:
     """A population room whose light air swings about 1 K within a 20-minute pulse: while it
     commissions, the excitation pulses at 1200, 600 and 300 s in turn, the controller chooses
@@ -455,7 +488,7 @@ def test_a_fast_room_pulses_at_the_period_its_swing_allows(tmp_path: Path) -> No
     room = RoomSettings(name="room", supply_mode="cooling",
                         commissioning={"min_days": 30, "holdout_days": 1,
                                        "pulse_min_samples": 3})
-    spec = BacktestSpec(controller="commissioned", start_s=parse_utc("2021-07-05"), days=5,
+    spec = BacktestSpec(controller="commissioned", start_s=parse_utc("2021-07-05"), days=7,
                         room=room, params=params, warmup_days=0.1, registry=tmp_path / "m")
     run = run_backtest(spec, WeatherSource(None, 1), store_path=tmp_path / "s.sqlite")
     store = Store(tmp_path / "s.sqlite")
@@ -471,7 +504,11 @@ def test_a_fast_room_pulses_at_the_period_its_swing_allows(tmp_path: Path) -> No
                 not 0.2 <= c.duty <= 0.8:
             continue
         inside = (m.time_s > c.time_s) & (m.time_s <= c.time_s + BASE_PERIOD_S)
-        if not m.commanded[inside].all():
+        # the excitation drove every minute: commanded, and the room inside its margin by day
+        lower, upper = BAND.bounds(m.time_s[inside].astype(np.float64))
+        room_c = m.room_c[inside]
+        if not (m.commanded[inside].all() and np.all(room_c > lower + 0.5)
+                and np.all(room_c < upper - 0.5)):
             continue
         open_ = m.open_fraction[inside] > 0.5
         edges.append(int(np.sum(open_[1:] & ~open_[:-1]) + open_[0]))
