@@ -1,7 +1,8 @@
 """Benchmark: a site's first weeks from an empty store, on rooms nobody tuned the controller on.
 
-Rooms of ``models.room.population`` (a seed the solver and closed-loop work did not use), each
-in two climates (Basel's typical year and the synthetic generator), in the season its panels
+Rooms of ``models.room.population`` (a seed the solver and closed-loop work did not use; the
+draw is stratified over ``--population-size`` rooms, so a room is its seed, that size and its
+name, whatever ``--rooms`` picks), each in two climates (Basel's typical year and the synthetic generator), in the season its panels
 serve (auto rooms: heating from 4 January; rooms that only cool: from 1 June). Per room and
 climate two backtests of ``--days`` days, from a store that holds nothing:
 
@@ -27,7 +28,8 @@ energy targets too (at or below the thermostat's, 15 % below the fixed setpoint'
 of the oracle's), and the share of the cycles the floor, the watchdog or a fallback decided.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_commissioning.py \\
-        [--population-seed 11] [--rooms 8] [--only room00,room03] [--climates basel,synthetic] \\
+        [--population-seed 11] [--population-size 24] [--rooms 8] [--only room00,room03] \\
+        [--climates basel,synthetic] \\
         [--days 42] [--after-days 28] [--season heating --start 2021-11-01] \\
         [--baselines thermostat-fixed,oracle] [--without-floor] [--steps 20:21] \\
         [--workers 2] [--out out/commissioning.json] [--work out/commissioning]
@@ -276,7 +278,11 @@ def main() -> int:
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--population-seed", type=int, default=11)
-    parser.add_argument("--rooms", type=int, default=8)
+    parser.add_argument("--population-size", type=int, default=24,
+                        help="how many rooms are drawn (a room is its seed, this size and its "
+                        "name: the draw is stratified over the whole population)")
+    parser.add_argument("--rooms", type=int, default=8,
+                        help="the first this many drawn rooms outside Payerne")
     parser.add_argument("--only", default=None, metavar="ROOM[,ROOM]",
                         help="of those rooms, run only these (e.g. room00,room03)")
     parser.add_argument("--climates", default="basel,synthetic")
@@ -325,8 +331,11 @@ def main() -> int:
     unknown = sorted(set(climates) - set(CLIMATES))
     if unknown:
         parser.error(f"--climates: unknown {unknown}; known: {sorted(CLIMATES)}")
-    population = [r for r in draw_rooms(3 * args.rooms, seed=args.population_seed)
+    population = [r for r in draw_rooms(args.population_size, seed=args.population_seed)
                   if r.climate != "payerne"][:args.rooms]
+    if len(population) < args.rooms:
+        parser.error(f"--rooms {args.rooms}: a population of {args.population_size} has "
+                     f"{len(population)} rooms outside Payerne; raise --population-size")
     if args.only is not None:
         wanted = set(args.only.split(","))
         population = [r for r in population if r.name in wanted]
@@ -365,7 +374,8 @@ def main() -> int:
                  f"{a['thermostat']['energy_kwh']:.1f} kWh") +
                 f" ({result['wall_s']:.0f} s)")
             results.append(result)
-    doc = {"population_seed": args.population_seed, "days": args.days, "steps": args.steps,
+    doc = {"population_seed": args.population_seed, "population_size": args.population_size,
+           "days": args.days, "steps": args.steps,
            "season": args.season, "start": args.start, "baselines": baselines,
            "after_days": args.after_days, "climates": climates,
            "wall_s": round(time.perf_counter() - started, 1), "results": results,
