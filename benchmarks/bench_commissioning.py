@@ -2,9 +2,10 @@
 
 Rooms of ``models.room.population`` (a seed the solver and closed-loop work did not use; the
 draw is stratified over ``--population-size`` rooms, so a room is its seed, that size and its
-name, whatever ``--rooms`` picks), each in two climates (Basel's typical year and the synthetic generator), in the season its panels
-serve (auto rooms: heating from 4 January; rooms that only cool: from 1 June). Per room and
-climate two backtests of ``--days`` days, from a store that holds nothing:
+name, whatever ``--rooms`` picks), each in two climates (Basel's typical year and the
+synthetic generator), in the season its panels serve (auto rooms: heating from 4 January;
+rooms that only cool: from 1 June). Per room and climate two backtests of ``--days`` days,
+from a store that holds nothing:
 
 - ``commissioned``: ``serve``'s controller of a room without a model, with the service's
   defaults (commissioning, excitation, training jobs of ``icnn-mpc commission`` in their own
