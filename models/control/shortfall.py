@@ -8,7 +8,8 @@ panels can hold recovers from that, one whose panels fall short pays for every k
 over the following days, in the heat its mass did not store. So for ``memory_s`` after the end
 of such a period the safety floor keeps the MPC's duty at least the thermostat's
 (:func:`models.control.decision.safety_floor`). Derived each cycle from the applied duties and
-the measured grid, so a restart keeps it. Why: docs/decisions.md, "The panels' shortfall".
+the measured grid, so a restart keeps it. Why: docs/decisions.md, "The floor remembers
+panels that fell short".
 """
 
 from __future__ import annotations
@@ -53,20 +54,24 @@ def latest_shortfall(now_s: int, applied_duty: Mapping[int, float],
         period is not judged)
     supply_mode : the mode the periods are judged in (the supply's side of the band)
     """
-    found: Shortfall | None = None
+    periods = []  # (t0, start, end) of the full-duty periods with both readings
     for t0, duty in applied_duty.items():
         t1 = t0 + BASE_PERIOD_S
         if duty < FULL_DUTY or not now_s - memory_s < t1 <= now_s:
             continue
         start = room_temperature_c.get(t0, math.nan)
         end = room_temperature_c.get(t1, math.nan)
-        if not (math.isfinite(start) and math.isfinite(end)):
-            continue
-        lower, upper = band.bounds(np.array([t0, t1], dtype=np.float64))
+        if math.isfinite(start) and math.isfinite(end):
+            periods.append((t0, start, end))
+    if not periods:
+        return None
+    lower, upper = band.bounds(np.array([t0 for t0, _, _ in periods], dtype=np.float64))
+    found: Shortfall | None = None
+    for (t0, start, end), low, high in zip(periods, lower.tolist(), upper.tolist(), strict=True):
         if supply_mode == "heating":
-            short = start < lower[0] and end < start
+            short = start < low and end < start
         else:
-            short = start > upper[0] and end > start
+            short = start > high and end > start
         if short and (found is None or t0 > found.time_s):
             found = Shortfall(int(t0), float(start), float(end))
     return found
