@@ -271,7 +271,7 @@ class OracleProblem(PlanCost):
         minute_panel = [sums[r] @ panel for r in range(3)]
         # the nominal trajectory in scalars: it decides the neighbour's regime in every sub-step
         a = [[float(v) for v in row] for row in base]
-        a22 = (a[2][2], a[2][2] - kn * n_k, a[2][2])
+        a22 = tuple(float(m[2, 2]) for m in matrices)
         pa, pm = float(panel[0]), float(panel[1])
         n0, n1, n2 = self.state.air_c, self.state.mass_c, self.state.neighbor_c
         x = np.zeros((3, 1 + n))
