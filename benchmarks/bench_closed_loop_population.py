@@ -6,8 +6,8 @@ is simulated (synthetic weather, seed 1), picnn-mpc and picnn-mass 20/180 are tr
 ``train``'s defaults, and the hottest and the coldest five days of the Basel typical year are
 backtested with perfect forecasts by the thermostats (``thermostat``, ``thermostat-fixed``), the
 oracle, and the MPCs: ``picnn-mpc-m0`` (no planning margin), ``picnn-mpc``, ``picnn-mass`` (the
-margin), ``-wd`` (and the comfort watchdog), ``-floor`` (and the safety floor with its day's
-memory of the panels falling short, as the service runs) and ``-floor0`` (the floor without
+margin), ``-wd`` (and the comfort watchdog), ``-floor`` (and the safety floor with its memory
+of the panels falling short, as the service runs) and ``-floor0`` (the floor without
 that memory). Runs without ``-wd`` or ``-floor`` have that guard off, as in the paper.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_closed_loop_population.py \\

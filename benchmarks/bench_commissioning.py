@@ -188,32 +188,31 @@ def run_room(job: dict[str, Any]) -> dict[str, Any]:
 
 def judge(results: list[dict[str, Any]]) -> dict[str, Any]:
     """The targets, room by room."""
-    within_14 = [r for r in results if r["mpc_day"] is not None and r["mpc_day"] <= 14]
-    within_7 = [r for r in results if r["mpc_day"] is not None and r["mpc_day"] <= 7]
-    comfort_ok = []
-    for r in results:
-        a = r.get("after")
-        if a is None:
-            continue
-        weeks = a["commissioned"]["days"] / 7.0
-        if a["commissioned"]["violation_kh"] <= a["thermostat"]["violation_kh"] + 0.1 * weeks:
-            comfort_ok.append(r)
-    key = [f"{r['room']}-{r['climate']}" for r in results]
-    out: dict[str, Any] = {
-        "room_climates": len(results),
-        "mpc_within_14_days": [f"{r['room']}-{r['climate']}" for r in within_14],
-        "mpc_within_7_days": [f"{r['room']}-{r['climate']}" for r in within_7],
-        "comfort_at_or_below_thermostat_plus_0.1_kh_per_week":
-            [f"{r['room']}-{r['climate']}" for r in comfort_ok],
-        "all": key}
+
+    def named(picked: list[dict[str, Any]]) -> list[str]:
+        return [f"{r['room']}-{r['climate']}" for r in picked]
 
     def hits(test: Any) -> list[str] | str:
+        """The room-climates whose figures after the MPC took over pass ``test``."""
         try:
-            return [f"{r['room']}-{r['climate']}" for r in results
-                    if r.get("after") and test(r["after"])]
+            return named([r for r in results if r.get("after") and test(r["after"])])
         except KeyError as missing:
             return f"not run ({missing})"
 
+    def comfort_within(kind: str) -> Any:
+        """``kind``'s comfort at most the band-following thermostat's + 0.1 K h a week."""
+        return lambda a: (a[kind]["violation_kh"] <= a["thermostat"]["violation_kh"]
+                          + 0.1 * a["commissioned"]["days"] / 7.0)
+
+    out: dict[str, Any] = {
+        "room_climates": len(results),
+        "mpc_within_14_days": named([r for r in results
+                                     if r["mpc_day"] is not None and r["mpc_day"] <= 14]),
+        "mpc_within_7_days": named([r for r in results
+                                    if r["mpc_day"] is not None and r["mpc_day"] <= 7]),
+        "comfort_at_or_below_thermostat_plus_0.1_kh_per_week": hits(
+            comfort_within("commissioned")),
+        "all": named(results)}
     # the season's energy targets (docs/decisions.md): against both thermostats and the oracle
     out["energy_at_or_below_thermostat"] = hits(
         lambda a: a["commissioned"]["energy_kwh"] <= a["thermostat"]["energy_kwh"])
@@ -226,8 +225,7 @@ def judge(results: list[dict[str, Any]]) -> dict[str, Any]:
         lambda a: a["oracle"]["energy_kwh"] <= 0.85 * a["thermostat-fixed"]["energy_kwh"])
     # the band-following thermostat's comfort target, without the floor (its share)
     out["comfort_without_floor_at_or_below_thermostat_plus_0.1_kh_per_week"] = hits(
-        lambda a: a["commissioned-no-floor"]["violation_kh"]
-        <= a["thermostat"]["violation_kh"] + 0.1 * a["commissioned"]["days"] / 7.0)
+        comfort_within("commissioned-no-floor"))
     return out
 
 
@@ -323,10 +321,7 @@ def main() -> int:
     if args.judge is not None:
         doc = json.loads(args.judge.read_text())
         doc["judgement"] = judge(doc["results"])
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(doc, indent=2) + "\n")
-        plot(doc["results"], args.out.with_suffix(".png"))
-        print(json.dumps(doc["judgement"], indent=2))
+        _write(doc, args.out)
         return 0
     climates = [c.strip() for c in args.climates.split(",") if c.strip()]
     unknown = sorted(set(climates) - set(CLIMATES))
@@ -381,12 +376,17 @@ def main() -> int:
            "after_days": args.after_days, "climates": climates,
            "wall_s": round(time.perf_counter() - started, 1), "results": results,
            "judgement": judge(results)}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(doc, indent=2) + "\n")
-    plot(results, args.out.with_suffix(".png"))
-    say(f"wrote {args.out} and {args.out.with_suffix('.png')}")
-    print(json.dumps(doc["judgement"], indent=2))
+    _write(doc, args.out)
     return 0
+
+
+def _write(doc: dict[str, Any], out: Path) -> None:
+    """The run's JSON at ``out``, its plot beside it, and the judgement on stdout."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(doc, indent=2) + "\n")
+    plot(doc["results"], out.with_suffix(".png"))
+    say(f"wrote {out} and {out.with_suffix('.png')}")
+    print(json.dumps(doc["judgement"], indent=2))
 
 
 if __name__ == "__main__":
